@@ -1,0 +1,41 @@
+"""The result of estimating one panorama pair: what the inference API returns and the node publishes."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Optional
+
+import numpy as np
+
+
+@dataclass
+class PairEstimate:
+    """Refined pose and joint layout of one (anchor, secondary) pair, in metres (CONVENTIONS 3-4).
+
+    pose:        (3,) x, y in metres, yaw in radians: B's pano frame in A's, wrapped to (-pi, pi].
+    covariance:  (3, 3) over (x, y, yaw), metres^2 / rad^2.
+    layout:      (N, 2) joint visible layout in A's frame, metres, CCW, no repeated vertex;
+                 shape (0, 2) when none could be extracted, with ``layout_error`` saying why.
+    topdown_prob:(S, S) probability of floor in the anchor top-down view (CONVENTIONS 5).
+    timing_ms:   per-stage wall-clock times in milliseconds.
+    """
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    layout: np.ndarray
+    topdown_prob: np.ndarray
+    timing_ms: Dict[str, float] = field(default_factory=dict)
+    layout_error: Optional[str] = None
+    camera_height: float = 1.0
+
+    def to_json(self, pair_id: str) -> dict:
+        """The batch-inference output line of CONVENTIONS section 7."""
+        out = {
+            "id": pair_id,
+            "pose": {"x": float(self.pose[0]), "y": float(self.pose[1]), "yaw": float(self.pose[2])},
+            "pose_covariance": [[float(v) for v in row] for row in np.asarray(self.covariance)],
+            "layout": [[float(x), float(y)] for x, y in np.asarray(self.layout).reshape(-1, 2)],
+            "timing_ms": {k: float(v) for k, v in self.timing_ms.items()},
+        }
+        if self.layout_error:
+            out["layout_error"] = self.layout_error
+        return out
