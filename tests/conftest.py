@@ -1,0 +1,19 @@
+"""Shared test fixtures: where the shared sample data lies, and skipping cleanly without it."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("PSMNET_SHARED", REPO.parent / "shared"))
+ZIND_SAMPLE = SHARED / "data" / "zind_sample_000"
+
+
+@pytest.fixture(scope="session")
+def zind_sample_dir() -> Path:
+    """The real ZInD sample tour (read-only, evaluation and tests only); skips when absent."""
+    if not (ZIND_SAMPLE / "zind_data.json").is_file():
+        pytest.skip(f"shared ZInD sample tour not found at {ZIND_SAMPLE} (set PSMNET_SHARED to the shared/ folder)")
+    return ZIND_SAMPLE
