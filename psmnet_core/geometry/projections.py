@@ -66,7 +66,8 @@ def cp2_grid(
         raise ValueError(f"pose must have shape (N, 3), got {tuple(pose.shape)}")
     pts = floor_points(grid, pose.device, pose.dtype)  # (S, S, 2)
     n = pose.shape[0]
-    pts_b = pose2d.apply_inverse(pose[:, None, :], pts.reshape(1, -1, 2).expand(n, -1, -1))
+    # pose (N, 3) against points (N, S*S, 2): apply_inverse broadcasts pose[..., k:k+1] over the points
+    pts_b = pose2d.apply_inverse(pose, pts.reshape(1, -1, 2).expand(n, -1, -1))
     h = 1.0 if height_ratio is None else height_ratio.to(pose.dtype)[:, None]
     u, v = equirect.floor_to_uv(pts_b, h)
     return _uv_to_grid(u, v).reshape(n, grid.size, grid.size, 2)
