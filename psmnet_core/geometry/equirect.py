@@ -111,8 +111,14 @@ def floor_to_angles(points: Array, h: float | Array = 1.0) -> Tuple[Array, Array
     """Azimuth and elevation of floor points (..., 2) seen from a camera at height ``h``."""
     xp = _lib(points)
     x, y = points[..., 0], points[..., 1]
-    d = xp.sqrt(x * x + y * y)
-    return _atan2(y, x), floor_distance_to_elevation(d, h)
+    d2 = x * x + y * y
+    # The camera's own foot point (d = 0) has a well-defined value (phi = 0, eps = -pi/2) but sqrt and
+    # atan2 have NaN gradients there; substitute a harmless point inside the where so gradients stay finite.
+    at_foot = d2 == 0
+    x_safe = xp.where(at_foot, xp.ones_like(x), x)
+    y_safe = xp.where(at_foot, xp.zeros_like(y), y)
+    d = xp.where(at_foot, xp.zeros_like(d2), xp.sqrt(xp.where(at_foot, xp.ones_like(d2), d2)))
+    return _atan2(y_safe, x_safe), floor_distance_to_elevation(d, h)
 
 
 def floor_to_uv(points: Array, h: float | Array = 1.0) -> Tuple[Array, Array]:
