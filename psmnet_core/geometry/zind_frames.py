@@ -77,6 +77,7 @@ def pano_pose_to_zind_transform(pose: np.ndarray, scale: float, reference: Optio
     t_a = np.asarray(ref["translation"], dtype=np.float64)
     x, y, yaw = (float(v) for v in pose)
     t_rel = np.array([y, x])  # back to ZInD's (x, y) order
-    t_b = _rccw(math.radians(theta_a)) @ (t_rel * scale) + t_a
+    # the pose is in the reference pano's camera-height units, so its own scale maps it to global units
+    t_b = _rccw(math.radians(theta_a)) @ (t_rel * float(ref["scale"])) + t_a
     theta_b = theta_a - math.degrees(yaw)
     return {"translation": [float(t_b[0]), float(t_b[1])], "rotation": float(theta_b), "scale": float(scale)}
