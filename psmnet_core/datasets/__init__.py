@@ -1,0 +1,1 @@
+"""Pair datasets for training and evaluation (synthetic, ZInD tours, Zillow pair files)."""
