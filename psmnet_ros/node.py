@@ -1,0 +1,419 @@
+"""The ``psmnet_node`` lifecycle node: synchronised panorama pairs + pose guess in, layout and refined pose out.
+
+Topics (relative, remappable):
+  in   anchor/image, secondary/image     sensor_msgs/Image (or CompressedImage on <base>/compressed)
+  in   pose_guess                        geometry_msgs/PoseStamped, frame = the anchor's pano frame
+  out  ~/refined_pose                    geometry_msgs/PoseWithCovarianceStamped
+  out  ~/layout                          geometry_msgs/PolygonStamped (z = -camera_height)
+  out  ~/layout_marker                   visualization_msgs/Marker (LINE_STRIP), when publish_marker
+  out  /diagnostics                      diagnostic_msgs/DiagnosticArray
+
+The estimator is injected (``estimator_factory``), so the node does not depend on which one runs.
+"""
+from __future__ import annotations
+
+import re
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
+
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_policy_name_from_kind)
+
+from psmnet_ros.diagnostics import NodeStats, level_of, make_diagnostic_array
+from psmnet_ros.estimator_worker import EstimatorWorker
+from psmnet_ros.msg_types import rclpy_types
+from psmnet_ros.pair_processing import BadInput, MarkerStyle, PairInput, build_outputs, prepare_pair
+from psmnet_ros.sync import ApproximateTimeSynchronizer, stamp_to_ns
+
+# estimator_factory(checkpoint or None, device, options) -> object with .estimate(a, b, guess, camera_height)
+EstimatorFactory = Callable[[Optional[str], str, Dict[str, Any]], Any]
+
+INPUTS = ("anchor", "secondary", "pose_guess")
+_DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?|mps)$")
+
+
+def default_estimator_factory(checkpoint: Optional[str], device: str, options: Dict[str, Any]) -> Any:
+    """The PSMNet estimator; ``checkpoint=None`` loads the shipped default model."""
+    from psmnet_core.inference import PSMNetEstimator
+
+    return PSMNetEstimator(checkpoint=checkpoint, device=device, **options)
+
+
+def resolve_device(device: str) -> Tuple[str, Optional[str]]:
+    """(device to use, warning or None): CUDA falls back to CPU when it is not available."""
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            return "cpu", f"device {device!r} requested but CUDA is not available; running on cpu"
+        index = int(device.split(":")[1]) if ":" in device else 0
+        if index >= torch.cuda.device_count():
+            return "cpu", f"device {device!r} does not exist ({torch.cuda.device_count()} CUDA devices); running on cpu"
+    return device, None
+
+
+@dataclass
+class _Job:
+    pair: PairInput
+    completed_at: float  # time.monotonic() when the synchroniser emitted the triple
+
+
+def _descriptor(description: str, read_only: bool = False, float_range: Optional[Tuple[float, float]] = None,
+                int_range: Optional[Tuple[int, int]] = None, constraints: str = "",
+                dynamic_typing: bool = False) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=description, read_only=read_only, additional_constraints=constraints,
+                            dynamic_typing=dynamic_typing)
+    if float_range is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(float_range[0]), to_value=float(float_range[1]),
+                                                     step=0.0)]
+    if int_range is not None:
+        d.integer_range = [IntegerRange(from_value=int(int_range[0]), to_value=int(int_range[1]), step=1)]
+    return d
+
+
+# name -> (default, descriptor)
+PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
+    "checkpoint": ("", _descriptor("Model checkpoint (.pt); empty = the shipped default model", read_only=True)),
+    "device": ("cpu", _descriptor("Torch device: cpu, cuda or cuda:N (falls back to cpu with a warning)",
+                                  read_only=True, constraints="cpu | cuda | cuda:N | mps")),
+    "camera_height": (1.6, _descriptor("Camera height above the floor in metres (both cameras)",
+                                       float_range=(0.05, 10.0))),
+    "sync_slop": (0.05, _descriptor("Largest stamp spread (s, strict) of a synchronised triple",
+                                    float_range=(0.0001, 10.0))),
+    "sync_queue_size": (10, _descriptor("Messages kept per input by the synchroniser", int_range=(1, 1000))),
+    "image_transport": ("raw", _descriptor("raw: sensor_msgs/Image on <base>; compressed: CompressedImage on "
+                                           "<base>/compressed", read_only=True, constraints="raw | compressed")),
+    "qos_reliability": ("best_effort", _descriptor("Reliability of the input subscriptions (camera drivers "
+                                                   "publish best_effort)", read_only=True,
+                                                   constraints="best_effort | reliable")),
+    "qos_depth": (5, _descriptor("History depth of the input subscriptions", read_only=True, int_range=(1, 100))),
+    "manhattan_threshold_deg": (10.0, _descriptor("Angle (deg) within which layout edges snap to the dominant "
+                                                  "directions", read_only=True, float_range=(0.0, 45.0))),
+    "max_tilt_deg": (5.0, _descriptor("Largest roll/pitch (deg) of a pose guess still treated as planar",
+                                      float_range=(0.0, 90.0))),
+    "publish_marker": (True, _descriptor("Also publish the layout as a LINE_STRIP marker")),
+    "marker_color": ([0.1, 0.9, 0.2, 1.0], _descriptor("Marker colour r, g, b, a in [0, 1]",
+                                                       constraints="4 values in [0, 1], a > 0")),
+    "marker_width": (0.03, _descriptor("Marker line width (m)", float_range=(0.001, 1.0))),
+    "diagnostics_period": (1.0, _descriptor("Seconds between /diagnostics messages", read_only=True,
+                                            float_range=(0.05, 60.0))),
+    "warn_throttle": (5.0, _descriptor("Seconds between repeated warnings of the same kind",
+                                       float_range=(0.0, 3600.0))),
+    "autostart": (True, _descriptor("Configure and activate at start-up", read_only=True)),
+}
+
+
+def validate_parameter(name: str, value: Any) -> Optional[str]:
+    """Why ``value`` is not acceptable for ``name``, or None (the checks rclpy's ranges cannot express)."""
+    if name == "image_transport" and value not in ("raw", "compressed"):
+        return f"image_transport must be 'raw' or 'compressed', got {value!r}"
+    if name == "qos_reliability" and value not in ("best_effort", "reliable"):
+        return f"qos_reliability must be 'best_effort' or 'reliable', got {value!r}"
+    if name == "device" and not _DEVICE_RE.match(str(value)):
+        return f"device must be cpu, cuda, cuda:N or mps, got {value!r}"
+    if name == "marker_color":
+        vals = list(value)
+        if len(vals) != 4 or not all(0.0 <= float(v) <= 1.0 for v in vals):
+            return f"marker_color must be 4 values r, g, b, a in [0, 1], got {vals}"
+        if float(vals[3]) <= 0.0:
+            return "marker_color alpha must be > 0 (an invisible marker)"
+    return None
+
+
+class PsmnetNode(LifecycleNode):
+    """Lifecycle node: configure loads the model, activate subscribes, deactivate/cleanup release them."""
+
+    def __init__(self, node_name: str = "psmnet", estimator_factory: Optional[EstimatorFactory] = None,
+                 **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self._estimator_factory = estimator_factory or default_estimator_factory
+        self._types = rclpy_types()
+        self._stats = NodeStats()
+        self._warn_lock = threading.Lock()
+        self._last_warn: Dict[str, float] = {}
+        self.recent_warnings: Deque[Tuple[str, str]] = deque(maxlen=200)  # (kind, text), newest last
+        self._ignored_logged = False
+        self._estimator: Any = None
+        self._device = "cpu"
+        self._model_name = "none"
+        self._sync: Optional[ApproximateTimeSynchronizer] = None
+        self._worker: Optional[EstimatorWorker] = None
+        self._subs: List[Any] = []
+        self._pubs: Dict[str, Any] = {}
+        self._diag_timer: Any = None
+        self._active = False
+        self.configure_error: Optional[str] = None
+
+        for name, (default, desc) in PARAMETERS.items():
+            self.declare_parameter(name, default, desc)
+        for name in PARAMETERS:
+            reason = validate_parameter(name, self.get_parameter(name).value)
+            if reason:
+                raise ValueError(f"invalid parameter {name}: {reason}")
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        if self.get_parameter("autostart").value:
+            if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+                self.trigger_activate()
+
+    # ------------------------------------------------------------------ parameters
+    def _p(self, name: str) -> Any:
+        return self.get_parameter(name).value
+
+    def _on_set_parameters(self, params: List[Any]) -> SetParametersResult:
+        for p in params:
+            reason = validate_parameter(p.name, p.value)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+        for p in params:  # apply the run-time ones
+            if self._sync is not None and p.name == "sync_slop":
+                self._sync.configure(slop=float(p.value))
+            elif self._sync is not None and p.name == "sync_queue_size":
+                self._sync.configure(queue_size=int(p.value))
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ warnings
+    def _warn(self, kind: str, text: str) -> None:
+        """Record a warning and log it, at most once per ``warn_throttle`` seconds for each kind."""
+        now = time.monotonic()
+        with self._warn_lock:
+            self.recent_warnings.append((kind, text))
+            last = self._last_warn.get(kind)
+            if last is not None and now - last < float(self._p("warn_throttle")):
+                return
+            self._last_warn[kind] = now
+        self.get_logger().warning(f"[{kind}] {text}")
+
+    def _bad(self, kind: str, text: str) -> None:
+        self._stats.bad(kind)
+        self._warn(kind, f"skipped input: {text}")
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        checkpoint = self._p("checkpoint") or None
+        device, warning = resolve_device(self._p("device"))
+        if warning:
+            self._warn("device", warning)
+        try:
+            options = {"manhattan_threshold_deg": float(self._p("manhattan_threshold_deg"))}
+            self._estimator = self._estimator_factory(checkpoint, device, options)
+        except Exception as exc:  # noqa: BLE001 - a failed load is reported, the node stays unconfigured
+            self.configure_error = f"could not load the model ({checkpoint or 'shipped default'}): {exc}"
+            self.get_logger().error(self.configure_error)
+            return TransitionCallbackReturn.FAILURE
+        self.configure_error = None
+        self._device = device
+        self._model_name = str(getattr(self._estimator, "model_name", None) or checkpoint or "shipped default")
+        self._sync = ApproximateTimeSynchronizer(3, self._on_triple, queue_size=int(self._p("sync_queue_size")),
+                                                 slop=float(self._p("sync_slop")))
+        self._worker = EstimatorWorker(self._process, on_error=self._on_estimator_error)
+        out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                             durability=DurabilityPolicy.VOLATILE)
+        Msg = self._types
+        for key, msgtype, topic in (
+            ("refined_pose", "geometry_msgs/msg/PoseWithCovarianceStamped", "~/refined_pose"),
+            ("layout", "geometry_msgs/msg/PolygonStamped", "~/layout"),
+            ("layout_marker", "visualization_msgs/msg/Marker", "~/layout_marker"),
+            ("diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "/diagnostics"),
+        ):
+            self._pubs[key] = self.create_publisher(
+                Msg[msgtype], topic, out_qos,
+                event_callbacks=PublisherEventCallbacks(incompatible_qos=self._qos_cb("publisher", topic)))
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diag_timer = self.create_timer(float(self._p("diagnostics_period")), self.publish_diagnostics,
+                                             clock=steady)
+        self.get_logger().info(f"configured: model {self._model_name} on {device}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        compressed = self._p("image_transport") == "compressed"
+        reliability = (ReliabilityPolicy.RELIABLE if self._p("qos_reliability") == "reliable"
+                       else ReliabilityPolicy.BEST_EFFORT)
+        qos = QoSProfile(depth=int(self._p("qos_depth")), reliability=reliability, history=HistoryPolicy.KEEP_LAST,
+                         durability=DurabilityPolicy.VOLATILE)
+        image_type = self._types["sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"]
+        suffix = "/compressed" if compressed else ""
+        topics = [("anchor/image" + suffix, image_type), ("secondary/image" + suffix, image_type),
+                  ("pose_guess", self._types["geometry_msgs/msg/PoseStamped"])]
+        for index, (topic, msgtype) in enumerate(topics):
+            self._subs.append(self.create_subscription(
+                msgtype, topic, self._input_cb(index), qos,
+                event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._qos_cb("subscription", topic))))
+        self._active = True
+        self.get_logger().info("active: subscribed to " + ", ".join(s.topic_name for s in self._subs))
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release_subscriptions()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release_all()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release_all()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _release_subscriptions(self) -> None:
+        self._active = False
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        if self._sync is not None:
+            self._sync.reset()
+
+    def _release_all(self) -> None:
+        self._release_subscriptions()
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
+        if self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = None
+        for pub in self._pubs.values():
+            self.destroy_publisher(pub)
+        self._pubs = {}
+        self._sync = None
+        self._estimator = None
+
+    # ------------------------------------------------------------------ QoS events
+    def _qos_cb(self, kind: str, topic: str) -> Callable[[Any], None]:
+        def callback(event: Any) -> None:
+            policy = qos_policy_name_from_kind(event.last_policy_kind)
+            self._stats.count("qos_incompatible", max(1, int(event.total_count_change)))
+            other = "publisher" if kind == "subscription" else "subscriber"
+            resolved = self.resolve_topic_name(topic)
+            self._warn("qos_incompatible", f"{kind} on {resolved} is QoS-incompatible with a {other} "
+                                           f"(policy {policy}); no messages will flow between them")
+        return callback
+
+    # ------------------------------------------------------------------ data path
+    def _input_cb(self, index: int) -> Callable[[Any], None]:
+        name = INPUTS[index]
+
+        def callback(msg: Any) -> None:
+            self._stats.input(name)
+            sync = self._sync
+            if sync is None or not self._active:
+                return
+            if sync.note_time(self.get_clock().now().nanoseconds):
+                self._stats.count("sync_resets")
+                self._warn("clock_jump", "the clock jumped backwards (looped bag?): synchroniser reset")
+            sync.add(index, stamp_to_ns(msg.header.stamp), msg)
+        return callback
+
+    def _on_triple(self, anchor_msg: Any, secondary_msg: Any, pose_msg: Any) -> None:
+        """Called by the synchroniser, outside its lock, on the executor thread."""
+        self._stats.pair()
+        completed_at = time.monotonic()
+        try:
+            pair = prepare_pair(anchor_msg, secondary_msg, pose_msg, max_tilt_deg=float(self._p("max_tilt_deg")))
+        except BadInput as exc:
+            self._bad(exc.kind, str(exc))
+            return
+        if pair.ignored and not self._ignored_logged:
+            self._ignored_logged = True
+            self.get_logger().info("pose_guess: ignoring " + "; ".join(pair.ignored) + " (planar model; logged once)")
+        worker = self._worker
+        if worker is not None and worker.submit(_Job(pair, completed_at)):
+            self._warn("dropped", "estimator busy: an older pending pair was dropped (latest-only)")
+
+    def _process(self, job: _Job) -> None:
+        """Worker thread: run the estimator and publish the three outputs."""
+        estimator = self._estimator
+        if estimator is None:
+            return
+        camera_height = float(self._p("camera_height"))
+        t0 = time.perf_counter()
+        est = estimator.estimate(job.pair.anchor_rgb, job.pair.secondary_rgb, job.pair.guess, camera_height)
+        estimator_ms = (time.perf_counter() - t0) * 1000.0
+        marker = None
+        if self._p("publish_marker"):
+            c = [float(v) for v in self._p("marker_color")]
+            marker = MarkerStyle(color=(c[0], c[1], c[2], c[3]), width=float(self._p("marker_width")))
+        out = build_outputs(self._types, est, job.pair.stamp_ns, job.pair.frame_id, camera_height, marker)
+        pubs = self._pubs
+        if not pubs or not self._active:
+            return
+        pubs["refined_pose"].publish(out.refined_pose)
+        pubs["layout"].publish(out.layout)
+        if out.marker is not None:
+            pubs["layout_marker"].publish(out.marker)
+        layout_empty = len(out.layout.polygon.points) == 0
+        if layout_empty:
+            self._warn("empty_layout", f"no layout for the pair at {job.pair.stamp_ns} ns: "
+                                       f"{getattr(est, 'layout_error', None) or 'unknown reason'}")
+        self._stats.output((time.monotonic() - job.completed_at) * 1000.0, estimator_ms, layout_empty)
+
+    def _on_estimator_error(self, job: _Job, exc: BaseException) -> None:
+        self._stats.count("estimator_errors")
+        self._warn("estimator_error", f"estimator failed on the pair at {job.pair.stamp_ns} ns: "
+                                      f"{type(exc).__name__}: {exc}")
+
+    # ------------------------------------------------------------------ diagnostics
+    @property
+    def stats(self) -> NodeStats:
+        return self._stats
+
+    def diagnostic_values(self) -> List[Tuple[str, str]]:
+        worker = self._worker
+        extra = {
+            "device": self._device,
+            "model": self._model_name,
+            "dropped_busy": worker.dropped if worker is not None else 0,
+            "image_transport": self._p("image_transport"),
+            "active": self._active,
+        }
+        if self._sync is not None:
+            extra["sync_queue_lengths"] = ",".join(str(n) for n in self._sync.queue_lengths())
+            extra["sync_evicted"] = self._sync.evicted
+        return self._stats.snapshot(extra)
+
+    def publish_diagnostics(self) -> None:
+        pub = self._pubs.get("diagnostics")
+        if pub is None:
+            return
+        level, message = level_of(self._stats, self._estimator is not None)
+        msg = make_diagnostic_array(self._types, self.get_clock().now().nanoseconds,
+                                    f"{self.get_name()}: psmnet", self._device, level, message,
+                                    self.diagnostic_values())
+        pub.publish(msg)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Console entry point ``psmnet_node`` (ROS arguments: ``--ros-args -p name:=value -r from:=to``)."""
+    rclpy.init(args=sys.argv if argv is None else ["psmnet_node", *argv])
+    node = None
+    code = 0
+    try:
+        node = PsmnetNode()
+        if node.configure_error:
+            code = 1
+        else:
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node._release_all()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
