@@ -1,0 +1,137 @@
+"""PSMNet: joint two-view room layout and relative pose refinement (CVPR 2022), our implementation.
+
+Data flow of one pair (all in the anchor's top-down view, camera-height units):
+
+1. Both panoramas go through the shared ResNet-18 and the equirect Up-Conv decoder
+   (floor logits per panorama, multi-scale decoder features).
+2. SP2: the anchor is projected by E2P and the secondary by CP2 through the pose
+   guess; their encoder features feed the transformer pose head, whose delta is
+   added to the guess (``pose2d.add_delta``).
+3. Layout: the secondary image and equirect features are warped by CP2 through the
+   refined pose (detached by default, as in Zillow's demo; ``detach_refined_pose``)
+   and fused with the anchor's by SE attention in the top-down Up-Conv decoder.
+
+Ablations: ``use_cp2`` (False: secondary warped by pose-free E2P), ``use_sp2``
+(False: refined = guess, a learned constant scale), ``use_se``. ``single_view``:
+one panorama in, its own visible layout out.
+"""
+from __future__ import annotations
+
+from typing import Dict, List, Optional
+
+import torch
+import torch.nn as nn
+
+from ..geometry import pose2d
+from ..geometry.projections import cp2, e2p
+from ..geometry.topdown import TopDownGrid
+from .config import ENCODER_STRIDES, PSMNetConfig
+from .equi_branch import EquiDecoder
+from .pose_head import INITIAL_LOG_SCALE, PoseHead
+from .resnet import ResNet18Encoder
+from .topdown_branch import TopDownDecoder
+
+
+class PSMNet(nn.Module):
+    def __init__(self, cfg: Optional[PSMNetConfig] = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or PSMNetConfig()
+        views = 1 if cfg.single_view else 2
+        self.encoder = ResNet18Encoder(cfg.encoder_channels)
+        ch = self.encoder.channels
+        self.equi_decoder = EquiDecoder(ch, cfg.equi_decoder_channels)
+        self.topdown_decoder = TopDownDecoder(
+            views, ch, self.equi_decoder.feature_channels, cfg.topdown_decoder_channels, cfg.se_reduction, cfg.use_se, cfg.fusion_weight
+        )
+        self.pose_head: Optional[PoseHead] = None
+        if not cfg.single_view:
+            if cfg.use_sp2:
+                self.pose_head = PoseHead(
+                    ch[cfg.sp2_layer], cfg.topdown_size // ENCODER_STRIDES[cfg.sp2_layer], cfg.transformer_dim,
+                    cfg.transformer_heads, cfg.transformer_layers, cfg.pose_head_channels,
+                )
+            else:
+                # without SP2 the pose is the guess; its uncertainty is one learned scale per axis
+                self.log_scale = nn.Parameter(torch.full((3,), INITIAL_LOG_SCALE))
+        S = cfg.topdown_size
+        # top-down grids of the six fused scales, 1/32 .. 1/1
+        self.grids: List[TopDownGrid] = [TopDownGrid(S // s, cfg.topdown_fov_deg) for s in (32, 16, 8, 4, 2, 1)]
+
+    # ------------------------------------------------------------------------------------------
+    def _check(self, name: str, x: torch.Tensor) -> None:
+        if x.dim() != 4 or x.shape[1] != 3:
+            raise ValueError(f"{name} must have shape (N, 3, H, W), got {tuple(x.shape)}")
+        h, w = x.shape[-2:]
+        if w != 2 * h or h % 32:
+            raise ValueError(f"{name} must be equirectangular with W = 2H and H a multiple of 32, got {h}x{w}")
+
+    def _warp(self, feature: torch.Tensor, grid: TopDownGrid, pose: Optional[torch.Tensor]) -> torch.Tensor:
+        """E2P when ``pose`` is None, else CP2 through ``pose``."""
+        return e2p(feature, grid) if pose is None else cp2(feature, pose, grid)
+
+    def forward(
+        self, anchor: torch.Tensor, secondary: Optional[torch.Tensor] = None, pose_guess: Optional[torch.Tensor] = None
+    ) -> Dict[str, torch.Tensor]:
+        cfg = self.cfg
+        self._check("anchor", anchor)
+        if cfg.single_view:
+            if secondary is not None or pose_guess is not None:
+                raise ValueError("a single-view model takes one panorama (anchor) only")
+            return self._forward_single(anchor)
+        if secondary is None or pose_guess is None:
+            raise ValueError("a two-view model needs anchor, secondary and pose_guess")
+        self._check("secondary", secondary)
+        if secondary.shape != anchor.shape:
+            raise ValueError(f"anchor {tuple(anchor.shape)} and secondary {tuple(secondary.shape)} differ in shape")
+        n = anchor.shape[0]
+        if pose_guess.shape != (n, 3):
+            raise ValueError(f"pose_guess must have shape ({n}, 3), got {tuple(pose_guess.shape)}")
+        pose_guess = pose_guess.to(anchor.dtype)
+        full = self.grids[-1]
+
+        feats = self.encoder(torch.cat([anchor, secondary], 0))
+        equi_logits, multi = self.equi_decoder(feats, torch.cat([anchor, secondary], 0))
+
+        td_a = e2p(anchor, full)
+        td_b_guess = self._warp(secondary, full, pose_guess if cfg.use_cp2 else None)
+        td_feats = self.encoder(torch.cat([td_a, td_b_guess], 0))
+        ta = [f[:n] for f in td_feats]
+        tb = [f[n:] for f in td_feats]
+
+        if self.pose_head is not None:
+            delta, log_scale = self.pose_head(ta[cfg.sp2_layer], tb[cfg.sp2_layer])
+            pose = pose2d.add_delta(pose_guess, delta)
+        else:
+            pose = pose_guess
+            log_scale = self.log_scale[None].expand(n, 3)
+        layout_pose = pose.detach() if cfg.detach_refined_pose else pose
+
+        td_b = td_b_guess
+        if cfg.use_cp2 and self.pose_head is not None:
+            # re-render the secondary view through the refined pose for the layout
+            td_b = cp2(secondary, layout_pose, full)
+            tb = self.encoder(td_b)
+        warp_pose = layout_pose if cfg.use_cp2 else None
+        proj_a = [e2p(m[:n], g) for m, g in zip(multi, self.grids)]
+        proj_b = [self._warp(m[n:], g, warp_pose) for m, g in zip(multi, self.grids)]
+        topdown_logits = self.topdown_decoder([ta, tb], [proj_a, proj_b], [td_a, td_b])
+        return {
+            "equi_logits_anchor": equi_logits[:n],
+            "equi_logits_secondary": equi_logits[n:],
+            "topdown_logits": topdown_logits,
+            "pose": pose,
+            "pose_log_scale": log_scale,
+        }
+
+    def _forward_single(self, anchor: torch.Tensor) -> Dict[str, torch.Tensor]:
+        full = self.grids[-1]
+        equi_logits, multi = self.equi_decoder(self.encoder(anchor), anchor)
+        td_a = e2p(anchor, full)
+        ta = self.encoder(td_a)
+        proj_a = [e2p(m, g) for m, g in zip(multi, self.grids)]
+        return {"equi_logits_anchor": equi_logits, "topdown_logits": self.topdown_decoder([ta], [proj_a], [td_a])}
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
