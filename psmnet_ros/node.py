@@ -31,6 +31,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
                        qos_policy_name_from_kind)
 
 from psmnet_ros.diagnostics import NodeStats, level_of, make_diagnostic_array
+from psmnet_ros.estimator_factory import default_estimator_factory, resolve_device
 from psmnet_ros.estimator_worker import EstimatorWorker
 from psmnet_ros.msg_types import rclpy_types
 from psmnet_ros.pair_processing import BadInput, MarkerStyle, PairInput, build_outputs, prepare_pair
@@ -41,26 +42,6 @@ EstimatorFactory = Callable[[Optional[str], str, Dict[str, Any]], Any]
 
 INPUTS = ("anchor", "secondary", "pose_guess")
 _DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?|mps)$")
-
-
-def default_estimator_factory(checkpoint: Optional[str], device: str, options: Dict[str, Any]) -> Any:
-    """The PSMNet estimator; ``checkpoint=None`` loads the shipped default model."""
-    from psmnet_core.inference import PSMNetEstimator
-
-    return PSMNetEstimator(checkpoint=checkpoint, device=device, **options)
-
-
-def resolve_device(device: str) -> Tuple[str, Optional[str]]:
-    """(device to use, warning or None): CUDA falls back to CPU when it is not available."""
-    if device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            return "cpu", f"device {device!r} requested but CUDA is not available; running on cpu"
-        index = int(device.split(":")[1]) if ":" in device else 0
-        if index >= torch.cuda.device_count():
-            return "cpu", f"device {device!r} does not exist ({torch.cuda.device_count()} CUDA devices); running on cpu"
-    return device, None
 
 
 @dataclass

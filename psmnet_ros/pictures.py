@@ -1,0 +1,93 @@
+"""One PNG per replayed pair: both panoramas with the layout drawn on them, and a top-down plot."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple
+
+import cv2
+import numpy as np
+
+from psmnet_core.geometry import pose2d
+from psmnet_ros.pair_processing import image_to_rgb
+
+ESTIMATE_RGB = (40, 220, 60)
+TRUTH_RGB = (0, 200, 255)
+GUESS_RGB = (255, 80, 40)
+
+
+def _xyyaw(d: Dict[str, float]) -> np.ndarray:
+    return np.array([d["x"], d["y"], d["yaw"]], dtype=np.float64)
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    out = img.copy()
+    cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def compose_pair_picture(path: Path, rec: Any, anchor_msg: Any, secondary_msg: Any, camera_height: float,
+                         ceiling_height: float, truth: Optional[Dict[str, Any]] = None) -> np.ndarray:
+    """Draw ``rec`` (a replay PairRecord with an estimate) and write it to ``path`` atomically; returns RGB."""
+    from psmnet_core.viz import draw_layout_on_pano, plot_topdown
+
+    est = rec.estimate
+    layout = np.asarray(est.layout, dtype=np.float64).reshape(-1, 2)
+    pose = np.asarray(est.pose, dtype=np.float64)
+    anchor = image_to_rgb(anchor_msg)
+    secondary = image_to_rgb(secondary_msg)
+    gt_layout = np.asarray(truth["joint_layout"], dtype=np.float64).reshape(-1, 2) if truth else None
+    gt_pose = _xyyaw(truth["pose_true"]) if truth else None
+    ceiling = float(truth.get("ceiling_height", ceiling_height)) if truth else ceiling_height
+
+    if gt_layout is not None and len(gt_layout) >= 3:
+        anchor = draw_layout_on_pano(anchor, gt_layout, camera_height, ceiling, color=TRUTH_RGB, thickness=1)
+        secondary = draw_layout_on_pano(secondary, pose2d.apply_inverse(gt_pose, gt_layout), camera_height, ceiling,
+                                        color=TRUTH_RGB, thickness=1)
+    if len(layout) >= 3:
+        anchor = draw_layout_on_pano(anchor, layout, camera_height, ceiling, color=ESTIMATE_RGB, thickness=2)
+        # the layout seen from the secondary camera, through the refined pose
+        secondary = draw_layout_on_pano(secondary, pose2d.apply_inverse(pose, layout), camera_height, ceiling,
+                                        color=ESTIMATE_RGB, thickness=2)
+    anchor = _label(anchor, f"anchor  {rec.pair_id}")
+    secondary = _label(secondary, "secondary (layout through the refined pose)")
+
+    layers: List[Tuple[str, np.ndarray, Tuple[int, int, int]]] = []
+    if gt_layout is not None:
+        layers.append(("truth", gt_layout, TRUTH_RGB))
+    if len(layout) >= 3:
+        layers.append(("estimate", layout, ESTIMATE_RGB))
+    cameras = [("A", np.zeros(3))]
+    if rec.guess is not None:
+        cameras.append(("guess", np.asarray(rec.guess, dtype=np.float64)))
+    cameras.append(("refined", pose))
+    if gt_pose is not None:
+        cameras.append(("true", gt_pose))
+    top = plot_topdown(None, layers, cameras)
+
+    panos = np.concatenate([anchor, secondary], axis=0)
+    h = panos.shape[0]
+    scale = h / top.shape[0]
+    top = cv2.resize(np.ascontiguousarray(top[..., :3]), (max(1, int(round(top.shape[1] * scale))), h),
+                     interpolation=cv2.INTER_AREA)
+    picture = np.concatenate([panos, top.astype(np.uint8)], axis=1)
+    write_png_atomic(Path(path), picture)
+    return picture
+
+
+def write_png_atomic(path: Path, rgb: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise RuntimeError(f"could not encode picture {path}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

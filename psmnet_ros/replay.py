@@ -1,0 +1,349 @@
+"""``psmnet-replay``: run the estimator over a recorded bag, as the node would, without ROS running.
+
+Reads sqlite3 (.db3) and mcap bags with rosbags, pairs the messages with the node's synchroniser,
+converts and checks them with the node's functions, runs the estimator, and writes an output bag
+(the input topics passed through, plus refined pose, layout and marker), a JSONL of the results
+(CONVENTIONS 7 output lines) and, optionally, one picture per pair.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from psmnet_core.estimate import PairEstimate
+from psmnet_ros.msg_types import typestore_types
+from psmnet_ros.pair_processing import BadInput, MarkerStyle, PairInput, build_outputs, prepare_pair
+from psmnet_ros.sync import ApproximateTimeSynchronizer, stamp_to_ns
+
+GROUND_TRUTH_FILE = "ground_truth.json"  # optional sidecar in the bag folder (see msg_examples/)
+DEFAULT_TOPICS = {
+    "anchor": ("/anchor/image/compressed", "/anchor/image"),
+    "secondary": ("/secondary/image/compressed", "/secondary/image"),
+    "pose": ("/pose_guess",),
+}
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+POSE_TYPE = "geometry_msgs/msg/PoseStamped"
+
+
+class ReplayError(RuntimeError):
+    """A bag that cannot be replayed (missing topics, empty bag, existing output ...)."""
+
+
+@dataclass
+class ReplayOptions:
+    anchor_topic: Optional[str] = None  # None: the first of DEFAULT_TOPICS present in the bag
+    secondary_topic: Optional[str] = None
+    pose_topic: Optional[str] = None
+    output_namespace: str = "/psmnet"
+    camera_height: Optional[float] = None  # None: from the ground-truth sidecar, else 1.6 m
+    ceiling_height: Optional[float] = None  # only for drawing pictures
+    slop: float = 0.05
+    queue_size: int = 10
+    max_tilt_deg: float = 5.0
+    marker: Optional[MarkerStyle] = field(default_factory=MarkerStyle)
+    storage: str = "mcap"
+    jsonl: Optional[Path] = None
+    pictures: Optional[Path] = None
+    ground_truth: Optional[Path] = None  # None: <bag>/ground_truth.json when present
+    progress: bool = True
+
+
+@dataclass
+class PairRecord:
+    """One synchronised triple of the bag and what became of it."""
+
+    index: int
+    pair_id: str
+    stamp_ns: int
+    frame_id: str
+    guess: Optional[np.ndarray]
+    estimate: Optional[PairEstimate] = None
+    error: Optional[str] = None
+    error_kind: Optional[str] = None
+    picture: Optional[Path] = None
+
+
+@dataclass
+class ReplayResult:
+    pairs: List[PairRecord]
+    output_bag: Path
+    topics: Dict[str, str]
+    camera_height: float
+    ground_truth: Optional[Dict[str, Any]]
+    messages_read: int = 0
+
+
+def _typestore():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def load_ground_truth(path: Path) -> Dict[str, Any]:
+    """The sidecar written by msg_examples/make_example_bag.py: ``pairs`` keyed by stamp."""
+    with open(path) as f:
+        data = json.load(f)
+    if "pairs" not in data:
+        raise ReplayError(f"{path}: ground-truth file has no 'pairs' list")
+    return data
+
+
+def _describe_topics(topics: Dict[str, Any]) -> str:
+    if not topics:
+        return "the bag has no topics"
+    return "the bag has: " + ", ".join(f"{t} [{info.msgtype}, {info.msgcount} msgs]" for t, info in sorted(topics.items()))
+
+
+def _pick_topic(role: str, given: Optional[str], topics: Dict[str, Any], wanted_types: Sequence[str]) -> str:
+    names = [given] if given else list(DEFAULT_TOPICS[role])
+    for name in names:
+        if name in topics:
+            msgtype = topics[name].msgtype
+            if msgtype not in wanted_types:
+                raise ReplayError(f"{role} topic {name} has type {msgtype}, expected {' or '.join(wanted_types)}")
+            if topics[name].msgcount == 0:
+                raise ReplayError(f"{role} topic {name} has no messages; {_describe_topics(topics)}")
+            return name
+    option = {"anchor": "--anchor-topic", "secondary": "--secondary-topic", "pose": "--pose-topic"}[role]
+    raise ReplayError(f"{role} topic {' or '.join(names)} not found (choose one with {option}); "
+                      f"{_describe_topics(topics)}")
+
+
+def _write_jsonl_atomic(path: Path, lines: List[Dict[str, Any]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            for line in lines:
+                f.write(json.dumps(line) + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def record_to_json(rec: PairRecord) -> Dict[str, Any]:
+    """A CONVENTIONS 7 output line, plus the stamp, frame and guess of the pair."""
+    if rec.estimate is None:
+        out: Dict[str, Any] = {"id": rec.pair_id, "error": rec.error or "unknown error"}
+        if rec.error_kind:
+            out["error_kind"] = rec.error_kind
+    else:
+        out = rec.estimate.to_json(rec.pair_id)
+    out["stamp_ns"] = int(rec.stamp_ns)
+    out["frame_id"] = rec.frame_id
+    if rec.guess is not None:
+        out["pose_guess"] = {"x": float(rec.guess[0]), "y": float(rec.guess[1]), "yaw": float(rec.guess[2])}
+    return out
+
+
+def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: ReplayOptions = ReplayOptions()
+               ) -> ReplayResult:
+    """Replay ``input_bag`` through ``estimator`` (anything with the PSMNetEstimator ``estimate`` method)."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    input_bag, output_bag = Path(input_bag), Path(output_bag)
+    if not input_bag.exists():
+        raise ReplayError(f"input bag {input_bag} does not exist")
+    if output_bag.exists():
+        raise ReplayError(f"output bag {output_bag} already exists; choose a new path (bags are never overwritten)")
+    storage = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}.get(options.storage)
+    if storage is None:
+        raise ReplayError(f"unknown storage {options.storage!r} (mcap or sqlite3)")
+    gt_path = options.ground_truth or (input_bag / GROUND_TRUTH_FILE if input_bag.is_dir() else None)
+    ground_truth = load_ground_truth(gt_path) if gt_path is not None and Path(gt_path).is_file() else None
+    camera_height = options.camera_height
+    if camera_height is None:
+        camera_height = float(ground_truth.get("camera_height", 1.6)) if ground_truth else 1.6
+    ceiling_height = options.ceiling_height
+    if ceiling_height is None:
+        ceiling_height = float(ground_truth.get("ceiling_height", 2.7)) if ground_truth else 2.7
+    gt_by_stamp = {int(p["stamp_ns"]): p for p in ground_truth["pairs"]} if ground_truth else {}
+
+    ts = _typestore()
+    types = typestore_types(ts)
+    records: List[PairRecord] = []
+    matched: List[tuple] = []
+    sync = ApproximateTimeSynchronizer(3, lambda *m: matched.append(m), queue_size=options.queue_size,
+                                       slop=options.slop)
+    if options.pictures is not None:
+        Path(options.pictures).mkdir(parents=True, exist_ok=True)
+
+    staging: Optional[Path] = None
+    try:
+        reader_cm = AnyReader([input_bag], default_typestore=ts)
+        reader = reader_cm.__enter__()
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds for unreadable bags
+        raise ReplayError(f"cannot read bag {input_bag}: {exc}") from exc
+    try:
+        topics = reader.topics
+        if not topics or reader.message_count == 0:
+            raise ReplayError(f"bag {input_bag} is empty; {_describe_topics(topics)}")
+        chosen = {
+            "anchor": _pick_topic("anchor", options.anchor_topic, topics, IMAGE_TYPES),
+            "secondary": _pick_topic("secondary", options.secondary_topic, topics, IMAGE_TYPES),
+            "pose": _pick_topic("pose", options.pose_topic, topics, (POSE_TYPE,)),
+        }
+        index_of = {chosen["anchor"]: 0, chosen["secondary"]: 1, chosen["pose"]: 2}
+        ns = options.output_namespace.rstrip("/")
+        # write into a fresh folder beside the output, renamed into place once complete
+        output_bag.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=output_bag.parent, prefix=f".{output_bag.name}."))
+        partial = staging / output_bag.name
+        with Writer(partial, version=9, storage_plugin=storage) as writer:
+            out_conns = {}
+            for conn in reader.connections:
+                if conn.topic in out_conns:
+                    continue
+                if conn.msgtype in ts.types:
+                    out_conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype, typestore=ts)
+                else:  # a type the typestore lacks: keep the bag's own definition
+                    out_conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype, msgdef=conn.msgdef.data,
+                                                                  rihs01=conn.digest)
+            result_conns = {
+                "refined_pose": writer.add_connection(f"{ns}/refined_pose",
+                                                      "geometry_msgs/msg/PoseWithCovarianceStamped", typestore=ts),
+                "layout": writer.add_connection(f"{ns}/layout", "geometry_msgs/msg/PolygonStamped", typestore=ts),
+            }
+            if options.marker is not None:
+                result_conns["layout_marker"] = writer.add_connection(f"{ns}/layout_marker",
+                                                                      "visualization_msgs/msg/Marker", typestore=ts)
+            n_read = 0
+            bar = tqdm(reader.messages(), total=reader.message_count, desc="replay", unit="msg",
+                       disable=not options.progress)
+            for conn, timestamp, raw in bar:
+                n_read += 1
+                writer.write(out_conns[conn.topic], timestamp, raw)
+                index = index_of.get(conn.topic)
+                if index is None:
+                    continue
+                msg = reader.deserialize(raw, conn.msgtype)
+                sync.note_time(timestamp)
+                sync.add(index, stamp_to_ns(msg.header.stamp), msg)
+                while matched:
+                    triple = matched.pop(0)
+                    rec = _process(len(records), triple, estimator, types, camera_height, options)
+                    records.append(rec)
+                    if rec.estimate is not None:
+                        outs = build_outputs(types, rec.estimate, rec.stamp_ns, rec.frame_id, camera_height,
+                                             options.marker)
+                        for key, out_msg in (("refined_pose", outs.refined_pose), ("layout", outs.layout),
+                                             ("layout_marker", outs.marker)):
+                            if out_msg is not None:
+                                writer.write(result_conns[key], timestamp,
+                                             ts.serialize_cdr(out_msg, out_msg.__msgtype__))
+                        if options.pictures is not None:
+                            rec.picture = _draw_picture(Path(options.pictures), rec, triple[0], triple[1],
+                                                        camera_height, ceiling_height, gt_by_stamp.get(rec.stamp_ns))
+                    bar.set_postfix(pairs=len(records))
+            bar.close()
+        os.replace(partial, output_bag)
+    finally:
+        reader_cm.__exit__(None, None, None)
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+
+    if options.jsonl is not None:
+        _write_jsonl_atomic(Path(options.jsonl), [record_to_json(r) for r in records])
+    return ReplayResult(pairs=records, output_bag=output_bag, topics=chosen, camera_height=camera_height,
+                        ground_truth=ground_truth, messages_read=n_read)
+
+
+def _process(index: int, triple: tuple, estimator: Any, types: Any, camera_height: float,
+             options: ReplayOptions) -> PairRecord:
+    anchor_msg, _, pose_msg = triple
+    stamp = stamp_to_ns(anchor_msg.header.stamp)
+    rec = PairRecord(index=index, pair_id=f"pair_{index:04d}_{stamp}", stamp_ns=stamp,
+                     frame_id=str(anchor_msg.header.frame_id), guess=None)
+    try:
+        pair: PairInput = prepare_pair(*triple, max_tilt_deg=options.max_tilt_deg)
+    except BadInput as exc:
+        rec.error, rec.error_kind = str(exc), exc.kind
+        tqdm.write(f"pair {rec.pair_id} skipped: {exc}", file=sys.stderr)
+        return rec
+    rec.guess = pair.guess
+    try:
+        rec.estimate = estimator.estimate(pair.anchor_rgb, pair.secondary_rgb, pair.guess, camera_height)
+        build_outputs(types, rec.estimate, stamp, rec.frame_id, camera_height, None)  # validates the estimate
+    except Exception as exc:  # noqa: BLE001 - one failed pair must not end the replay
+        rec.estimate, rec.error, rec.error_kind = None, f"estimator failed: {type(exc).__name__}: {exc}", "estimator"
+        tqdm.write(f"pair {rec.pair_id}: {rec.error}", file=sys.stderr)
+    return rec
+
+
+def _draw_picture(folder: Path, rec: PairRecord, anchor_msg: Any, secondary_msg: Any, camera_height: float,
+                  ceiling_height: float, truth: Optional[Dict[str, Any]]) -> Path:
+    """Both panoramas with the layout drawn on them, and a top-down plot, in one PNG."""
+    from psmnet_ros.pictures import compose_pair_picture
+
+    path = folder / f"{rec.pair_id}.png"
+    compose_pair_picture(path, rec, anchor_msg, secondary_msg, camera_height, ceiling_height, truth)
+    return path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="psmnet-replay", description=__doc__.splitlines()[0])
+    p.add_argument("input_bag", type=Path, help="input bag folder or file (sqlite3 .db3 or .mcap)")
+    p.add_argument("--out", type=Path, required=True, help="output bag folder (must not exist)")
+    p.add_argument("--anchor-topic", help="default: /anchor/image/compressed or /anchor/image")
+    p.add_argument("--secondary-topic", help="default: /secondary/image/compressed or /secondary/image")
+    p.add_argument("--pose-topic", help="default: /pose_guess")
+    p.add_argument("--output-namespace", default="/psmnet", help="prefix of the output topics (default /psmnet)")
+    p.add_argument("--jsonl", type=Path, help="write one result line per pair here")
+    p.add_argument("--pictures", type=Path, help="write one PNG per pair into this folder")
+    p.add_argument("--checkpoint", help="model checkpoint (default: the shipped model)")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:N)")
+    p.add_argument("--camera-height", type=float, help="metres (default: from ground_truth.json, else 1.6)")
+    p.add_argument("--slop", type=float, default=0.05, help="synchroniser slop in seconds (default 0.05)")
+    p.add_argument("--queue-size", type=int, default=10, help="synchroniser queue size (default 10)")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output bag storage")
+    p.add_argument("--no-marker", action="store_true", help="do not write the layout marker topic")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def options_from_args(args: argparse.Namespace) -> ReplayOptions:
+    return ReplayOptions(anchor_topic=args.anchor_topic, secondary_topic=args.secondary_topic,
+                         pose_topic=args.pose_topic, output_namespace=args.output_namespace,
+                         camera_height=args.camera_height, slop=args.slop, queue_size=args.queue_size,
+                         marker=None if args.no_marker else MarkerStyle(), storage=args.storage, jsonl=args.jsonl,
+                         pictures=args.pictures, progress=not args.no_progress)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    from psmnet_ros.estimator_factory import default_estimator_factory, resolve_device
+
+    device, warning = resolve_device(args.device)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    try:
+        options = options_from_args(args)
+        estimator = default_estimator_factory(args.checkpoint, device, {})
+        result = replay_bag(args.input_bag, args.out, estimator, options)
+    except (ReplayError, FileNotFoundError) as exc:
+        print(f"psmnet-replay: error: {exc}", file=sys.stderr)
+        return 2
+    ok = sum(r.estimate is not None for r in result.pairs)
+    print(f"{len(result.pairs)} pairs ({ok} estimated, {len(result.pairs) - ok} skipped) from "
+          f"{result.messages_read} messages; wrote {result.output_bag}"
+          + (f" and {args.jsonl}" if args.jsonl else "") + (f"; pictures in {args.pictures}" if args.pictures else ""))
+    if not result.pairs:
+        print("psmnet-replay: warning: no synchronised pairs found (check the topics and --slop)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
