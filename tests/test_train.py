@@ -1,0 +1,119 @@
+"""Training loop: exact resume, DDP equivalence, logs, checkpoints (tiny model, toy box-room pairs)."""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from psmnet_core import train
+from psmnet_core.checkpoint import load_checkpoint
+
+TINY_MODEL = dict(
+    equi_height=64, topdown_size=64, encoder_width=0.25, equi_decoder_channels=[32, 16, 16, 8, 8],
+    topdown_decoder_channels=[32, 16, 16, 8, 8], transformer_dim=32, transformer_heads=2, transformer_layers=1,
+    pose_head_channels=16,
+)
+
+
+def tiny_config(out: Path, steps: int, **train_over) -> dict:
+    raw = {
+        "model": dict(TINY_MODEL),
+        "data": {"train": {"kind": "toy", "length": 6}, "val": {"kind": "toy", "base_seed": 1_000_000, "length": 4}},
+        "train": {"out_dir": str(out), "steps": steps, "batch_size": 4, "log_every": 1, "val_every": 100,
+                  "checkpoint_every": 2, "threads": 1, "progress": False, **train_over},
+    }
+    return train.resolve_config(raw)
+
+
+def _weights(path: Path) -> dict:
+    return load_checkpoint(path).state_dict
+
+
+def _losses(out: Path) -> list:
+    return [r["total"] for r in train.read_log(out / "log.jsonl") if r["kind"] == "train"]
+
+
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
+    full = tmp_path / "full"
+    train.run(tiny_config(full, 4))
+    part = tmp_path / "part"
+    train.run(tiny_config(part, 2))  # "interrupted" after the checkpoint at step 2
+    assert load_checkpoint(part / "last.pt").metadata["step"] == 2
+    summary = train.run(tiny_config(part, 4), resume=True)
+    assert summary["start"] == 2
+    a, b = _weights(full / "last.pt"), _weights(part / "last.pt")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), f"{k} differs after resume"
+    assert _losses(full) == pytest.approx(_losses(part), rel=1e-6)
+    # and the run did learn something different from its start: weights moved
+    first = _weights(part / "checkpoints" / "step_0000002.pt")
+    assert any(not torch.equal(first[k], a[k]) for k in a if a[k].is_floating_point())
+
+
+def test_checkpoints_logs_and_plot_are_written(tmp_path):
+    out = tmp_path / "run"
+    train.run(tiny_config(out, 3, val_every=3))
+    recs = train.read_log(out / "log.jsonl")
+    assert [r["step"] for r in recs if r["kind"] == "train"] == [1, 2, 3]
+    val = [r for r in recs if r["kind"] == "val"]
+    assert len(val) == 1 and 0.0 <= val[0]["topdown_iou"] <= 1.0 and val[0]["pairs"] == 4
+    ck = load_checkpoint(out / "last.pt")
+    assert ck.metadata["step"] == 3 and ck.metadata["finished"] is True
+    assert ck.config["equi_height"] == 64
+    assert (out / "curves.png").stat().st_size > 1000
+    assert sorted(p.name for p in (out / "checkpoints").glob("*.pt")) == ["step_0000002.pt", "step_0000003.pt"]
+    state = torch.load(out / "resume.pt", weights_only=True)
+    assert state["step"] == 3 and "optimizer" in state
+
+
+def test_bad_config_is_refused_with_the_key(tmp_path):
+    with pytest.raises(ValueError, match="batchsize"):
+        train.resolve_config({"train": {"batchsize": 3}})
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("train: [1, 2\n")
+    assert train.main(["--config", str(cfg)]) == 2
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, cfg: dict) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    train.run(cfg)
+
+
+def test_two_process_ddp_matches_one_process_with_the_same_global_batch(tmp_path):
+    steps = 3
+    single = tmp_path / "single"
+    # one process, the global batch of 4 split in 2 accumulation chunks = what each of 2 ranks sees
+    train.run(tiny_config(single, steps, micro_batches=2, checkpoint_every=100))
+    ddp = tmp_path / "ddp"
+    cfg = tiny_config(ddp, steps, checkpoint_every=100)
+    cfg["data"]["val"] = None
+    mp.start_processes(_ddp_worker, args=(2, _free_port(), copy.deepcopy(cfg)), nprocs=2, join=True,
+                       start_method="spawn")
+    l1, l2 = _losses(single), _losses(ddp)
+    assert len(l1) == len(l2) == steps
+    assert l2 == pytest.approx(l1, rel=1e-4, abs=1e-5)
+    a, b = _weights(single / "last.pt"), _weights(ddp / "last.pt")
+    for k in a:
+        if a[k].is_floating_point() and "running" not in k:
+            assert torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-5), k
+    meta = load_checkpoint(ddp / "last.pt").metadata
+    assert meta["processes"] == 2
+    # a different global batch gives a different curve: the comparison can fail
+    other = tmp_path / "other"
+    train.run(tiny_config(other, steps, batch_size=2, checkpoint_every=100))
+    assert _losses(other) != pytest.approx(l1, rel=1e-4)
