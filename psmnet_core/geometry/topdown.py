@@ -10,7 +10,6 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 
 from .equirect import _lib
@@ -62,17 +61,34 @@ class TopDownGrid:
         return self.pixel_to_floor(rr, cc)
 
     def rasterize(self, polygon_units: np.ndarray) -> np.ndarray:
-        """Boolean (S, S) mask of a polygon given in camera-height units (pixel centres inside)."""
-        mask = np.zeros((self.size, self.size), np.uint8)
+        """Boolean (S, S) mask of a polygon given in camera-height units (pixel centres inside).
+
+        Exact even-odd scanline fill at pixel centres (half-open on the upper side, so
+        that polygons sharing an edge do not both claim its pixels). OpenCV's fillPoly
+        would also fill pixels whose centres lie up to half a pixel outside.
+        """
+        s = self.size
         poly = np.asarray(polygon_units, dtype=np.float64).reshape(-1, 2)
-        if len(poly) < 3:
-            return mask.astype(bool)
-        r, c = self.floor_to_pixel(poly)
-        # fillPoly works on pixel-corner integer coordinates with sub-pixel shift bits
-        shift = 8
-        pts = np.stack([c, r], -1) * (1 << shift)
-        cv2.fillPoly(mask, [np.round(pts).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=shift)
-        return mask.astype(bool)
+        if len(poly) < 3 or not np.isfinite(poly).all():
+            return np.zeros((s, s), bool)
+        r0, c0 = self.floor_to_pixel(poly)
+        r1, c1 = np.roll(r0, -1), np.roll(c0, -1)
+        rows = np.arange(s, dtype=np.float64)[:, None]
+        crosses = ((r0 <= rows) & (rows < r1)) | ((r1 <= rows) & (rows < r0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cx = c0 + (rows - r0) * (c1 - c0) / (r1 - r0)
+        cx = np.sort(np.where(crosses, cx, np.inf), axis=1)
+        if cx.shape[1] % 2:
+            cx = np.concatenate([cx, np.full((s, 1), np.inf)], 1)
+        a, b = cx[:, 0::2], cx[:, 1::2]
+        ok = np.isfinite(a) & np.isfinite(b)
+        rr = np.broadcast_to(np.arange(s)[:, None], a.shape)[ok]
+        start = np.clip(np.ceil(a[ok]), 0, s).astype(np.int64)
+        end = np.clip(np.ceil(b[ok]), 0, s).astype(np.int64)
+        diff = np.zeros((s, s + 1), np.int32)
+        np.add.at(diff, (rr, start), 1)
+        np.add.at(diff, (rr, end), -1)
+        return np.cumsum(diff[:, :s], axis=1) > 0
 
     def mask_contour_to_floor(self, contour_rc: np.ndarray) -> np.ndarray:
         """(row, col) pixel coordinates (N, 2) of a contour to floor points in camera heights."""
