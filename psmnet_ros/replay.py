@@ -148,6 +148,32 @@ def record_to_json(rec: PairRecord) -> Dict[str, Any]:
     return out
 
 
+def check_bag(input_bag: Path, options: ReplayOptions = ReplayOptions()) -> Dict[str, str]:
+    """The (anchor, secondary, pose) topics replay would use; :class:`ReplayError` when the bag does not fit."""
+    from rosbags.highlevel import AnyReader
+
+    if not Path(input_bag).exists():
+        raise ReplayError(f"input bag {input_bag} does not exist")
+    try:
+        with AnyReader([Path(input_bag)], default_typestore=_typestore()) as reader:
+            return _choose_topics(Path(input_bag), reader, options)
+    except ReplayError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds for unreadable bags
+        raise ReplayError(f"cannot read bag {input_bag}: {exc}") from exc
+
+
+def _choose_topics(input_bag: Path, reader: Any, options: ReplayOptions) -> Dict[str, str]:
+    topics = reader.topics
+    if not topics or reader.message_count == 0:
+        raise ReplayError(f"bag {input_bag} is empty; {_describe_topics(topics)}")
+    return {
+        "anchor": _pick_topic("anchor", options.anchor_topic, topics, IMAGE_TYPES),
+        "secondary": _pick_topic("secondary", options.secondary_topic, topics, IMAGE_TYPES),
+        "pose": _pick_topic("pose", options.pose_topic, topics, (POSE_TYPE,)),
+    }
+
+
 def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: ReplayOptions = ReplayOptions()
                ) -> ReplayResult:
     """Replay ``input_bag`` through ``estimator`` (anything with the PSMNetEstimator ``estimate`` method)."""
@@ -188,14 +214,7 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
     except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds for unreadable bags
         raise ReplayError(f"cannot read bag {input_bag}: {exc}") from exc
     try:
-        topics = reader.topics
-        if not topics or reader.message_count == 0:
-            raise ReplayError(f"bag {input_bag} is empty; {_describe_topics(topics)}")
-        chosen = {
-            "anchor": _pick_topic("anchor", options.anchor_topic, topics, IMAGE_TYPES),
-            "secondary": _pick_topic("secondary", options.secondary_topic, topics, IMAGE_TYPES),
-            "pose": _pick_topic("pose", options.pose_topic, topics, (POSE_TYPE,)),
-        }
+        chosen = _choose_topics(input_bag, reader, options)
         index_of = {chosen["anchor"]: 0, chosen["secondary"]: 1, chosen["pose"]: 2}
         ns = options.output_namespace.rstrip("/")
         # write into a fresh folder beside the output, renamed into place once complete
@@ -331,9 +350,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f"warning: {warning}", file=sys.stderr)
     try:
         options = options_from_args(args)
+        check_bag(args.input_bag, options)  # before the model loads: a wrong bag fails fast
+        if args.out.exists():
+            raise ReplayError(f"output bag {args.out} already exists; choose a new path")
         estimator = default_estimator_factory(args.checkpoint, device, {})
         result = replay_bag(args.input_bag, args.out, estimator, options)
-    except (ReplayError, FileNotFoundError) as exc:
+    except (ReplayError, FileNotFoundError, ImportError) as exc:
         print(f"psmnet-replay: error: {exc}", file=sys.stderr)
         return 2
     ok = sum(r.estimate is not None for r in result.pairs)
