@@ -1,0 +1,312 @@
+"""The look of a scene: radiance atlases (reflectance x baked diffuse light + emission) in metric texture space.
+
+Lighting is view-independent (diffuse): ceiling fixtures and windows as light
+sources with inverse-square falloff and cosine terms, ambient light, darkening
+near corners, contact shadows under furniture and sun patches on the floor. Baking it
+into the atlases keeps rendering a pure lookup and makes the two panoramas of a
+pair photometrically consistent, as real diffuse rooms are.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Dict, List, Tuple
+
+import cv2
+import numpy as np
+from shapely.geometry import Polygon
+
+from . import textures as tx
+from .scene import DOOR, DOORWAY, OUTLET, PICTURE, SWITCH, TV, WINDOW, Scene
+
+
+@dataclass
+class Atlas:
+    """Radiance images and how metric coordinates map onto them."""
+
+    texel: float
+    floor: np.ndarray  # (Hf, Wf, 3): row <-> y, column <-> x
+    ceiling: np.ndarray
+    origin: Tuple[float, float]  # (x0, y0) of the floor/ceiling atlas corner
+    walls: np.ndarray  # (Hz, Wsum, 3): row <-> height from the ceiling down, column <-> s + offset
+    wall_offset: np.ndarray  # (S,) column offset of each wall, metres
+    light_map: np.ndarray  # (Hf, Wf) irradiance at floor level (for shading furniture)
+    objects: Dict[int, np.ndarray]  # material -> tiling modulation texture
+    object_tile_m: float
+    wall_color: np.ndarray
+
+
+def _wall_frames(scene: Scene):
+    w = scene.walls
+    a, b = w[:, :2], w[:, 2:]
+    lens = np.linalg.norm(b - a, axis=1)
+    e = (b - a) / lens[:, None]
+    n = np.stack([-e[:, 1], e[:, 0]], -1)  # inward for boundary edges of a CCW polygon
+    return a, e, n, lens
+
+
+def _light_sources(scene: Scene, rng: np.random.Generator, window_radiance: float):
+    """Point lights (x, y, z, power, kind: 0 ceiling fixture, 1 window) and the window normals."""
+    lights = []
+    a, e, n, lens = _wall_frames(scene)
+    for lx, ly in scene.lights:
+        lights.append((lx, ly, scene.ceiling_height - 0.05, rng.uniform(0.6, 1.4), 0, 0.0, 0.0))
+    for k, s0, s1, z0, z1, kind in scene.decor:
+        if kind != WINDOW:
+            continue
+        k = int(k)
+        c = a[k] + e[k] * (s0 + s1) / 2 + n[k] * 0.05
+        area = (s1 - s0) * (z1 - z0)
+        lights.append((c[0], c[1], (z0 + z1) / 2, window_radiance * area, 1, n[k, 0], n[k, 1]))
+    return np.asarray(lights, dtype=np.float64).reshape(-1, 7)
+
+
+def _irradiance(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, ceiling: float) -> np.ndarray:
+    """Diffuse irradiance at 3D points (N, 3) with normals (N, 3) from the point lights (no shadows)."""
+    e = np.zeros(len(points))
+    for lx, ly, lz, power, kind, nx, ny in lights:
+        v = np.array([lx, ly, lz]) - points
+        r2 = np.maximum((v * v).sum(-1), 0.04)
+        r = np.sqrt(r2)
+        cos_r = np.clip((v * normals).sum(-1) / r, 0, 1)
+        if kind == 0:  # ceiling fixture: mostly downward, a little sideways and upward spill
+            cos_e = np.clip((lz - points[:, 2]) / r, 0, 1) * 0.85 + 0.15
+        else:
+            cos_e = np.clip(-(v[:, 0] * nx + v[:, 1] * ny) / r, 0, 1)
+        e += power * cos_r * cos_e / r2
+    return e
+
+
+def _paint_rect(img: np.ndarray, c0: float, c1: float, r0: float, r1: float, value) -> None:
+    h, w = img.shape[:2]
+    i0, i1 = int(np.clip(round(c0), 0, w)), int(np.clip(round(c1), 0, w))
+    j0, j1 = int(np.clip(round(r0), 0, h)), int(np.clip(round(r1), 0, h))
+    if i1 > i0 and j1 > j0:
+        if np.ndim(value) > 1 and value.shape[:2] != (j1 - j0, i1 - i0):
+            value = cv2.resize(np.ascontiguousarray(value, dtype=np.float32), (i1 - i0, j1 - j0),
+                               interpolation=cv2.INTER_LINEAR).reshape(j1 - j0, i1 - i0, -1)
+        img[j0:j1, i0:i1] = value
+
+
+def _window_view(rng, hpx: int, wpx: int, radiance: float) -> np.ndarray:
+    """Bright outdoor view: sky gradient, dark foliage blobs low in the frame."""
+    y = np.linspace(0, 1, hpx, dtype=np.float32)[:, None, None]
+    sky = np.array([0.75, 0.85, 1.0], np.float32) * (1.0 - 0.3 * y) + 0.3
+    img = np.broadcast_to(sky, (hpx, wpx, 3)).copy() * radiance
+    if hpx > 3 and wpx > 3:
+        fol = tx.value_noise(rng, (hpx, wpx), (max(hpx / 4, 1), max(wpx / 5, 1)))
+        thresh = 0.75 - 0.6 * y[..., 0] * rng.uniform(0.3, 1.2)
+        m = fol > thresh
+        green = np.array([0.25, 0.35, 0.15], np.float32) * radiance * rng.uniform(0.15, 0.5)
+        img[m] = green
+    return img
+
+
+def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, texel: float, wall_color,
+                    window_radiance: float, floor_color: np.ndarray) -> None:
+    hc = scene.ceiling_height
+    trim_wood = rng.random() < 0.55
+    trim = (np.array([0.62, 0.38, 0.18], np.float32) * rng.uniform(0.8, 1.15)) if trim_wood else \
+        np.array([0.93, 0.93, 0.91], np.float32)
+    door_slab = trim * 0.95 if rng.random() < 0.7 else np.array([0.92, 0.92, 0.9], np.float32)
+
+    def zrow(z):  # metres above floor -> atlas row
+        return (hc - z) / texel
+
+    for k, s0, s1, z0, z1, kind in scene.decor:
+        k = int(k)
+        c0, c1 = offs_px[k] + s0 / texel, offs_px[k] + s1 / texel
+        r0, r1 = zrow(z1), zrow(z0)
+        if kind in (DOOR, DOORWAY):
+            f = 0.07 / texel
+            _paint_rect(walls, c0 - f, c1 + f, r0 - f, r1, trim)
+            if kind == DOOR:
+                _paint_rect(walls, c0, c1, r0, r1, door_slab)
+                for pr0, pr1 in ((0.12, 0.45), (0.55, 0.9)):  # recessed panels
+                    zt, zb = z0 + (z1 - z0) * pr1, z0 + (z1 - z0) * pr0
+                    _paint_rect(walls, c0 + 0.1 / texel, c1 - 0.1 / texel, zrow(zt), zrow(zb), door_slab * 0.88)
+                kx = c1 - 0.08 / texel if rng.random() < 0.5 else c0 + 0.06 / texel
+                _paint_rect(walls, kx, kx + 0.03 / texel, zrow(0.98), zrow(0.93), np.array([0.25, 0.22, 0.18]))
+            else:
+                # a glimpse into the next room: its floor below, its dimmer walls above
+                hor = scene.camera_height * rng.uniform(0.45, 0.75)
+                far = (wall_color * rng.uniform(0.35, 0.7)).astype(np.float32)
+                _paint_rect(walls, c0, c1, r0, r1, far)
+                _paint_rect(walls, c0, c1, zrow(hor), r1, (floor_color * rng.uniform(0.4, 0.8)).astype(np.float32))
+                if rng.random() < 0.5:  # a door or window on the far wall
+                    m = (c1 - c0) * rng.uniform(0.2, 0.35)
+                    _paint_rect(walls, c0 + m, c1 - m, zrow(hor + 0.9), zrow(hor), trim * 0.6)
+        elif kind == WINDOW:
+            f = 0.06 / texel
+            _paint_rect(walls, c0 - f, c1 + f, r0 - f, r1 + f, trim)
+            hpx, wpx = max(int(round(r1 - r0)), 1), max(int(round(c1 - c0)), 1)
+            view = _window_view(rng, hpx, wpx, window_radiance)
+            if rng.random() < 0.3:  # blinds
+                rows = np.arange(hpx)[:, None] * texel
+                slat = (np.mod(rows, 0.025) < 0.017)[..., None]
+                closed = rng.uniform(0.0, 0.7)
+                view = np.where(slat & (np.arange(hpx)[:, None, None] < closed * hpx), trim * 1.2, view)
+            _paint_rect(walls, c0, c1, r0, r1, view)
+            n_mull = int(rng.integers(0, 3))
+            for m in range(1, n_mull + 1):
+                cm = c0 + (c1 - c0) * m / (n_mull + 1)
+                _paint_rect(walls, cm - 0.02 / texel, cm + 0.02 / texel, r0, r1, trim)
+            if z0 > 0.2:
+                _paint_rect(walls, c0 - 2 * f, c1 + 2 * f, r1, r1 + 0.04 / texel, trim * 1.05)
+        elif kind in (PICTURE, TV):
+            if kind == TV:
+                _paint_rect(walls, c0, c1, r0, r1, np.array([0.03, 0.03, 0.035], np.float32))
+            else:
+                fcol = np.array([0.1, 0.08, 0.06], np.float32) if rng.random() < 0.5 else trim
+                _paint_rect(walls, c0, c1, r0, r1, fcol)
+                hpx, wpx = max(int(round(r1 - r0)) - 4, 1), max(int(round(c1 - c0)) - 4, 1)
+                art = tx.value_noise(rng, (hpx, wpx), (max(hpx / 3, 1), max(wpx / 3, 1)))[..., None]
+                col_a, col_b = rng.uniform(0.1, 0.9, 3), rng.uniform(0.1, 0.9, 3)
+                img = (col_a * art + col_b * (1 - art)).astype(np.float32)
+                m = 0.04 / texel
+                _paint_rect(walls, c0 + m, c1 - m, r0 + m, r1 - m, img)
+        elif kind in (OUTLET, SWITCH):
+            _paint_rect(walls, c0, c1, r0, r1, (wall_color * 0.97 + 0.03).astype(np.float32))
+
+
+def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: float = 0.45) -> Atlas:
+    """Materials, decoration and baked light of ``scene`` at ``texel`` metres per texel."""
+    poly = scene.polygon
+    hc = scene.ceiling_height
+    perimeter = float(np.linalg.norm(scene.walls[:, 2:] - scene.walls[:, :2], axis=1).sum())
+    texel = max(texel, (perimeter + 4 * texel * len(scene.walls)) / 30000.0, 17.0 / 30000.0)  # OpenCV image sides < 32767
+    minx, miny, maxx, maxy = poly.bounds
+    pad = 2 * texel
+    x0, y0 = minx - pad, miny - pad
+    nx = int(math.ceil((maxx - minx + 2 * pad) / texel))
+    ny = int(math.ceil((maxy - miny + 2 * pad) / texel))
+
+    # ---- materials
+    floor_name, floor = tx.floor_material(rng, (ny, nx), texel)
+    ceiling = tx.ceiling_surface(rng, (ny, nx), texel)
+    a, e, n, lens = _wall_frames(scene)
+    gap = 4 * texel
+    offsets = np.concatenate([[0.0], np.cumsum(lens + gap)[:-1]])
+    wsum = int(math.ceil((offsets[-1] + lens[-1] + gap) / texel))
+    hz = int(math.ceil(hc / texel)) + 1
+    wall_color = tx.wall_paint_color(rng)
+    walls = tx.wall_surface(rng, (hz, wsum), texel, wall_color, wallpaper=rng.random() < 0.12)
+    offs_px = offsets / texel
+    if rng.random() < 0.2:  # one accent wall
+        k = int(rng.integers(len(lens)))
+        acc = tx.wall_surface(rng, (hz, int(lens[k] / texel) + 1), texel, tx.wall_paint_color(rng) * rng.uniform(0.6, 1.0),
+                              wallpaper=rng.random() < 0.4)
+        _paint_rect(walls, offs_px[k], offs_px[k] + acc.shape[1], 0, hz, acc)
+    # baseboards
+    bb_h = rng.uniform(0.06, 0.15)
+    bb_col = np.array([0.6, 0.37, 0.18], np.float32) * rng.uniform(0.8, 1.2) if rng.random() < 0.5 else \
+        np.array([0.92, 0.92, 0.9], np.float32)
+    walls[int((hc - bb_h) / texel):] = bb_col
+    walls[int((hc - bb_h) / texel)] *= 0.85  # its top edge catches a shadow line
+    window_radiance = rng.uniform(3.0, 8.0)
+    floor_mean = floor.reshape(-1, 3).mean(0)
+    _decorate_walls(rng, scene, walls, offs_px, texel, wall_color, window_radiance, floor_mean)
+    # rugs
+    if rng.random() < 0.3:
+        cx, cy = poly.representative_point().coords[0]
+        rw, rh = rng.uniform(1.2, 3.0), rng.uniform(0.8, 2.2)
+        i0, j0 = int((cx - rw / 2 - x0) / texel), int((cy - rh / 2 - y0) / texel)
+        rug = tx.carpet(rng, (int(rh / texel), int(rw / texel)), texel) * rng.uniform(0.3, 1.3, 3).astype(np.float32)
+        _paint_rect(floor, i0, i0 + rug.shape[1], j0, j0 + rug.shape[0], rug.clip(0, 1))
+
+    # ---- light
+    lights = _light_sources(scene, rng, window_radiance * 0.25)
+    ambient = rng.uniform(0.25, 0.6)
+    cs = max(texel, 0.06)  # coarse lighting grid
+    cnx, cny = max(2, int(math.ceil(nx * texel / cs))), max(2, int(math.ceil(ny * texel / cs)))
+    gx = x0 + (np.arange(cnx) + 0.5) * (nx * texel / cnx)
+    gy = y0 + (np.arange(cny) + 0.5) * (ny * texel / cny)
+    GX, GY = np.meshgrid(gx, gy)
+    pts = np.stack([GX.ravel(), GY.ravel(), np.zeros(GX.size)], -1)
+    e_floor = _irradiance(pts, np.tile([0, 0, 1.0], (len(pts), 1)), lights, hc).reshape(cny, cnx)
+    pts[:, 2] = hc
+    e_ceil = _irradiance(pts, np.tile([0, 0, -1.0], (len(pts), 1)), lights, hc).reshape(cny, cnx)
+    # darkening near walls (floor and ceiling) and contact shadows under furniture
+    scale = 1.0 / (nx * texel / cnx)
+    wall_img = np.full((cny, cnx), 255, np.uint8)
+    for s in scene.walls:
+        p0 = (int(round((s[0] - x0) * scale)), int(round((s[1] - y0) * scale)))
+        p1 = (int(round((s[2] - x0) * scale)), int(round((s[3] - y0) * scale)))
+        cv2.line(wall_img, p0, p1, 0, 1)
+    d_wall = cv2.distanceTransform(wall_img, cv2.DIST_L2, 3) / scale
+    furn = np.full((cny, cnx), 255, np.uint8)
+    under = np.zeros((cny, cnx), np.float32)
+    for q, z0, z1 in zip(scene.prisms.polys, scene.prisms.z0, scene.prisms.z1):
+        pq = np.round((q - [x0, y0]) * scale).astype(np.int32)
+        if z0 < 0.05:
+            cv2.fillPoly(furn, [pq], 0)
+        elif z0 < 1.0:
+            cv2.fillPoly(under, [pq], 1.0)
+    d_furn = cv2.distanceTransform(furn, cv2.DIST_L2, 3) / scale
+    under = cv2.GaussianBlur(under, (0, 0), max(0.15 * scale, 0.5))
+    ao_floor = (1 - 0.35 * np.exp(-d_wall / 0.35)) * (1 - 0.55 * np.exp(-d_furn / 0.12)) * (1 - 0.4 * under)
+    ao_ceil = 1 - 0.3 * np.exp(-d_wall / 0.4)
+    light_floor = (ambient + e_floor).astype(np.float32)
+    lf_full = cv2.resize(light_floor, (nx, ny), interpolation=cv2.INTER_LINEAR)
+    floor = floor * cv2.resize((light_floor * ao_floor).astype(np.float32), (nx, ny), interpolation=cv2.INTER_LINEAR)[..., None]
+    ceiling = ceiling * cv2.resize(((ambient * 0.9 + 0.6 * e_ceil) * ao_ceil).astype(np.float32), (nx, ny),
+                                   interpolation=cv2.INTER_LINEAR)[..., None]
+    # sun patches through a window
+    if rng.random() < sun_prob:
+        wins = [d for d in scene.decor if d[5] == WINDOW]
+        if wins:
+            k, s0, s1, z0, z1, _ = wins[int(rng.integers(len(wins)))]
+            k = int(k)
+            el = math.radians(rng.uniform(20, 55))
+            rot = math.radians(rng.uniform(-50, 50))
+            dh = np.array([n[k, 0] * math.cos(rot) - n[k, 1] * math.sin(rot), n[k, 0] * math.sin(rot) + n[k, 1] * math.cos(rot)])
+            corners = []
+            for s, z in ((s0, z0), (s1, z0), (s1, z1), (s0, z1)):
+                p = a[k] + e[k] * s
+                corners.append(p + dh * (z / math.tan(el)))
+            patch = Polygon(corners).buffer(0).intersection(poly)
+            if not patch.is_empty and patch.area > 0.05:
+                m = np.zeros((ny, nx), np.float32)
+                geoms = getattr(patch, "geoms", [patch])
+                for g in geoms:
+                    if g.geom_type == "Polygon":
+                        pp = np.round((np.asarray(g.exterior.coords) - [x0, y0]) / texel * 16).astype(np.int32)
+                        cv2.fillPoly(m, [pp], 1.0, lineType=cv2.LINE_AA, shift=4)
+                m = cv2.GaussianBlur(m, (0, 0), max(0.01 / texel, 0.5))
+                sun = rng.uniform(2.0, 5.0) * ambient
+                floor = floor + (floor / np.maximum(lf_full[..., None], 1e-3)) * m[..., None] * sun
+    # ceiling fixtures (emissive)
+    for lx, ly in scene.lights:
+        r = rng.uniform(0.1, 0.25)
+        c = (int(round((lx - x0) / texel)), int(round((ly - y0) / texel)))
+        cv2.circle(ceiling, c, int(round((r + 0.03) / texel)), (0.6, 0.6, 0.6), -1)
+        cv2.circle(ceiling, c, int(round(r / texel)), tuple(float(v) for v in np.array([6.0, 5.8, 5.2]) * rng.uniform(0.7, 1.3)), -1)
+    # walls: light from fixtures and windows on a coarse (s, z) grid per wall
+    chz = max(2, int(math.ceil(hc / cs)))
+    zc = hc - (np.arange(chz) + 0.5) * hc / chz
+    wall_light = np.zeros((hz, wsum), np.float32)
+    for k in range(len(lens)):
+        ns = max(2, int(math.ceil(lens[k] / cs)))
+        sc = (np.arange(ns) + 0.5) * lens[k] / ns
+        S, Z = np.meshgrid(sc, zc)
+        p2 = a[k] + e[k] * S.ravel()[:, None]
+        P = np.concatenate([p2, Z.ravel()[:, None]], 1)
+        nrm = np.tile([n[k, 0], n[k, 1], 0.0], (len(P), 1))
+        ek = _irradiance(P, nrm, lights, hc)
+        if k >= scene.n_boundary:  # partitions are seen from both sides
+            ek = 0.5 * (ek + _irradiance(P, -nrm, lights, hc))
+        ek = ek.reshape(chz, ns)
+        ao = (1 - 0.3 * np.exp(-Z / 0.25)) * (1 - 0.25 * np.exp(-(hc - Z) / 0.3))
+        ao *= (1 - 0.3 * np.exp(-S / 0.3)) * (1 - 0.3 * np.exp(-(lens[k] - S) / 0.3))
+        lk = ((ambient + ek) * ao).astype(np.float32)
+        w_px = int(math.ceil(lens[k] / texel)) + 1
+        c0 = int(round(offs_px[k]))
+        w_px = min(w_px, wsum - c0)
+        wall_light[:, c0:c0 + w_px] = cv2.resize(lk, (w_px, hz), interpolation=cv2.INTER_LINEAR)
+    emissive = walls.max(-1) > 1.01  # window views keep their own brightness
+    walls = np.where(emissive[..., None], walls, walls * wall_light[..., None])
+    tile_m = 1.0
+    size_px = max(8, int(round(tile_m / texel)))
+    objects = {m: tx.object_material(rng, m, size_px, texel) for m in range(4)}
+    return Atlas(texel, floor.astype(np.float32), ceiling.astype(np.float32), (x0, y0), walls.astype(np.float32),
+                 offsets, lf_full, objects, tile_m, wall_color)

@@ -1,0 +1,193 @@
+"""Vectorised equirectangular ray casting of a synthetic scene.
+
+All walls and furniture are vertical prisms, so a pixel's ray meets them where its
+column's horizontal ray does: the 2D intersections are computed once per column
+(vectorised over walls and prisms), and each pixel only compares heights. Pixel
+angles come from :mod:`psmnet_core.geometry.equirect` (CONVENTIONS section 2).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..geometry import equirect
+from .appearance import Atlas
+from .scene import HALF_WALL, LINTEL, Scene
+from .visibility import ray_segment_distances
+
+# surface ids of the per-pixel buffer
+FLOOR, CEILING, WALL, OBJECT = 1, 2, 3, 4
+
+
+@dataclass
+class Trace:
+    """Per-pixel ray-casting result for one camera."""
+
+    surface: np.ndarray  # (H, W) uint8: FLOOR / CEILING / WALL / OBJECT
+    distance: np.ndarray  # (H, W) horizontal distance to the hit, metres
+    floor_mask: np.ndarray  # (H, W) bool: the ray meets the floor inside the visible layout (furniture ignored)
+    wall_distance: np.ndarray  # (W,) horizontal distance to the nearest full-height wall per column
+    wall_index: np.ndarray  # (W,)
+    obj_index: np.ndarray  # (H, W) int, -1 where no prism is hit
+    obj_face: np.ndarray  # (H, W) int8: 0..3 side faces, 4 top, 5 bottom
+    azimuth: np.ndarray  # (W,) room-frame azimuth of each column
+    tan_eps: np.ndarray  # (H,)
+
+
+def column_angles(width: int):
+    h = width // 2
+    equirect.check_equirect_shape(width, h, "synthetic panorama")
+    i = np.arange(width, dtype=np.float64)
+    j = np.arange(h, dtype=np.float64)
+    phi, _ = equirect.pixel_to_angles(i, np.zeros_like(i), width, h)
+    _, eps = equirect.pixel_to_angles(np.zeros_like(j), j, width, h)
+    return phi, eps
+
+
+def trace(scene: Scene, pose: np.ndarray, width: int) -> Trace:
+    """Cast every pixel ray of a camera at room-frame ``pose`` (x, y, yaw) and camera height of the scene."""
+    phi, eps = column_angles(width)
+    cam = np.asarray(pose[:2], dtype=np.float64)
+    az = phi + float(pose[2])
+    dirs = np.stack([np.cos(az), np.sin(az)], -1)  # (W, 2)
+    hc, ceil = scene.camera_height, scene.ceiling_height
+    d_wall, w_idx = ray_segment_distances(cam, az, scene.walls)
+    if not np.all(np.isfinite(d_wall)):
+        raise ValueError(f"camera at {cam.tolist()} is outside the room: some rays meet no wall")
+    tan = np.tan(eps)  # (H,), never 0 at pixel centres
+    d_plane = np.where(tan < 0, -hc / tan, (ceil - hc) / tan)
+    is_wall = d_plane[:, None] >= d_wall[None, :]
+    plane_id = np.where(tan < 0, FLOOR, CEILING).astype(np.uint8)
+    surface = np.where(is_wall, np.uint8(WALL), plane_id[:, None])
+    dist = np.minimum(d_plane[:, None], d_wall[None, :])
+    floor_mask = (tan < 0)[:, None] & ~is_wall
+
+    hgt, wdt = surface.shape
+    obj_index = np.full((hgt, wdt), -1, np.int32)
+    obj_face = np.zeros((hgt, wdt), np.int8)
+    pr = scene.prisms
+    if len(pr):
+        q = pr.polys  # (P, 4, 2) CCW
+        e = np.roll(q, -1, axis=1) - q
+        nout = np.stack([e[..., 1], -e[..., 0]], -1)  # outward normals
+        num = ((q - cam) * nout).sum(-1)  # (P, 4)
+        den = np.einsum("wc,pkc->wpk", dirs, nout)  # (W, P, 4)
+        enter, leave = den < -1e-12, den > 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num[None] / den
+        t_in_all = np.where(enter, t, -np.inf)
+        face = np.argmax(t_in_all, axis=2)
+        t_in = np.take_along_axis(t_in_all, face[..., None], 2)[..., 0]
+        t_out = np.where(leave, t, np.inf).min(axis=2)
+        miss = (~enter & ~leave & (num[None] < 0)).any(axis=2)
+        valid = (t_in <= t_out) & (t_out > 0) & ~miss & (t_in < d_wall[:, None])
+        t_in = np.maximum(t_in, 0.0)
+        kmax = int(valid.sum(1).max())
+        if kmax:
+            order = np.argsort(~valid, axis=1, kind="stable")[:, :kmax]  # (W, K) hit prisms first
+            best = dist.copy()
+            for k in range(kmax):
+                pid = order[:, k]
+                col_ok = valid[np.arange(wdt), pid]
+                tin = t_in[np.arange(wdt), pid]
+                tout = t_out[np.arange(wdt), pid]
+                z0 = pr.z0[pid] - hc
+                z1 = pr.z1[pid] - hc
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    da = z0[None, :] / tan[:, None]
+                    db = z1[None, :] / tan[:, None]
+                dlo, dhi = np.minimum(da, db), np.maximum(da, db)
+                hit = np.maximum(tin[None, :], dlo)
+                ok = col_ok[None, :] & (hit <= np.minimum(tout[None, :], dhi)) & (hit < best)
+                if not ok.any():
+                    continue
+                best = np.where(ok, hit, best)
+                obj_index = np.where(ok, pid[None, :], obj_index)
+                side = tin[None, :] >= dlo
+                fid = np.where(side, face[np.arange(wdt), pid][None, :], np.where(tan < 0, 4, 5)[:, None])
+                obj_face = np.where(ok, fid.astype(np.int8), obj_face)
+            hit_obj = obj_index >= 0
+            surface = np.where(hit_obj, np.uint8(OBJECT), surface)
+            dist = np.where(hit_obj, best, dist)
+    return Trace(surface.astype(np.uint8), dist, floor_mask, d_wall, w_idx, obj_index, obj_face, az, tan)
+
+
+def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int = cv2.BORDER_REPLICATE) -> np.ndarray:
+    """Bilinear lookups of ``img`` at fractional (column, row) positions (N,) -> (N, C)."""
+    n = len(mx)
+    ch = img.shape[2] if img.ndim == 3 else 1
+    if n == 0:
+        return np.zeros((0, ch), np.float32)
+    # OpenCV wants map sides below 32767: lay the N lookups out as rows of 1024
+    cols = 1024
+    rows = -(-n // cols)
+    fx = np.zeros(rows * cols, np.float32)
+    fy = np.zeros(rows * cols, np.float32)
+    fx[:n], fy[:n] = mx, my
+    out = cv2.remap(img, fx.reshape(rows, cols), fy.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
+    return out.reshape(rows * cols, ch)[:n]
+
+
+def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_dir: np.ndarray):
+    """Trace and shade one camera: (linear radiance (H, W, 3) float32, trace)."""
+    tr = trace(scene, pose, width)
+    hgt, wdt = tr.surface.shape
+    out = np.zeros((hgt, wdt, 3), np.float32)
+    t = atlas.texel
+    x0, y0 = atlas.origin
+    hc, ceil = scene.camera_height, scene.ceiling_height
+    cx, cy = float(pose[0]), float(pose[1])
+    dx = np.broadcast_to(np.cos(tr.azimuth)[None, :], (hgt, wdt))
+    dy = np.broadcast_to(np.sin(tr.azimuth)[None, :], (hgt, wdt))
+    surf = tr.surface
+    for sid, img in ((FLOOR, atlas.floor), (CEILING, atlas.ceiling)):
+        jj, ii = np.nonzero(surf == sid)
+        d = tr.distance[jj, ii]
+        px, py = cx + d * dx[jj, ii], cy + d * dy[jj, ii]
+        out[jj, ii] = _remap(img, (px - x0) / t - 0.5, (py - y0) / t - 0.5)
+    jj, ii = np.nonzero(surf == WALL)
+    if len(jj):
+        d = tr.distance[jj, ii]
+        k = tr.wall_index[ii]
+        w = scene.walls[k]
+        px, py = cx + d * dx[jj, ii], cy + d * dy[jj, ii]
+        seg = w[:, 2:] - w[:, :2]
+        ln = np.linalg.norm(seg, axis=1)
+        s = ((px - w[:, 0]) * seg[:, 0] + (py - w[:, 1]) * seg[:, 1]) / ln
+        z = hc + d * tr.tan_eps[jj]
+        out[jj, ii] = _remap(atlas.walls, (s + atlas.wall_offset[k]) / t - 0.5, (ceil - z) / t - 0.5)
+    jj, ii = np.nonzero(surf == OBJECT)
+    if len(jj):
+        pr = scene.prisms
+        d = tr.distance[jj, ii]
+        pid = tr.obj_index[jj, ii]
+        fid = tr.obj_face[jj, ii].astype(np.int64)
+        px, py = cx + d * dx[jj, ii], cy + d * dy[jj, ii]
+        z = hc + d * tr.tan_eps[jj]
+        side = fid < 4
+        fs = np.where(side, fid, 0)
+        q0 = pr.polys[pid, fs]
+        q1 = pr.polys[pid, (fs + 1) % 4]
+        e = q1 - q0
+        ln = np.maximum(np.linalg.norm(e, axis=1), 1e-9)
+        along = ((px - q0[:, 0]) * e[:, 0] + (py - q0[:, 1]) * e[:, 1]) / ln
+        u = np.where(side, along, px)
+        v = np.where(side, z, py)
+        nrm = np.stack([e[:, 1], -e[:, 0]], -1) / ln[:, None]
+        face_shade = np.where(side, 0.72 + 0.28 * np.clip(nrm @ key_dir, -1, 1),
+                              np.where(fid == 4, 1.08, 0.5))
+        color = pr.color[pid].astype(np.float32)
+        wall_like = (pr.kind[pid] == LINTEL) | (pr.kind[pid] == HALF_WALL)
+        color = np.where(wall_like[:, None], atlas.wall_color[None, :], color)
+        mod = np.ones(len(jj), np.float32)
+        for m, tex in atlas.objects.items():
+            sel = pr.material[pid] == m
+            if sel.any():
+                mod[sel] = _remap(tex, u[sel] / t, v[sel] / t, cv2.BORDER_WRAP)[:, 0]
+        light = _remap(atlas.light_map, (px - x0) / t - 0.5, (py - y0) / t - 0.5)[:, 0]
+        ao = 0.6 + 0.4 * np.clip(z / 0.25, 0, 1)
+        ao = np.where(wall_like, 1.0, ao)
+        out[jj, ii] = color * (mod * face_shade * light * ao)[:, None]
+    return out, tr
