@@ -60,14 +60,12 @@ def _xyyaw_dict(p: Sequence[float]) -> Dict[str, float]:
 
 def paper_style_guess(true_pose: Sequence[float], rng: np.random.Generator, max_trans_m: float = 1.0,
                       max_rot_deg: float = 40.0) -> np.ndarray:
-    """True pose + noise as in the paper's evaluation: |dt| ~ U(0, max_trans) in a random direction,
-    |dyaw| ~ U(0, max_rot) with a random sign."""
-    t = rng.uniform(0.0, max_trans_m)
-    direction = rng.uniform(-math.pi, math.pi)
-    rot = math.radians(rng.uniform(0.0, max_rot_deg)) * (1 if rng.random() < 0.5 else -1)
-    x, y, yaw = (float(v) for v in true_pose)
-    yaw = math.atan2(math.sin(yaw + rot), math.cos(yaw + rot))
-    return np.array([x + t * math.cos(direction), y + t * math.sin(direction), yaw])
+    """True pose + the paper's evaluation noise (|t| ~ U(0, max) in a random direction, dyaw ~ U(-max, max))."""
+    from psmnet_core.datasets.augment import sample_pose_noise
+    from psmnet_core.geometry import pose2d
+
+    noise = sample_pose_noise(rng, max_trans_m, math.radians(max_rot_deg))
+    return np.asarray(pose2d.add_delta(np.asarray(true_pose, dtype=np.float64), noise), dtype=np.float64)
 
 
 def image_message(types: Any, rgb: np.ndarray, stamp_ns: int, frame: str, layout: BagLayout) -> Any:
