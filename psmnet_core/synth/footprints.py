@@ -162,7 +162,7 @@ def _chamfer(rng, poly: Polygon) -> Polygon:
         p, a, b = xy[k], xy[k - 1], xy[(k + 1) % n]
         e1, e2 = a - p, b - p
         l1, l2 = np.linalg.norm(e1), np.linalg.norm(e2)
-        if np.cross(-e1, e2) <= 0 or min(l1, l2) < 1.5:  # concave corner or short edges
+        if (-e1[0] * e2[1] + e1[1] * e2[0]) <= 0 or min(l1, l2) < 1.5:  # concave corner or short edges
             continue
         c1, c2 = _u(rng, 0.5, min(2.5, 0.45 * l1)), _u(rng, 0.5, min(2.5, 0.45 * l2))
         tri = Polygon([p + (p - a) * 0.01 + (p - b) * 0.01, p + e1 / l1 * c1, p + e2 / l2 * c2])

@@ -125,7 +125,8 @@ class _PrismBuilder:
 
     def add(self, quad, z0, z1, kind, color, material) -> None:
         quad = np.asarray(quad, dtype=np.float64)
-        if np.cross(quad[1] - quad[0], quad[2] - quad[1]) < 0:
+        u, v = quad[1] - quad[0], quad[2] - quad[1]
+        if u[0] * v[1] - u[1] * v[0] < 0:
             quad = quad[::-1].copy()
         self.polys.append(quad)
         self.z0.append(float(z0))

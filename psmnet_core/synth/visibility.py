@@ -61,14 +61,17 @@ def visibility_polygon(origin: np.ndarray, segments: np.ndarray, min_rays: int =
         poly = poly.buffer(0)
         if poly.geom_type == "MultiPolygon":
             poly = max(poly.geoms, key=lambda g: g.area)
-    poly = poly.simplify(1e-7, preserve_topology=True)
+    poly = poly.simplify(1e-6, preserve_topology=True)
     return orient(Polygon(poly.exterior), 1.0)
 
 
 def polygon_array(poly: Polygon) -> np.ndarray:
     """(N, 2) CCW vertices without the closing repeat."""
     poly = orient(poly, 1.0)
-    return np.asarray(poly.exterior.coords, dtype=np.float64)[:-1].copy()
+    xy = np.asarray(poly.exterior.coords, dtype=np.float64)[:-1]
+    # drop vertices within a micrometre of their predecessor (the ring is closed implicitly)
+    keep = np.linalg.norm(xy - np.roll(xy, 1, axis=0), axis=1) > 1e-6
+    return xy[keep].copy() if keep.sum() >= 3 else xy.copy()
 
 
 def spatial_overlap(a: Polygon, b: Polygon) -> float:

@@ -1,0 +1,179 @@
+"""Synthetic scenes: determinism, ground-truth geometry, renderer / layout agreement, overlap strata."""
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+import shapely
+import torch
+from shapely.geometry import LineString, Polygon
+
+from psmnet_core.geometry import TopDownGrid, equirect, pose2d, projections
+from psmnet_core.synth import SynthConfig, make_pair, sample_pair_geometry
+from psmnet_core.synth.render import FLOOR, OBJECT, trace
+
+
+@pytest.fixture(scope="module")
+def small_pairs():
+    return [make_pair(s, 128) for s in (3, 4)]
+
+
+def test_same_seed_same_bytes_different_seed_differs(small_pairs):
+    again = make_pair(3, 128)
+    first = small_pairs[0]
+    assert first.anchor_rgb.tobytes() == again.anchor_rgb.tobytes()
+    assert first.secondary_rgb.tobytes() == again.secondary_rgb.tobytes()
+    assert np.array_equal(first.pose, again.pose)
+    assert np.array_equal(first.joint_layout, again.joint_layout)
+    assert np.array_equal(first.floor_mask_anchor, again.floor_mask_anchor)
+    other = small_pairs[1]
+    assert first.anchor_rgb.tobytes() != other.anchor_rgb.tobytes()
+    assert not np.allclose(first.pose, other.pose)
+
+
+def test_pair_fields_shapes_and_ranges(small_pairs):
+    for p in small_pairs:
+        assert p.anchor_rgb.shape == (64, 128, 3) and p.anchor_rgb.dtype == np.uint8
+        assert p.floor_mask_secondary.shape == (64, 128) and p.floor_mask_secondary.dtype == bool
+        assert 1.2 <= p.camera_height <= 1.7 and 2.2 <= p.ceiling_height <= 3.2
+        assert 0.0 <= p.overlap <= 1.0 and 0.0 <= p.covisibility <= 1.0
+        for poly in (p.layout_anchor, p.layout_secondary, p.joint_layout, p.footprint):
+            assert poly.ndim == 2 and poly.shape[1] == 2 and len(poly) >= 3
+            assert Polygon(poly).is_valid and Polygon(poly).exterior.is_ccw
+            assert not np.allclose(poly[0], poly[-1])
+        # the layout's floor mask lies below the horizon and includes every rendered floor pixel
+        assert not p.floor_mask_anchor[:32].any()
+        assert np.all(p.floor_mask_anchor[p.surface_anchor == FLOOR])
+
+
+def test_rejects_bad_width():
+    with pytest.raises(ValueError, match="width"):
+        make_pair(0, 101)
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13, 14, 15, 16])
+def test_layouts_inside_footprint_and_joint_contains_both(seed):
+    g = sample_pair_geometry(seed)
+    room = g.scene.polygon
+    for vis in (g.visible_a, g.visible_b):
+        assert vis.difference(room).area < 1e-6
+        assert vis.area > 0.5
+    from psmnet_core.synth.pair import ground_truth
+    gt = ground_truth(g)
+    joint = Polygon(gt["joint_layout"])
+    a = Polygon(gt["layout_anchor"])
+    b = Polygon(pose2d.apply(gt["pose"], gt["layout_secondary"]))
+    assert joint.buffer(1e-6).contains(a) and joint.buffer(1e-6).contains(b)
+    assert abs(joint.area - a.union(b).area) < 1e-6
+    # overlap is the IoU of the two layouts in A's frame
+    assert abs(a.intersection(b).area / a.union(b).area - g.overlap) < 1e-6
+    # B's camera centre, mapped into A, is where the pose says
+    assert np.allclose(pose2d.apply(gt["pose"], np.zeros((1, 2)))[0], pose2d.apply_inverse(g.pose_a, g.pose_b[None, :2])[0])
+
+
+def _radial_distance(poly: Polygon, azimuth: np.ndarray) -> np.ndarray:
+    """Distance from the origin to the first crossing of ``poly``'s boundary along each azimuth."""
+    ring = poly.exterior
+    out = np.empty(len(azimuth))
+    for n, a in enumerate(azimuth):
+        hit = LineString([(0, 0), (60 * math.cos(a), 60 * math.sin(a))]).intersection(ring)
+        pts = np.array([c for g in getattr(hit, "geoms", [hit]) for c in g.coords]) if not hit.is_empty else np.zeros((0, 2))
+        out[n] = np.linalg.norm(pts, axis=1).min() if len(pts) else np.nan
+    return out
+
+
+@pytest.mark.parametrize("seed", [21, 22, 23, 24])
+def test_rendered_floor_boundary_matches_visible_layout(seed):
+    """At 512x1024 the floor/wall boundary of >= 99 % of furniture-free columns is within 1 px of the layout."""
+    g = sample_pair_geometry(seed)
+    width, height = 1024, 512
+    tr = trace(g.scene, g.pose_a, width)
+    from psmnet_core.synth.pair import ground_truth
+    layout = Polygon(ground_truth(g)["layout_anchor"])
+    phi, _ = equirect.pixel_to_angles(np.arange(width) + 0.0, np.zeros(width), width, height)
+    below = tr.surface[height // 2:]
+    clear = ~(below == OBJECT).any(0)
+    assert clear.sum() > 0.2 * width
+    cols = np.flatnonzero(clear)
+    r = _radial_distance(layout, phi[cols])
+    h = g.scene.camera_height
+    eps_b = equirect.floor_distance_to_elevation(r, h)
+    _, row_pred = equirect.angles_to_pixel(phi[cols], eps_b, width, height)
+    is_floor = below[:, cols] == FLOOR
+    # floor pixels run from the bottom up to the boundary
+    n_floor = np.argmin(is_floor[::-1], axis=0)
+    n_floor = np.where(is_floor.all(0), height // 2, n_floor)
+    row_rendered = height - n_floor - 0.5
+    err = np.abs(row_rendered - row_pred)
+    assert np.mean(err <= 1.0) >= 0.99, f"seed {seed}: {np.mean(err <= 1.0):.4f} of columns within 1 px"
+    # the layout floor mask (furniture ignored) agrees just as well in every column
+    n_mask = tr.floor_mask.sum(0)
+    r_all = _radial_distance(layout, phi)
+    _, pred_all = equirect.angles_to_pixel(phi, equirect.floor_distance_to_elevation(r_all, h), width, height)
+    assert np.mean(np.abs(height - n_mask - 0.5 - pred_all) <= 1.0) >= 0.99
+
+
+def test_topdown_mask_matches_joint_polygon(small_pairs):
+    grid = TopDownGrid(96, 160.0)
+    for p in small_pairs:
+        m = p.topdown_mask(grid)
+        pts = grid.floor_points().reshape(-1, 2)
+        inside = shapely.contains_xy(Polygon(p.joint_layout / p.camera_height), pts[:, 0], pts[:, 1]).reshape(96, 96)
+        assert m.shape == (96, 96) and m.dtype == bool
+        assert m.any()
+        assert np.mean(m == inside) > 0.985
+
+
+def test_overlap_strata_shares_over_500_pairs():
+    cfg = SynthConfig(max_position_tries=25)
+    c = Counter(sample_pair_geometry(s, cfg).stratum for s in range(500))
+    shares = {k: c[k] / 500 for k in ("high", "medium", "low")}
+    assert all(0.2 <= v <= 0.45 for v in shares.values()), shares
+
+
+def test_some_rooms_are_not_manhattan():
+    angled = [sample_pair_geometry(s).scene.footprint.angled for s in range(60)]
+    assert 0.08 <= np.mean(angled) <= 0.35
+
+
+def test_cp2_of_secondary_matches_anchor_e2p_with_true_pose():
+    """The rendered pair is geometrically consistent: B warped by the true pose lines up with A on the floor."""
+    grid = TopDownGrid(128, 150.0)
+    scores = []
+    for seed in (31, 32, 34):
+        p = make_pair(seed, 512)
+        h = p.camera_height
+
+        def t(img):
+            return torch.from_numpy(np.ascontiguousarray(img)).float().permute(2, 0, 1)[None] / 255.0
+
+        def m(mask):
+            return torch.from_numpy(mask.astype(np.float32))[None, None]
+
+        a_td = projections.e2p(t(p.anchor_rgb), grid)
+        a_ok = projections.e2p(m(p.surface_anchor == FLOOR), grid)[0, 0] > 0.99
+        pts = grid.floor_points()
+        far_a = np.linalg.norm(pts, axis=-1) > math.tan(math.radians(13))  # off the camera mount
+
+        def ncc(pose):
+            pose_t = torch.tensor([[pose[0] / h, pose[1] / h, pose[2]]], dtype=torch.float32)
+            b_td = projections.cp2(t(p.secondary_rgb), pose_t, grid)
+            b_ok = projections.cp2(m(p.surface_secondary == FLOOR), pose_t, grid)[0, 0] > 0.99
+            pb = pose2d.apply_inverse(pose_t[0].double().numpy(), pts.reshape(-1, 2)).reshape(pts.shape)
+            far_b = np.linalg.norm(pb, axis=-1) > math.tan(math.radians(13))
+            ok = (a_ok & b_ok).numpy() & far_a & far_b
+            x = a_td[0].mean(0).numpy()[ok]
+            y = b_td[0].mean(0).numpy()[ok]
+            x, y = x - x.mean(), y - y.mean()
+            return float((x * y).sum() / math.sqrt((x * x).sum() * (y * y).sum() + 1e-12)), int(ok.sum())
+
+        true_ncc, n = ncc(p.pose)
+        off = p.pose + np.array([0.25, -0.2, math.radians(8)])
+        bad_ncc, _ = ncc(off)
+        assert n > 200
+        scores.append((true_ncc, bad_ncc))
+    print("ncc true vs perturbed", scores)
+    for true_ncc, bad_ncc in scores:
+        assert true_ncc > 0.6 and true_ncc > bad_ncc + 0.1, scores
