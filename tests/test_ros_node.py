@@ -9,7 +9,8 @@ import math
 import os
 import threading
 import time
-from typing import Any, Callable, List, Optional
+from pathlib import Path
+from typing import Any, Callable, List
 
 import numpy as np
 import pytest
@@ -408,3 +409,28 @@ def test_failed_model_load_leaves_the_node_unconfigured(ros_context):
         assert not node._subs and node._estimator is None
     finally:
         node.destroy_node()
+
+
+def test_params_file_matches_the_node(ros_context, tmp_path):
+    """config/psmnet_params.yaml loads through rclpy's --params-file and names every parameter."""
+    import yaml
+
+    path = Path(__file__).resolve().parents[1] / "config" / "psmnet_params.yaml"
+    values = yaml.safe_load(path.read_text())["/**/psmnet"]["ros__parameters"]
+    from psmnet_ros.node import PARAMETERS
+
+    assert set(values) == set(PARAMETERS)
+    changed = dict(values, camera_height=1.23, sync_slop=0.07)
+    custom = tmp_path / "params.yaml"
+    custom.write_text(yaml.safe_dump({"/**/psmnet": {"ros__parameters": changed}}))
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=ros_context[0].get_domain_id(),
+               args=["psmnet_node", "--ros-args", "--params-file", str(custom)])
+    try:
+        node = PsmnetNode(context=ctx, namespace="/params", estimator_factory=lambda *a: GuessPlusDelta())
+        assert node.get_parameter("camera_height").value == 1.23
+        assert node._sync.slop == pytest.approx(0.07)
+        node._release_all()
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)

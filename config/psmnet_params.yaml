@@ -1,0 +1,20 @@
+# Parameters of psmnet_node (ros2 run psmnet_ros psmnet_node --ros-args --params-file psmnet_params.yaml).
+# Read-only ones are fixed at start-up; the others can be changed with `ros2 param set`.
+/**/psmnet:                         # the node named psmnet, in any namespace
+  ros__parameters:
+    checkpoint: ""                  # model .pt; empty = the shipped default model (read-only)
+    device: cpu                     # cpu | cuda | cuda:N; CUDA falls back to cpu with a warning (read-only)
+    camera_height: 1.6              # metres above the floor, both cameras [0.05, 10]
+    sync_slop: 0.05                 # s; the stamps of a triple must spread less than this
+    sync_queue_size: 10             # messages kept per input while waiting for a match [1, 1000]
+    image_transport: raw            # raw (sensor_msgs/Image) | compressed (<base>/compressed) (read-only)
+    qos_reliability: best_effort    # input subscriptions; camera drivers publish best_effort (read-only)
+    qos_depth: 5                    # input history depth (read-only)
+    manhattan_threshold_deg: 10.0   # layout edges within this of the main directions are snapped (read-only)
+    max_tilt_deg: 5.0               # pose guesses tilted more than this are refused as non-planar
+    publish_marker: true            # also publish ~/layout_marker (LINE_STRIP) for RViz / Foxglove
+    marker_color: [0.1, 0.9, 0.2, 1.0]   # r, g, b, a in [0, 1], a > 0
+    marker_width: 0.03              # metres
+    diagnostics_period: 1.0         # s between /diagnostics messages (read-only)
+    warn_throttle: 5.0              # s between repeated warnings of the same kind
+    autostart: true                 # configure + activate at start-up; false = wait for lifecycle commands
