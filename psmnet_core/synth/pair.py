@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
@@ -15,7 +15,7 @@ from .appearance import build_atlas
 from .camera import develop
 from .config import SynthConfig
 from .render import render_linear
-from .scene import PairGeometry, sample_pair_geometry
+from .scene import ISLAND, PairGeometry, sample_pair_geometry
 from .visibility import polygon_array
 
 
@@ -40,6 +40,7 @@ class SynthPair:
     surface_anchor: np.ndarray  # (H, W) uint8 surface ids (render.FLOOR/CEILING/WALL/OBJECT)
     surface_secondary: np.ndarray
     stratum: str = ""
+    islands: list = field(default_factory=list)  # kitchen-island footprints (4, 2), A's frame (ZInD "internal")
 
     def topdown_mask(self, grid: TopDownGrid) -> np.ndarray:
         """(S, S) bool mask of the joint layout in A's top-down view (CONVENTIONS 5)."""
@@ -107,4 +108,6 @@ def make_pair(seed: int, width: int = 512, config: Optional[SynthConfig] = None)
         layout_anchor=gt["layout_anchor"], layout_secondary=gt["layout_secondary"], joint_layout=gt["joint_layout"],
         footprint=gt["footprint"], overlap=geo.overlap, covisibility=geo.covisibility,
         floor_mask_anchor=tr_a.floor_mask, floor_mask_secondary=tr_b.floor_mask,
-        surface_anchor=tr_a.surface, surface_secondary=tr_b.surface, stratum=geo.stratum)
+        surface_anchor=tr_a.surface, surface_secondary=tr_b.surface, stratum=geo.stratum,
+        islands=[pose2d.apply_inverse(geo.pose_a, q) for q, k in zip(geo.scene.prisms.polys, geo.scene.prisms.kind)
+                 if k == ISLAND])

@@ -1,0 +1,64 @@
+"""psmnet-synth: write synthetic panorama pairs as batch-inference JSONL or as a ZInD-format tour."""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import List, Optional
+
+import yaml
+from tqdm import tqdm
+
+from .config import SynthConfig
+from .export import JsonlWriter, ZindWriter
+from .pair import make_pair
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="psmnet-synth", description=__doc__)
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--pairs", type=int, required=True, help="number of pairs; pair i uses seed SEED + i")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--width", type=int, default=1024, help="panorama width in pixels (height = width / 2)")
+    p.add_argument("--format", choices=("jsonl", "zind"), default="jsonl")
+    p.add_argument("--pose-noise-m", type=float, default=1.0, help="largest translation error of the pose guess")
+    p.add_argument("--pose-noise-deg", type=float, default=40.0, help="largest rotation error of the pose guess")
+    p.add_argument("--jpeg-quality", type=int, default=95)
+    p.add_argument("--config", help="YAML file with SynthConfig fields")
+    return p
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.pairs <= 0:
+        print(f"psmnet-synth: --pairs must be positive, got {args.pairs}", file=sys.stderr)
+        return 2
+    if args.width < 16 or args.width % 2:
+        print(f"psmnet-synth: --width must be an even number >= 16, got {args.width}", file=sys.stderr)
+        return 2
+    cfg = SynthConfig()
+    if args.config:
+        try:
+            with open(args.config) as f:
+                cfg = SynthConfig.from_dict(yaml.safe_load(f) or {})
+        except (OSError, ValueError, TypeError, yaml.YAMLError) as e:
+            print(f"psmnet-synth: bad config {args.config}: {e}", file=sys.stderr)
+            return 2
+    writer_cls = JsonlWriter if args.format == "jsonl" else ZindWriter
+    writer = writer_cls(args.out, args.pose_noise_m, args.pose_noise_deg, args.jpeg_quality)
+    failed = 0
+    for i in tqdm(range(args.pairs), desc="psmnet-synth", unit="pair"):
+        seed = args.seed + i
+        try:
+            pair = make_pair(seed, args.width, cfg)
+            writer.add(pair)
+        except Exception as e:  # one bad scene must not stop a long export
+            failed += 1
+            tqdm.write(f"psmnet-synth: seed {seed} failed and was skipped: {type(e).__name__}: {e}")
+    writer.close()
+    print(f"psmnet-synth: wrote {args.pairs - failed} pairs ({args.format}) to {args.out}"
+          + (f"; {failed} failed" if failed else ""))
+    return 0 if failed < args.pairs else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

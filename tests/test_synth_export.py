@@ -1,0 +1,94 @@
+"""Synthetic exports: the ZInD-format tour reads back through the ZInD formulas; JSONL files match CONVENTIONS 7."""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from psmnet_core.geometry import pose2d, zind_frames
+from psmnet_core.synth import make_pair
+from psmnet_core.synth.cli import main
+from psmnet_core.synth.export import pose_guess
+
+
+def test_zind_export_reads_back_through_zind_formulas(tmp_path):
+    assert main(["--out", str(tmp_path), "--pairs", "4", "--seed", "40", "--width", "64", "--format", "zind"]) == 0
+    data = json.loads((tmp_path / "zind_data.json").read_text())
+    smpc = data["scale_meters_per_coordinate"]["floor_01"]
+    truth = [json.loads(l) for l in (tmp_path / "synth_pairs.jsonl").read_text().splitlines()]
+    assert len(truth) == 4
+    for rec in truth:
+        pair = make_pair(rec["seed"], 64)
+        room = data["merger"]["floor_01"][rec["complete_room"]][rec["partial_room"]]
+        pa, pb = room[rec["anchor_pano"]], room[rec["secondary_pano"]]
+        ta, tb = pa["floor_plan_transformation"], pb["floor_plan_transformation"]
+        mpu = zind_frames.metres_per_unit(ta, smpc)
+        assert abs(mpu - pair.camera_height) < 1e-9
+        rel = zind_frames.zind_relative_pose(ta, tb)
+        rel_m = np.array([rel[0] * mpu, rel[1] * mpu, rel[2]])
+        assert np.allclose(rel_m[:2], pair.pose[:2], atol=1e-6)
+        assert abs(pose2d.wrap_angle(rel_m[2] - pair.pose[2])) < 1e-6
+        assert pa["camera_height"] == 1.0 and abs(pa["ceiling_height"] * mpu - pair.ceiling_height) < 1e-9
+        vis_a = zind_frames.zind_local_to_pano(np.asarray(pa["layout_visible"]["vertices"])) * mpu
+        assert np.allclose(vis_a, pair.layout_anchor, atol=1e-9)
+        # B's visible layout, mapped into A through the ZInD transforms, rebuilds the joint layout
+        vis_b = zind_frames.zind_local_to_pano(np.asarray(pb["layout_visible"]["vertices"]))
+        vis_b_in_a = pose2d.apply(rel, vis_b) * mpu
+        joint = Polygon(vis_a).union(Polygon(vis_b_in_a))
+        assert abs(joint.area - Polygon(pair.joint_layout).area) < 1e-4
+        # complete layouts agree across the two panoramas (as on the real sample tour)
+        comp_a = Polygon(zind_frames.zind_local_to_pano(np.asarray(pa["layout_complete"]["vertices"])))
+        comp_b = Polygon(pose2d.apply(rel, zind_frames.zind_local_to_pano(np.asarray(pb["layout_complete"]["vertices"]))))
+        assert comp_a.symmetric_difference(comp_b).area < 1e-6 * comp_a.area
+        for p in (pa, pb):
+            raw = (tmp_path / p["image_path"]).read_bytes()
+            assert hashlib.md5(raw).hexdigest() == p["checksum"]
+            assert cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR).shape == (32, 64, 3)
+
+
+def test_jsonl_export_matches_conventions(tmp_path):
+    assert main(["--out", str(tmp_path), "--pairs", "3", "--seed", "7", "--width", "64",
+                 "--pose-noise-m", "0.5", "--pose-noise-deg", "20"]) == 0
+    lines = [json.loads(l) for l in (tmp_path / "pairs.jsonl").read_text().splitlines()]
+    truth = {r["id"]: r for r in map(json.loads, (tmp_path / "ground_truth.jsonl").read_text().splitlines())}
+    assert len(lines) == 3 and len(truth) == 3
+    for ln in lines:
+        assert set(ln) == {"id", "anchor_image", "secondary_image", "pose_guess", "camera_height"}
+        for key in ("anchor_image", "secondary_image"):
+            img = cv2.imread(str(tmp_path / ln[key]))
+            assert img is not None and img.shape == (32, 64, 3)
+        gt = truth[ln["id"]]
+        pair = make_pair(gt["seed"], 64)
+        assert np.allclose([gt["pose"][k] for k in ("x", "y", "yaw")], pair.pose)
+        assert np.allclose(gt["joint_layout"], pair.joint_layout)
+        assert abs(ln["camera_height"] - pair.camera_height) < 1e-12
+        g = ln["pose_guess"]
+        dt = math.hypot(g["x"] - pair.pose[0], g["y"] - pair.pose[1])
+        dr = abs(pose2d.wrap_angle(g["yaw"] - pair.pose[2]))
+        assert dt <= 0.5 + 1e-9 and dr <= math.radians(20) + 1e-9
+
+
+def test_pose_guess_noise_is_uniform_in_magnitude():
+    pose = np.array([1.0, 2.0, 0.3])
+    g = np.stack([pose_guess(s, pose, 1.0, 40.0) for s in range(3000)])
+    trans = np.linalg.norm(g[:, :2] - pose[:2], axis=1)
+    rot = np.degrees(pose2d.wrap_angle(g[:, 2] - pose[2]))
+    assert trans.max() <= 1.0 and abs(trans.mean() - 0.5) < 0.03
+    assert np.abs(rot).max() <= 40.0 and abs(np.abs(rot).mean() - 20.0) < 1.0
+    assert 0.45 < np.mean(rot > 0) < 0.55
+    assert abs(np.mean(np.arctan2(*(g[:, 1::-1] - pose[1::-1]).T))) < 0.15  # no preferred direction
+
+
+def test_cli_rejects_bad_arguments(tmp_path, capsys):
+    assert main(["--out", str(tmp_path), "--pairs", "0"]) == 2
+    assert "--pairs" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path), "--pairs", "1", "--width", "63"]) == 2
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("no_such_field: 1\n")
+    assert main(["--out", str(tmp_path), "--pairs", "1", "--config", str(bad)]) == 2
+    assert "no_such_field" in capsys.readouterr().err
