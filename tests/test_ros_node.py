@@ -434,3 +434,123 @@ def test_params_file_matches_the_node(ros_context, tmp_path):
         node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
+
+
+# ---------------------------------------------------------------------------------------------
+# integration with the real PSMNetEstimator
+
+EXAMPLE_BAG = Path(__file__).resolve().parents[1] / "msg_examples" / "example_bag"
+IOU_MIN_MEAN = 0.5  # shipped model on the example bag: mean IoU of the joint layout with the truth
+
+
+def _example_pairs():
+    """(anchor JPEG, secondary JPEG, guess, anchor stamp, truth) of each pair of the example bag."""
+    import json
+
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    truth = json.loads((EXAMPLE_BAG / "ground_truth.json").read_text())
+    by_topic = {}
+    with AnyReader([EXAMPLE_BAG], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        for conn, _, raw in reader.messages():
+            if conn.topic.endswith("/compressed"):
+                by_topic.setdefault(conn.topic, []).append(bytes(reader.deserialize(raw, conn.msgtype).data))
+    return [(a, b, np.array([p["pose_guess"][k] for k in ("x", "y", "yaw")]), p["stamp_ns"], p)
+            for a, b, p in zip(by_topic["/anchor/image/compressed"], by_topic["/secondary/image/compressed"],
+                               truth["pairs"])], truth
+
+
+def _pair_messages(rig: Rig, anchor_jpeg: bytes, secondary_jpeg: bytes, stamp: int):
+    if rig.compressed:
+        a = CompressedImage(format="jpeg", data=anchor_jpeg)
+        b = CompressedImage(format="jpeg", data=secondary_jpeg)
+        a.header, b.header = make_header(TYPES, stamp, "pano_a"), make_header(TYPES, stamp, "pano_b")
+        return a, b
+    import cv2
+
+    rgb_a = cv2.imdecode(np.frombuffer(anchor_jpeg, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+    rgb_b = cv2.imdecode(np.frombuffer(secondary_jpeg, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+    return rig.image(np.ascontiguousarray(rgb_a), stamp, "pano_a"), rig.image(np.ascontiguousarray(rgb_b), stamp,
+                                                                              "pano_b")
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    torch = pytest.importorskip("torch")
+    from psmnet_core.checkpoint import save_checkpoint
+    from psmnet_core.model import PSMNet, PSMNetConfig
+
+    torch.manual_seed(0)
+    cfg = PSMNetConfig.tiny()
+    path = tmp_path_factory.mktemp("ckpt") / "tiny_random.pt"
+    save_checkpoint(path, cfg.to_dict(), PSMNet(cfg).state_dict(), {"note": "randomly initialised, for tests"})
+    return path
+
+
+@pytest.mark.parametrize("compressed", [False, True], ids=["raw", "compressed"])
+def test_real_estimator_with_a_random_tiny_checkpoint(ros_context, tiny_checkpoint, compressed):
+    from psmnet_ros.estimator_factory import default_estimator_factory
+
+    rig = Rig(ros_context, factory=default_estimator_factory, compressed=compressed, checkpoint=str(tiny_checkpoint))
+    try:
+        assert rig.node.configure_error is None
+        assert type(rig.node._estimator).__name__ == "PSMNetEstimator"
+        assert rig.node._estimator.checkpoint_path is not None
+        pairs = [(_pano(h=32, seed=i), _pano(h=32, seed=50 + i), np.array([1.0, 0.3 * i, 0.1])) for i in range(2)]
+        stamps = []
+        for i, (a, b, guess) in enumerate(pairs):
+            stamp = (600 + i) * NS_PER_S + 5
+            assert rig.send_pair(a, b, guess, stamp, timeout=30.0), f"pair {i} not answered"
+            stamps.append(stamp)
+        assert [stamp_to_ns(m.header.stamp) for m in rig.poses] == stamps
+        assert [stamp_to_ns(m.header.stamp) for m in rig.layouts] == stamps
+        for m in rig.poses:
+            cov = np.asarray(m.pose.covariance).reshape(6, 6)
+            assert np.all(np.isfinite(cov)) and np.all(np.diag(cov) > 0) and cov[2, 2] == pytest.approx(1e6)
+            assert m.header.frame_id == "pano_a" and math.isfinite(m.pose.pose.position.x)
+        for layout, marker in zip(rig.layouts, rig.markers):
+            assert all(p.z == pytest.approx(-CAMERA_HEIGHT) for p in layout.polygon.points)
+            # an untrained model may find no layout: the marker then deletes the outline
+            assert (marker.action == Marker.DELETE) == (len(layout.polygon.points) == 0)
+        assert rig.node.stats.estimator_errors == 0
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize("compressed", [False, True], ids=["raw", "compressed"])
+def test_shipped_model_on_the_example_pairs(ros_context, compressed):
+    from psmnet_core.inference import DEFAULT_CHECKPOINT
+    from psmnet_core.metrics import iou_2d, pose_errors
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip(f"shipped model {DEFAULT_CHECKPOINT} not trained yet")
+    if not EXAMPLE_BAG.is_dir():
+        pytest.skip("example bag not built (python msg_examples/make_example_bag.py)")
+    from psmnet_ros.estimator_factory import default_estimator_factory
+
+    pairs, truth = _example_pairs()
+    rig = Rig(ros_context, factory=default_estimator_factory, compressed=compressed,
+              camera_height=float(truth["camera_height"]))
+    try:
+        for a_jpeg, b_jpeg, guess, stamp, _ in pairs:
+            a, b = _pair_messages(rig, a_jpeg, b_jpeg, stamp)
+            assert rig.send_pair(None, None, guess, stamp, anchor_msg=a, secondary_msg=b, timeout=60.0)
+        assert [stamp_to_ns(m.header.stamp) for m in rig.layouts] == [p[3] for p in pairs]
+        ious, better = [], 0
+        for (_, _, guess, _, gt), layout, pose_msg in zip(pairs, rig.layouts, rig.poses):
+            ious.append(iou_2d(polygon_of(layout), np.asarray(gt["joint_layout"])))
+            p = pose_msg.pose.pose
+            refined = np.array([p.position.x, p.position.y, 2.0 * math.atan2(p.orientation.z, p.orientation.w)])
+            true = np.array([gt["pose_true"][k] for k in ("x", "y", "yaw")])
+            t_g, r_g = pose_errors(guess, true)
+            t_r, r_r = pose_errors(refined, true)
+            better += (t_r + r_r / 40.0) < (t_g + r_g / 40.0)  # 1 m of translation weighs as 40 degrees
+        assert np.mean(ious) >= IOU_MIN_MEAN, f"IoU per pair {np.round(ious, 3)}"
+        assert better > len(pairs) / 2, f"refined pose closer to the truth than the guess in only {better} pairs"
+    finally:
+        rig.close()
+
+
+def polygon_of(msg) -> np.ndarray:
+    return np.array([[p.x, p.y] for p in msg.polygon.points], dtype=np.float64).reshape(-1, 2)
