@@ -31,7 +31,7 @@ from typing import List, Optional, Sequence
 
 import cv2
 import numpy as np
-from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.geometry.polygon import orient
 from shapely.validation import make_valid
 
@@ -616,6 +616,9 @@ def mask_to_polygon(
         else:
             eps = max(4.0 * px, 0.005 * perim)
         idx = _dp_indices(dense, eps)
+        while len(idx) < 3 and eps > 0.5 * px and epsilon_px is None and epsilon_rel is None:
+            eps *= 0.5  # small blobs: the default tolerance can swallow the whole shape
+            idx = _dp_indices(dense, eps)
         if len(idx) < 3:
             return _empty("floor contour collapses to fewer than 3 vertices after simplification", n_comp)
         poly = mostly_manhattan(
@@ -625,6 +628,12 @@ def mask_to_polygon(
         )
         if len(poly) < 3:  # regularisation degenerated: fall back to the plain simplification
             poly = finalize_ring(offset_ring(finalize_ring(dense[idx]), boundary_offset_px * px))
+    if len(poly) >= 3:
+        # the view's edge bounds what the mask can say: corners snapped or offset past it are cut back
+        e = grid.half_extent
+        if np.abs(poly).max() > e * (1.0 + 1e-9):
+            clipped = _largest_polygon(Polygon(poly).intersection(box(-e, -e, e, e)))
+            poly = finalize_ring(np.asarray(clipped.exterior.coords)[:-1], tol=1e-6 * px) if clipped is not None else poly[:0]
     if len(poly) < 3:
         return _empty("floor contour degenerates to a polygon without area", n_comp)
     return PolygonResult(poly, None, touches, n_comp)
