@@ -26,7 +26,7 @@ raise ``ValueError``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import List, Optional, Sequence
 
 import cv2
@@ -285,11 +285,6 @@ def _line_intersection(p1: np.ndarray, d1: np.ndarray, p2: np.ndarray, d2: np.nd
     diff = p2 - p1
     t = (diff[0] * d2[1] - diff[1] * d2[0]) / den
     return p1 + t * d1
-
-
-def _fit_line(wall: _Wall) -> None:
-    """Line through the support points with the wall's (fixed) direction: least squares = centroid."""
-    wall.point = wall.support.mean(0)
 
 
 def _trim_support(seg: np.ndarray, a: np.ndarray, b: np.ndarray, trim: float) -> np.ndarray:
