@@ -179,6 +179,13 @@ def step_seed(seed: int, step: int, rank: int) -> int:
     return int(np.random.default_rng([seed, step, rank, 104729]).integers(0, 2**62))
 
 
+def loss_batch(batch: Dict[str, Any], single_view: bool) -> Dict[str, Any]:
+    """The loss targets: a single-view model learns the anchor's own visible layout, PSMNet the joint one."""
+    if single_view:
+        return {**batch, "topdown_mask": batch["topdown_mask_anchor"]}
+    return batch
+
+
 def forward(model: torch.nn.Module, batch: Dict[str, Any], single_view: bool) -> Dict[str, torch.Tensor]:
     if single_view:
         return model(batch["anchor"])
@@ -251,6 +258,7 @@ def validate(model: torch.nn.Module, loader: DataLoader, mcfg: PSMNetConfig, aug
         batch["pose_guess"] = torch.as_tensor(np.stack(guesses), dtype=torch.float32)
         b = batch_to_device(batch, device)
         out = forward(model, b, mcfg.single_view)
+        b = loss_batch(b, mcfg.single_view)
         losses.append(float(psmnet_loss(out, b, mcfg)["total"]))
         pred = out["topdown_logits"].float() > 0
         gt = b["topdown_mask"] > 0.5
@@ -414,7 +422,7 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
             with sync_ctx:
                 with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
                     out = forward(net, batch, mcfg.single_view)
-                    losses = psmnet_loss({k: v.float() for k, v in out.items()}, batch, mcfg)
+                    losses = psmnet_loss({k: v.float() for k, v in out.items()}, loss_batch(batch, mcfg.single_view), mcfg)
                 scaler.scale(losses["total"] / micro).backward()
             for k, v in losses.items():
                 parts[k] = parts.get(k, 0.0) + float(v.detach()) / micro

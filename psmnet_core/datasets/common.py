@@ -42,6 +42,7 @@ TENSOR_KEYS = (
     "equi_mask_anchor",
     "equi_mask_secondary",
     "topdown_mask",
+    "topdown_mask_anchor",
 )
 
 
@@ -179,6 +180,8 @@ def record_to_item(record: PairRecord, grid: TopDownGrid, height: int) -> Dict[s
             equirect_floor_mask(record.layout_secondary, height)[None].astype(np.float32)
         ),
         "topdown_mask": torch.from_numpy(grid.rasterize(record.joint_layout)[None].astype(np.float32)),
+        # the single-view target: the anchor's own visible layout
+        "topdown_mask_anchor": torch.from_numpy(grid.rasterize(record.layout_anchor)[None].astype(np.float32)),
         "id": record.id,
         "joint_layout": np.asarray(record.joint_layout, dtype=np.float64),
         "layout_anchor": np.asarray(record.layout_anchor, dtype=np.float64),

@@ -1,0 +1,476 @@
+"""``psmnet-eval``: the paper's Table 1 on our data, pose errors, the pose-noise sweep, post-processing.
+
+    psmnet-eval --checkpoint PSMNET.pt --single-view-checkpoint SV.pt --data DIR --out OUT
+
+DIR is a synthetic set (``psmnet-synth --format jsonl``), a ZInD tour or folder of
+tours, a folder of Zillow pair files (with ``--zind-root``) or a pair cache.
+
+Rows: PSMNet, and the single-view union baseline: the single-view model predicts
+each panorama's top-down floor probability in its own frame; B's map is warped into
+A's top-down grid through the pose (the same pose PSMNet gets: true or noisy, no
+refinement), the two maps are merged by a per-pixel maximum (the union of the
+thresholded masks) and the union is post-processed once (Mostly Manhattan).
+Columns: Overall, Overlap-High (> 0.9), Medium (0.5-0.9), Low (< 0.5); figures:
+2D IoU (%) and delta_1 (psmnet_core.metrics). The noisy pose draws per pair a
+translation of uniform length in [0, 1 m] in a uniform direction and a rotation
+uniform in [-40, 40] degrees (seeded by the pair's position, so every row and run
+sees the same noise). The sweep (paper Fig. 5) uses fixed sizes k x (0.1 m, 4 deg),
+k = 0..10, in a random direction with a random sign.
+
+``--oracle`` replaces both models by the ground truth (the joint layout and the true
+pose; the union of the true single-view layouts through the given pose) to check
+the pipeline: its 2D IoU with the true pose is 1.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from . import metrics
+from .curves import line_chart, write_png
+from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
+from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_pose_noise
+from .datasets.common import batch_to_device, polygon_union
+from .geometry import pose2d
+from .geometry.topdown import TopDownGrid
+from .postprocess import mask_to_polygon
+
+log = logging.getLogger("psmnet.eval")
+
+GROUPS = ("overall", "high", "medium", "low")
+GROUP_TITLES = {"overall": "Overall", "high": "Overlap-High", "medium": "Overlap-Medium", "low": "Overlap-Low"}
+METHODS = ("mostly_manhattan", "douglas_peucker")
+SWEEP_LEVELS = 11  # 0 .. 10 x (0.1 m, 4 deg)
+
+
+@dataclass
+class Prediction:
+    """One pair's prediction: the refined (or passed-through) pose in camera-height units, and either a
+    top-down floor probability (S, S) to post-process or a ready polygon (used for every method)."""
+
+    pose: np.ndarray
+    prob: Optional[np.ndarray] = None
+    polygon: Optional[np.ndarray] = None
+
+
+Predictor = Callable[[Dict[str, Any]], List[Prediction]]
+
+
+# ---- predictors ------------------------------------------------------------------------------------
+
+
+def load_model(path: str, device: str, single_view: Optional[bool] = None) -> torch.nn.Module:
+    from .checkpoint import build_model_from_checkpoint
+
+    model = build_model_from_checkpoint(path, map_location=device)
+    if single_view is not None and bool(model.cfg.single_view) != single_view:
+        kind = "single-view" if single_view else "two-view PSMNet"
+        raise ValueError(f"checkpoint {path}: expected a {kind} model, its config says single_view={model.cfg.single_view}")
+    return model.eval()
+
+
+class PSMNetPredictor:
+    def __init__(self, model: torch.nn.Module, device: str = "cpu"):
+        self.model, self.device = model, device
+
+    @torch.no_grad()
+    def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
+        b = batch_to_device(batch, self.device)
+        out = self.model(b["anchor"], b["secondary"], b["pose_guess"])
+        prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
+        pose = out["pose"].double().cpu().numpy()
+        return [Prediction(pose=pose[i], prob=prob[i]) for i in range(len(prob))]
+
+
+def warp_topdown(prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+    """B's top-down map resampled into A's top-down grid through the pose of B in A (zero outside B's view)."""
+    pts_a = grid.floor_points()  # (S, S, 2)
+    pts_b = pose2d.apply_inverse(np.asarray(pose, np.float64), pts_a.reshape(-1, 2)).reshape(pts_a.shape)
+    r, c = grid.floor_to_pixel(pts_b)
+    return cv2.remap(prob_b.astype(np.float32), c.astype(np.float32), r.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+
+class SingleViewUnionPredictor:
+    """The single-view baseline of the paper: per-view layouts merged through the given pose."""
+
+    def __init__(self, model: torch.nn.Module, device: str = "cpu"):
+        self.model, self.device = model, device
+        self.grid = model.cfg.grid
+        self._cache: Dict[str, tuple] = {}
+
+    @torch.no_grad()
+    def view_probs(self, batch: Dict[str, Any]) -> List[tuple]:
+        """(prob A, prob B) per pair, cached by pair id (they do not depend on the pose)."""
+        ids = batch["id"]
+        todo = [i for i, k in enumerate(ids) if k not in self._cache]
+        if todo:
+            imgs = torch.cat([batch["anchor"][todo], batch["secondary"][todo]], 0).to(self.device)
+            prob = torch.sigmoid(self.model(imgs)["topdown_logits"].float())[:, 0].cpu().numpy()
+            n = len(todo)
+            for j, i in enumerate(todo):
+                self._cache[ids[i]] = (prob[j], prob[n + j])
+        return [self._cache[k] for k in ids]
+
+    def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
+        guesses = batch["pose_guess"].double().numpy()
+        out = []
+        for (pa, pb), g in zip(self.view_probs(batch), guesses):
+            out.append(Prediction(pose=g, prob=np.maximum(pa, warp_topdown(pb, g, self.grid))))
+        return out
+
+
+def oracle_psmnet(batch: Dict[str, Any]) -> List[Prediction]:
+    """Ground truth in place of PSMNet: the joint layout and the true pose."""
+    return [Prediction(pose=p.double().numpy(), polygon=np.asarray(j)) for p, j in zip(batch["pose_true"], batch["joint_layout"])]
+
+
+def oracle_union(batch: Dict[str, Any]) -> List[Prediction]:
+    """Ground truth in place of the single-view model: true single-view layouts, merged through the given pose."""
+    out = []
+    for g, la, lb in zip(batch["pose_guess"].double().numpy(), batch["layout_anchor"], batch["layout_secondary"]):
+        out.append(Prediction(pose=g, polygon=polygon_union(np.asarray(la), pose2d.apply(g, np.asarray(lb)))))
+    return out
+
+
+# ---- noise -----------------------------------------------------------------------------------------
+
+
+def _units(camera_height: float) -> float:
+    return 1.0 / (camera_height if math.isfinite(camera_height) and camera_height > 0 else DEFAULT_CAMERA_HEIGHT_M)
+
+
+def noisy_guess(pose_true: np.ndarray, camera_height: float, index: int, seed: int,
+                max_t_m: float = 1.0, max_r_deg: float = 40.0) -> np.ndarray:
+    rng = np.random.default_rng([seed, index, 5])
+    n = sample_pose_noise(rng, max_t_m, math.radians(max_r_deg))
+    s = _units(camera_height)
+    return pose2d.add_delta(pose_true, n * np.array([s, s, 1.0]))
+
+
+def sweep_guess(pose_true: np.ndarray, camera_height: float, index: int, seed: int, level: int) -> np.ndarray:
+    rng = np.random.default_rng([seed, index, 11])
+    n = fixed_pose_noise(rng, 0.1 * level, math.radians(4.0 * level))
+    s = _units(camera_height)
+    return pose2d.add_delta(pose_true, n * np.array([s, s, 1.0]))
+
+
+# ---- scoring ---------------------------------------------------------------------------------------
+
+
+def score(pred_poly: np.ndarray, batch: Dict[str, Any], i: int, with_delta: bool = True) -> Dict[str, float]:
+    gt = np.asarray(batch["joint_layout"][i])
+    res = {"iou": metrics.iou_2d(pred_poly, gt) if len(pred_poly) >= 3 else 0.0}
+    ceiling = float(batch["ceiling_height"][i])
+    if with_delta:
+        if math.isfinite(ceiling) and ceiling > 1.0 and len(pred_poly) >= 3:
+            res["delta1"] = float(metrics.delta_i(pred_poly, gt, 1.0, ceiling)[0])
+        elif math.isfinite(ceiling) and ceiling > 1.0:
+            res["delta1"] = 0.0
+        else:
+            res["delta1"] = float("nan")  # no ceiling height: delta_1 undefined
+    return res
+
+
+def polygons_of(pred: Prediction, grid: TopDownGrid, methods: Sequence[str]) -> Dict[str, np.ndarray]:
+    out = {}
+    for m in methods:
+        if pred.polygon is not None:
+            out[m] = np.asarray(pred.polygon)
+        else:
+            out[m] = mask_to_polygon(pred.prob, grid, method=m).polygon
+    return out
+
+
+def _agg(rows: List[Dict[str, Any]], key: str, group_of: Callable[[Dict[str, Any]], str]) -> Dict[str, Any]:
+    out = {}
+    for g in GROUPS:
+        vals = [r[key] for r in rows if (g == "overall" or group_of(r) == g) and key in r]
+        vals = [v for v in vals if math.isfinite(v)]
+        out[g] = {"mean": float(np.mean(vals)) if vals else float("nan"), "n": len(vals)}
+    return out
+
+
+def _median(vals: List[float]) -> float:
+    vals = [v for v in vals if math.isfinite(v)]
+    return float(np.median(vals)) if vals else float("nan")
+
+
+# ---- the evaluation --------------------------------------------------------------------------------
+
+
+def evaluate(
+    dataset,
+    psmnet: Predictor,
+    union: Optional[Predictor],
+    grid: TopDownGrid,
+    seed: int = 0,
+    sweep_levels: int = SWEEP_LEVELS,
+    batch_size: int = 4,
+    delta: bool = True,
+    progress: bool = True,
+) -> Dict[str, Any]:
+    """All tables as a JSON-ready dict (see module doc)."""
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0, collate_fn=collate_pairs)
+    pairs: List[Dict[str, Any]] = []
+    sweep: List[Dict[str, Any]] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(dataset), desc="eval", dynamic_ncols=True, file=sys.stderr)
+    index = 0
+    for batch in loader:
+        n = batch["anchor"].shape[0]
+        true = batch["pose_true"].double().numpy()
+        heights = [float(h) for h in batch["camera_height"]]
+        rows = [{"id": batch["id"][i], "overlap": float(batch["overlap"][i]), "covisibility": float(batch["covisibility"][i]),
+                 "camera_height_m": heights[i]} for i in range(n)]
+        for cond in ("gt", "noisy"):
+            if cond == "gt":
+                guesses = true.copy()
+            else:
+                guesses = np.stack([noisy_guess(true[i], heights[i], index + i, seed) for i in range(n)])
+            batch["pose_guess"] = torch.as_tensor(guesses, dtype=torch.float32)
+            for row_name, pred_fn, methods in (("psmnet", psmnet, METHODS), ("union", union, METHODS[:1])):
+                if pred_fn is None:
+                    continue
+                preds = pred_fn(batch)
+                for i, p in enumerate(preds):
+                    polys = polygons_of(p, grid, methods)
+                    for m, poly in polys.items():
+                        s = score(poly, batch, i, with_delta=delta and m == "mostly_manhattan")
+                        for k, v in s.items():
+                            rows[i][f"{row_name}/{cond}/{m}/{k}"] = v
+                    if row_name == "psmnet":
+                        h = heights[i] if math.isfinite(heights[i]) else DEFAULT_CAMERA_HEIGHT_M
+                        tg, rg = metrics.pose_errors(guesses[i], true[i])
+                        tr, rr = metrics.pose_errors(p.pose, true[i])
+                        rows[i].update({f"pose/{cond}/guess_t_m": tg * h, f"pose/{cond}/guess_r_deg": rg,
+                                        f"pose/{cond}/refined_t_m": tr * h, f"pose/{cond}/refined_r_deg": rr})
+        for level in range(sweep_levels):
+            guesses = np.stack([sweep_guess(true[i], heights[i], index + i, seed, level) for i in range(n)])
+            batch["pose_guess"] = torch.as_tensor(guesses, dtype=torch.float32)
+            for row_name, pred_fn in (("psmnet", psmnet), ("union", union)):
+                if pred_fn is None:
+                    continue
+                for i, p in enumerate(pred_fn(batch)):
+                    poly = polygons_of(p, grid, METHODS[:1])["mostly_manhattan"]
+                    sweep.append({"level": level, "row": row_name, "overlap": rows[i]["overlap"],
+                                  **score(poly, batch, i, with_delta=False)})
+        pairs.extend(rows)
+        index += n
+        if bar is not None:
+            bar.update(n)
+    if bar is not None:
+        bar.close()
+    return summarise(pairs, sweep, sweep_levels)
+
+
+def summarise(pairs: List[Dict[str, Any]], sweep: List[Dict[str, Any]], sweep_levels: int) -> Dict[str, Any]:
+    by_overlap = lambda r: overlap_group(r["overlap"])  # noqa: E731
+    by_covis = lambda r: overlap_group(r["covisibility"])  # noqa: E731
+    table1, covis, post = {}, {}, {}
+    for cond in ("gt", "noisy"):
+        for row in ("psmnet", "union"):
+            key = f"{row}/{cond}/mostly_manhattan"
+            if not any(f"{key}/iou" in r for r in pairs):
+                continue
+            table1[f"{row}/{cond}"] = {"iou": _agg(pairs, f"{key}/iou", by_overlap), "delta1": _agg(pairs, f"{key}/delta1", by_overlap)}
+            covis[f"{row}/{cond}"] = {"iou": _agg(pairs, f"{key}/iou", by_covis), "delta1": _agg(pairs, f"{key}/delta1", by_covis)}
+        for m in METHODS:
+            key = f"psmnet/{cond}/{m}/iou"
+            if any(key in r for r in pairs):
+                post[f"{cond}/{m}"] = _agg(pairs, key, by_overlap)
+    pose = {}
+    for cond in ("gt", "noisy"):
+        if any(f"pose/{cond}/guess_t_m" in r for r in pairs):
+            pose[cond] = {k: _median([r[f"pose/{cond}/{k}"] for r in pairs])
+                          for k in ("guess_t_m", "guess_r_deg", "refined_t_m", "refined_r_deg")}
+    sweep_out: Dict[str, Any] = {}
+    for row in ("psmnet", "union"):
+        rs = [s for s in sweep if s["row"] == row]
+        if not rs:
+            continue
+        sweep_out[row] = {g: [] for g in GROUPS}
+        for level in range(sweep_levels):
+            at = [s for s in rs if s["level"] == level]
+            for g in GROUPS:
+                vals = [s["iou"] for s in at if g == "overall" or overlap_group(s["overlap"]) == g]
+                sweep_out[row][g].append(float(np.mean(vals)) if vals else float("nan"))
+    counts = {g: sum(1 for r in pairs if g == "overall" or by_overlap(r) == g) for g in GROUPS}
+    return {"pairs": len(pairs), "counts": counts, "table1": table1, "covisibility_table": covis,
+            "postprocessing": post, "pose": pose, "sweep": {"levels_m_deg": [[0.1 * k, 4.0 * k] for k in range(sweep_levels)],
+                                                               **sweep_out}, "per_pair": pairs}
+
+
+# ---- writing ---------------------------------------------------------------------------------------
+
+
+def _pct(v: float) -> str:
+    return "-" if not math.isfinite(v) else f"{100.0 * v:.2f}"
+
+
+def _d(v: float) -> str:
+    return "-" if not math.isfinite(v) else f"{v:.3f}"
+
+
+ROW_NAMES = {"psmnet": "PSMNet", "union": "Single-view union"}
+COND_NAMES = {"gt": "true pose", "noisy": "noisy pose (U(0, 1 m), U(0, 40 deg))"}
+
+
+def to_markdown(res: Mapping[str, Any], title: str = "Evaluation") -> str:
+    c = res["counts"]
+    lines = [f"## {title}", "", f"{res['pairs']} pairs: " + ", ".join(f"{GROUP_TITLES[g]} {c[g]}" for g in GROUPS[1:]), ""]
+    for name, table, titles in (("Table 1 (stratified by spatial overlap)", res["table1"], GROUP_TITLES),
+                                ("Stratified by co-visibility", res["covisibility_table"],
+                                 {g: t.replace("Overlap", "Covis") for g, t in GROUP_TITLES.items()})):
+        if not table:
+            continue
+        lines += [f"### {name}", "", "| Pose | Method | " + " | ".join(f"{titles[g]} IoU % | {titles[g]} delta_1" for g in GROUPS) + " |",
+                  "|" + "---|" * (2 + 2 * len(GROUPS))]
+        for key, v in table.items():
+            row, cond = key.split("/")
+            cells = []
+            for g in GROUPS:
+                cells += [_pct(v["iou"][g]["mean"]), _d(v["delta1"][g]["mean"])]
+            lines.append(f"| {COND_NAMES[cond]} | {ROW_NAMES[row]} | " + " | ".join(cells) + " |")
+        lines.append("")
+    if res["pose"]:
+        lines += ["### Pose error (medians)", "", "| Input pose | guess t (m) | guess rot (deg) | refined t (m) | refined rot (deg) |",
+                  "|---|---|---|---|---|"]
+        for cond, v in res["pose"].items():
+            lines.append(f"| {COND_NAMES[cond]} | {v['guess_t_m']:.3f} | {v['guess_r_deg']:.2f} | {v['refined_t_m']:.3f} | {v['refined_r_deg']:.2f} |")
+        lines.append("")
+    if res["postprocessing"]:
+        lines += ["### Post-processing (PSMNet, 2D IoU %)", "", "| Input pose | Method | " + " | ".join(GROUP_TITLES[g] for g in GROUPS) + " |",
+                  "|---|---|" + "---|" * len(GROUPS)]
+        for key, v in res["postprocessing"].items():
+            cond, m = key.split("/")
+            lines.append(f"| {COND_NAMES[cond]} | {m.replace('_', ' ')} | " + " | ".join(_pct(v[g]["mean"]) for g in GROUPS) + " |")
+        lines.append("")
+    sw = res["sweep"]
+    if any(k in sw for k in ("psmnet", "union")):
+        lines += ["### Pose-noise sweep (2D IoU %, Mostly Manhattan)", "",
+                  "| Noise (m, deg) | " + " | ".join(f"{ROW_NAMES[r]} {GROUP_TITLES[g]}" for r in ("psmnet", "union") if r in sw for g in GROUPS) + " |",
+                  "|---|" + "---|" * sum(len(GROUPS) for r in ("psmnet", "union") if r in sw)]
+        for k, (tm, rd) in enumerate(sw["levels_m_deg"]):
+            cells = [_pct(sw[r][g][k]) for r in ("psmnet", "union") if r in sw for g in GROUPS]
+            lines.append(f"| {tm:.1f}, {rd:.0f} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_sweep(res: Mapping[str, Any], path: Path) -> None:
+    sw = res["sweep"]
+    xs = [k for k in range(len(sw["levels_m_deg"]))]
+    panels = []
+    for g in GROUPS:
+        series = [(ROW_NAMES[r], xs, [100.0 * v for v in sw[r][g]]) for r in ("psmnet", "union") if r in sw]
+        panels.append((f"{GROUP_TITLES[g]} ({res['counts'][g]} pairs)", series))
+    img = line_chart(panels, x_label="noise level k: k x (0.1 m, 4 deg)", y_labels=["2D IoU %"] * 4, size=(420, 320))
+    write_png(path, img)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_results(res: Mapping[str, Any], out: Path, title: str, meta: Mapping[str, Any]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    full = {"meta": dict(meta), **res}
+    _atomic_write(out / "results.json", json.dumps(full, indent=1, default=float))
+    md = to_markdown(res, title)
+    _atomic_write(out / "results.md", md + "\n" + "Settings: " + json.dumps(dict(meta)) + "\n")
+    if any(k in res["sweep"] for k in ("psmnet", "union")):
+        plot_sweep(res, out / "noise_sweep.png")
+
+
+# ---- CLI -------------------------------------------------------------------------------------------
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    p = argparse.ArgumentParser(prog="psmnet-eval", description="Evaluate PSMNet and the single-view union baseline.")
+    p.add_argument("--checkpoint", help="PSMNet checkpoint (default: the shipped psmnet_core/weights/psmnet_default.pt)")
+    p.add_argument("--single-view-checkpoint", help="single-view checkpoint (default: the shipped single_view_default.pt)")
+    p.add_argument("--data", required=True, help="synthetic set, ZInD tour(s), pair-file folder or pair cache")
+    p.add_argument("--zind-root", help="ZInD tours holding the panoramas of pair files (default: --data)")
+    p.add_argument("--split", help="ZInD official split (train/val/test) when --data holds many tours")
+    p.add_argument("--out", required=True, help="folder for results.md, results.json, noise_sweep.png")
+    p.add_argument("--max-pairs", type=int, default=0, help="evaluate only the first N pairs (0: all)")
+    p.add_argument("--sweep-levels", type=int, default=SWEEP_LEVELS, help="noise levels of the sweep (0 to skip)")
+    p.add_argument("--no-delta", action="store_true", help="skip delta_1 (faster)")
+    p.add_argument("--oracle", action="store_true", help="ground truth in place of both models (pipeline check)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0, help="seed of the noisy poses")
+    p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
+    p.add_argument("--title", help="heading of results.md")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    t0 = time.time()
+    try:
+        weights = Path(__file__).resolve().parent / "weights"
+        if args.oracle:
+            from .model import PSMNetConfig
+
+            cfg = PSMNetConfig()
+            psm: Predictor = oracle_psmnet
+            uni: Optional[Predictor] = oracle_union
+        else:
+            ck = args.checkpoint or str(weights / "psmnet_default.pt")
+            model = load_model(ck, args.device, single_view=False)
+            cfg = model.cfg
+            psm = PSMNetPredictor(model, args.device)
+            sv = args.single_view_checkpoint or str(weights / "single_view_default.pt")
+            uni = None
+            if sv and Path(sv).is_file() or args.single_view_checkpoint:
+                sv_model = load_model(sv, args.device, single_view=True)
+                if (sv_model.cfg.topdown_size, sv_model.cfg.topdown_fov_deg) != (cfg.topdown_size, cfg.topdown_fov_deg):
+                    raise ValueError("the single-view and PSMNet checkpoints use different top-down grids")
+                uni = SingleViewUnionPredictor(sv_model, args.device)
+            else:
+                log.warning("no single-view checkpoint (%s): the union baseline row is left out", sv)
+        kind = detect_kind(args.data)
+        spec: Dict[str, Any] = {"kind": kind, "path": args.data, "root": args.data}
+        if kind == "pair_files":
+            spec["zind_root"] = args.zind_root or args.data
+        if args.split:
+            spec["split"] = args.split
+        ds = build_dataset(spec, cfg.equi_height, cfg.grid, augment=None)
+        if args.max_pairs:
+            ds = Subset(ds, range(min(args.max_pairs, len(ds))))
+    except (FileNotFoundError, ValueError, TypeError, RuntimeError) as exc:
+        print(f"psmnet-eval: {exc}", file=sys.stderr)
+        return 2
+    res = evaluate(ds, psm, uni, cfg.grid, seed=args.seed, sweep_levels=args.sweep_levels,
+                   batch_size=args.batch_size, delta=not args.no_delta)
+    meta = {"data": str(args.data), "kind": kind, "pairs": res["pairs"], "oracle": bool(args.oracle),
+            "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
+            "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
+            "seed": args.seed, "seconds": round(time.time() - t0, 1)}
+    write_results(res, Path(args.out), args.title or f"Evaluation on {Path(args.data).name}", meta)
+    print(to_markdown(res, args.title or f"Evaluation on {Path(args.data).name}"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
