@@ -533,8 +533,9 @@ def mask_to_polygon(
 ) -> PolygonResult:
     """Layout polygon of the largest floor region of a top-down mask or probability map.
 
-    mask_or_prob: (S, S) bool mask or float probability (pixels > threshold are floor;
-                  NaN counts as not floor), S = grid.size, CONVENTIONS section 5 pixels.
+    mask_or_prob: (S, S) bool mask (used as given) or numeric map whose pixels > threshold
+                  are floor (NaN counts as not floor; a 0/255 mask wants threshold 127),
+                  S = grid.size, CONVENTIONS section 5 pixels; (1, S, S) and (S, S, 1) accepted.
     grid:         the top-down view the mask lives in (pixel <-> floor conversion).
     method:       "mostly_manhattan" (the paper's) or "douglas_peucker" (AtlantaNet's).
     gamma_deg:    Manhattan snapping threshold (mostly_manhattan only).
