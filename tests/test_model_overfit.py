@@ -1,10 +1,20 @@
 """A small PSMNet overfits two synthetic pairs on the CPU: top-down IoU > 0.9 and the pose error shrinks."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from psmnet_core.model import PSMNet, PSMNetConfig, psmnet_loss
 from test_model_box_room import box_pair
+
+
+@pytest.fixture(autouse=True)
+def _single_thread():
+    """One torch thread: on a shared, loaded CPU two spinning threads run these small models many times slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def _evaluate(model, batch):

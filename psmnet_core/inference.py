@@ -1,0 +1,245 @@
+"""Inference API: a trained PSMNet turned into refined poses and joint layouts in metres.
+
+    est = PSMNetEstimator()                       # the shipped default checkpoint, on the CPU
+    result = est.estimate(anchor_rgb, secondary_rgb, (x, y, yaw), camera_height=1.6)
+    result.pose, result.covariance, result.layout  # metres / radians, anchor frame (CONVENTIONS 3-4)
+
+Panoramas are RGB uint8 (H, W, 3) with W = 2H of any size; they are resized to
+the model's input size with ``cv2.INTER_AREA``. The model works in camera-height
+units; poses, covariances and polygons are converted to metres here.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+
+import cv2
+import numpy as np
+import torch
+
+from .checkpoint import Checkpoint, build_model_from_checkpoint, load_checkpoint
+from .estimate import PairEstimate
+from .geometry.equirect import check_equirect_shape
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
+POLYGON_METHODS = ("mostly_manhattan", "douglas_peucker")
+
+
+def resolve_device(device: Union[str, torch.device]) -> torch.device:
+    """``cpu``, ``cuda`` or ``cuda:N``; CUDA falls back to the CPU with a warning when unavailable."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"unknown device {device!r} (expected 'cpu', 'cuda' or 'cuda:N')") from exc
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            warnings.warn(f"device {device!r} requested but CUDA is not available; running on the CPU", RuntimeWarning, stacklevel=3)
+            return torch.device("cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) present")
+    elif dev.type != "cpu":
+        raise ValueError(f"unsupported device {device!r} (expected 'cpu', 'cuda' or 'cuda:N')")
+    return dev
+
+
+def _mask_to_polygon():
+    """The post-processing function, imported lazily so the model side does not need it to load."""
+    try:
+        from .postprocess import mask_to_polygon
+    except ImportError as exc:  # pragma: no cover - only while the module is absent
+        raise RuntimeError(
+            "layout extraction needs psmnet_core.postprocess.mask_to_polygon, which could not be imported: " f"{exc}"
+        ) from exc
+    return mask_to_polygon
+
+
+def validate_pose(pose_guess: Any, camera_height: Any) -> Tuple[np.ndarray, float]:
+    """A finite (3,) pose (x, y metres, yaw radians) and a finite positive camera height, or ValueError."""
+    try:
+        pose = np.asarray(pose_guess, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"pose_guess must be three numbers (x, y, yaw), got {pose_guess!r}") from exc
+    if pose.shape != (3,):
+        raise ValueError(f"pose_guess must be three numbers (x, y, yaw), got {pose.size}")
+    if not np.isfinite(pose).all():
+        raise ValueError(f"pose_guess must be finite, got {pose.tolist()}")
+    try:
+        h = float(camera_height)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"camera_height must be a number of metres, got {camera_height!r}") from exc
+    if not math.isfinite(h) or h <= 0:
+        raise ValueError(f"camera_height must be a finite positive number of metres, got {camera_height!r}")
+    return pose, h
+
+
+def prepare_panorama(image: Any, height: int, what: str = "panorama") -> torch.Tensor:
+    """RGB uint8 (H, 2H, 3) -> float tensor (3, height, 2 height) in [0, 1] (INTER_AREA resize)."""
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"{what} must be a numpy array (H, W, 3) uint8, got {type(image).__name__}")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"{what} must have shape (H, W, 3), got {image.shape}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"{what} must be uint8 RGB, got dtype {image.dtype}")
+    check_equirect_shape(image.shape[1], image.shape[0], what)
+    if image.shape[0] != height:
+        image = cv2.resize(image, (2 * height, height), interpolation=cv2.INTER_AREA)
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+
+
+@dataclass
+class PreparedPair:
+    """A validated, resized pair ready for the network; poses in camera-height units."""
+
+    anchor: torch.Tensor
+    secondary: torch.Tensor
+    pose_units: np.ndarray
+    camera_height: float
+    preprocess_ms: float
+
+
+class PSMNetEstimator:
+    """Loads a PSMNet checkpoint onto a device and estimates pairs (single or batched).
+
+    checkpoint:   path or :class:`Checkpoint`; None = the shipped default
+                  ``psmnet_core/weights/psmnet_default.pt``. ``model`` passes a PSMNet directly.
+    device:       "cpu", "cuda", "cuda:N" (CUDA falls back to the CPU with a warning).
+    manhattan_threshold_deg, mask_threshold, polygon_method: post-processing options.
+    num_threads:  calls ``torch.set_num_threads`` when given (otherwise the caller's setting stands).
+    """
+
+    def __init__(
+        self,
+        checkpoint: Union[str, os.PathLike, Checkpoint, None] = None,
+        device: Union[str, torch.device] = "cpu",
+        manhattan_threshold_deg: float = 10.0,
+        mask_threshold: float = 0.5,
+        polygon_method: str = "mostly_manhattan",
+        num_threads: Optional[int] = None,
+        model: Optional[torch.nn.Module] = None,
+    ) -> None:
+        if polygon_method not in POLYGON_METHODS:
+            raise ValueError(f"polygon_method must be one of {POLYGON_METHODS}, got {polygon_method!r}")
+        if not 0.0 < mask_threshold < 1.0:
+            raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
+        if num_threads is not None:
+            torch.set_num_threads(int(num_threads))
+        self.device = resolve_device(device)
+        self.metadata: dict = {}
+        if model is None:
+            if checkpoint is None:
+                if not DEFAULT_CHECKPOINT.is_file():
+                    raise FileNotFoundError(
+                        f"the default PSMNet checkpoint {DEFAULT_CHECKPOINT} does not exist yet; train one with "
+                        "`psmnet-train --config CONFIG.yaml` (it writes the checkpoint) or pass checkpoint=PATH"
+                    )
+                checkpoint = DEFAULT_CHECKPOINT
+            ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+            self.metadata = dict(ckpt.metadata)
+            self.checkpoint_path = ckpt.path
+            model = build_model_from_checkpoint(ckpt)
+        else:
+            self.checkpoint_path = None
+        self.model = model.to(self.device).eval()
+        self.cfg = self.model.cfg
+        if self.cfg.single_view:
+            raise ValueError("this checkpoint holds a single-view model; PSMNetEstimator needs a two-view PSMNet")
+        self.grid = self.cfg.grid
+        self.manhattan_threshold_deg = float(manhattan_threshold_deg)
+        self.mask_threshold = float(mask_threshold)
+        self.polygon_method = polygon_method
+
+    # ------------------------------------------------------------------------------------------
+    def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:
+        """Validate and resize one pair (ValueError naming the problem)."""
+        t0 = time.perf_counter()
+        pose, h = validate_pose(pose_guess, camera_height)
+        a = prepare_panorama(anchor_rgb, self.cfg.equi_height, "anchor image")
+        b = prepare_panorama(secondary_rgb, self.cfg.equi_height, "secondary image")
+        units = np.array([pose[0] / h, pose[1] / h, pose[2]])
+        return PreparedPair(a, b, units, h, (time.perf_counter() - t0) * 1e3)
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def run_prepared(self, pairs: Sequence[PreparedPair]) -> List[PairEstimate]:
+        """Run the network once on a batch of prepared pairs, then post-process each."""
+        if not pairs:
+            return []
+        mask_to_polygon = _mask_to_polygon()
+        self._sync()
+        t0 = time.perf_counter()
+        a = torch.stack([p.anchor for p in pairs]).to(self.device)
+        b = torch.stack([p.secondary for p in pairs]).to(self.device)
+        guess = torch.as_tensor(np.stack([p.pose_units for p in pairs]), dtype=torch.float32, device=self.device)
+        with torch.inference_mode():
+            out = self.model(a, b, guess)
+            prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
+            pose = out["pose"].double().cpu().numpy()
+            scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
+        self._sync()
+        model_ms = (time.perf_counter() - t0) * 1e3 / len(pairs)
+        results = []
+        for k, p in enumerate(pairs):
+            t1 = time.perf_counter()
+            h = p.camera_height
+            poly = mask_to_polygon(
+                prob[k], self.grid, self.polygon_method, threshold=self.mask_threshold, gamma_deg=self.manhattan_threshold_deg
+            )
+            layout = np.asarray(poly.polygon, dtype=np.float64).reshape(-1, 2) * h
+            # Laplace(b) has variance 2 b^2; x and y scales are in camera heights
+            var = 2.0 * scale[k] ** 2 * np.array([h * h, h * h, 1.0])
+            post_ms = (time.perf_counter() - t1) * 1e3
+            timing = {
+                "preprocess_ms": p.preprocess_ms,
+                "model_ms": model_ms,
+                "postprocess_ms": post_ms,
+                "total_ms": p.preprocess_ms + model_ms + post_ms,
+            }
+            if len(pairs) > 1:
+                timing["batch_size"] = float(len(pairs))
+            results.append(
+                PairEstimate(
+                    pose=np.array([pose[k, 0] * h, pose[k, 1] * h, pose[k, 2]]),
+                    covariance=np.diag(var),
+                    layout=layout,
+                    topdown_prob=prob[k],
+                    timing_ms=timing,
+                    layout_error=None if len(layout) >= 3 else (poly.reason or "no layout polygon found"),
+                    camera_height=h,
+                )
+            )
+        return results
+
+    # ------------------------------------------------------------------------------------------
+    def estimate(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PairEstimate:
+        """Refined pose (metres, radians), its covariance and the joint layout (metres) of one pair."""
+        return self.run_prepared([self.prepare(anchor_rgb, secondary_rgb, pose_guess, camera_height)])[0]
+
+    def estimate_batch(self, pairs: Iterable[Union[Mapping[str, Any], Sequence[Any]]]) -> List[PairEstimate]:
+        """Estimate several pairs with one network run.
+
+        Each item is a dict (``anchor_rgb``, ``secondary_rgb``, ``pose_guess``,
+        ``camera_height``) or a tuple in that order. A bad item raises ValueError
+        naming its index.
+        """
+        prepared = []
+        for i, item in enumerate(pairs):
+            try:
+                if isinstance(item, Mapping):
+                    args = (item["anchor_rgb"], item["secondary_rgb"], item["pose_guess"], item["camera_height"])
+                else:
+                    args = tuple(item)
+                    if len(args) != 4:
+                        raise ValueError(f"expected (anchor_rgb, secondary_rgb, pose_guess, camera_height), got {len(args)} items")
+                prepared.append(self.prepare(*args))
+            except KeyError as exc:
+                raise ValueError(f"pair {i}: missing field {exc.args[0]!r}") from exc
+            except ValueError as exc:
+                raise ValueError(f"pair {i}: {exc}") from exc
+        return self.run_prepared(prepared)
