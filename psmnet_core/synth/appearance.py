@@ -35,6 +35,14 @@ class Atlas:
     object_tile_m: float
     wall_color: np.ndarray
 
+    def mips(self, name: str) -> list:
+        """Pyramid of the floor, ceiling or walls image (built once)."""
+        cache = self.__dict__.setdefault("_mips", {})
+        if name not in cache:
+            from .render import mip_levels
+            cache[name] = mip_levels(getattr(self, name))
+        return cache[name]
+
 
 def _wall_frames(scene: Scene):
     w = scene.walls
@@ -89,16 +97,17 @@ def _paint_rect(img: np.ndarray, c0: float, c1: float, r0: float, r1: float, val
 
 
 def _window_view(rng, hpx: int, wpx: int, radiance: float) -> np.ndarray:
-    """Bright outdoor view: sky gradient, dark foliage blobs low in the frame."""
+    """Bright outdoor view, mostly blown out: sky above, soft darker foliage or houses low in the frame."""
     y = np.linspace(0, 1, hpx, dtype=np.float32)[:, None, None]
-    sky = np.array([0.75, 0.85, 1.0], np.float32) * (1.0 - 0.3 * y) + 0.3
+    sky = np.array([0.92, 0.96, 1.0], np.float32) * (1.0 - 0.25 * y) + 0.1
     img = np.broadcast_to(sky, (hpx, wpx, 3)).copy() * radiance
-    if hpx > 3 and wpx > 3:
-        fol = tx.value_noise(rng, (hpx, wpx), (max(hpx / 4, 1), max(wpx / 5, 1)))
-        thresh = 0.75 - 0.6 * y[..., 0] * rng.uniform(0.3, 1.2)
-        m = fol > thresh
-        green = np.array([0.25, 0.35, 0.15], np.float32) * radiance * rng.uniform(0.15, 0.5)
-        img[m] = green
+    if hpx > 3 and wpx > 3 and rng.random() < 0.8:
+        fol = tx.fbm(rng, (hpx, wpx), max(min(hpx, wpx) / 6, 1.5), 3)
+        level = rng.uniform(0.25, 0.8)  # how high the outdoor clutter reaches
+        m = np.clip((fol - (1.0 - y[..., 0]) / level * 0.6) * 4.0, 0, 1)[..., None]
+        tint = np.array([0.55, 0.62, 0.45], np.float32) if rng.random() < 0.7 else np.array([0.6, 0.58, 0.55], np.float32)
+        dark = tint * radiance * rng.uniform(0.12, 0.35)
+        img = img * (1 - m) + dark * m
     return img
 
 
@@ -169,7 +178,7 @@ def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, t
             _paint_rect(walls, c0, c1, r0, r1, (wall_color * 0.97 + 0.03).astype(np.float32))
 
 
-def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: float = 0.45) -> Atlas:
+def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: float = 0.35) -> Atlas:
     """Materials, decoration and baked light of ``scene`` at ``texel`` metres per texel."""
     poly = scene.polygon
     hc = scene.ceiling_height
@@ -190,7 +199,7 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     wsum = int(math.ceil((offsets[-1] + lens[-1] + gap) / texel))
     hz = int(math.ceil(hc / texel)) + 1
     wall_color = tx.wall_paint_color(rng)
-    walls = tx.wall_surface(rng, (hz, wsum), texel, wall_color, wallpaper=rng.random() < 0.12)
+    walls = tx.wall_surface(rng, (hz, wsum), texel, wall_color, wallpaper=rng.random() < 0.07)
     offs_px = offsets / texel
     if rng.random() < 0.2:  # one accent wall
         k = int(rng.integers(len(lens)))
@@ -211,7 +220,8 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
         cx, cy = poly.representative_point().coords[0]
         rw, rh = rng.uniform(1.2, 3.0), rng.uniform(0.8, 2.2)
         i0, j0 = int((cx - rw / 2 - x0) / texel), int((cy - rh / 2 - y0) / texel)
-        rug = tx.carpet(rng, (int(rh / texel), int(rw / texel)), texel) * rng.uniform(0.3, 1.3, 3).astype(np.float32)
+        tint = (rng.uniform(0.5, 1.2) * rng.uniform(0.85, 1.15, 3)).astype(np.float32)
+        rug = tx.carpet(rng, (int(rh / texel), int(rw / texel)), texel) * tint
         _paint_rect(floor, i0, i0 + rug.shape[1], j0, j0 + rug.shape[0], rug.clip(0, 1))
 
     # ---- light
@@ -249,7 +259,7 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     light_floor = (ambient + e_floor).astype(np.float32)
     lf_full = cv2.resize(light_floor, (nx, ny), interpolation=cv2.INTER_LINEAR)
     floor = floor * cv2.resize((light_floor * ao_floor).astype(np.float32), (nx, ny), interpolation=cv2.INTER_LINEAR)[..., None]
-    ceiling = ceiling * cv2.resize(((ambient * 0.9 + 0.6 * e_ceil) * ao_ceil).astype(np.float32), (nx, ny),
+    ceiling = ceiling * cv2.resize(((ambient * 1.25 + 0.8 * e_ceil) * ao_ceil).astype(np.float32), (nx, ny),
                                    interpolation=cv2.INTER_LINEAR)[..., None]
     # sun patches through a window
     if rng.random() < sun_prob:
@@ -273,7 +283,7 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
                         pp = np.round((np.asarray(g.exterior.coords) - [x0, y0]) / texel * 16).astype(np.int32)
                         cv2.fillPoly(m, [pp], 1.0, lineType=cv2.LINE_AA, shift=4)
                 m = cv2.GaussianBlur(m, (0, 0), max(0.01 / texel, 0.5))
-                sun = rng.uniform(2.0, 5.0) * ambient
+                sun = rng.uniform(0.8, 2.5) * ambient
                 floor = floor + (floor / np.maximum(lf_full[..., None], 1e-3)) * m[..., None] * sun
     # ceiling fixtures (emissive)
     for lx, ly in scene.lights:

@@ -33,7 +33,7 @@ class SynthConfig:
     camera_mount: bool = True  # dark tripod blob at the bottom of the image
     jpeg_quality_range: Tuple[int, int] = (55, 95)
     noise_sigma_range: Tuple[float, float] = (0.002, 0.02)
-    sun_prob: float = 0.45
+    sun_prob: float = 0.35
     texel_m: Optional[float] = None  # texture resolution; None picks it from the image width
 
     def __post_init__(self) -> None:

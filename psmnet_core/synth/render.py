@@ -130,6 +130,35 @@ def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int = cv2.BO
     return out.reshape(rows * cols, ch)[:n]
 
 
+_MAX_LEVELS = 6
+
+
+def mip_levels(img: np.ndarray) -> list:
+    """Image pyramid (level k halves level k - 1) for distance-aware texture filtering."""
+    levels = [img]
+    while len(levels) < _MAX_LEVELS and min(levels[-1].shape[:2]) >= 8:
+        h, w = levels[-1].shape[:2]
+        levels.append(cv2.resize(levels[-1], ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA))
+    return levels
+
+
+def _sample_mip(levels: list, mx: np.ndarray, my: np.ndarray, footprint_texels: np.ndarray) -> np.ndarray:
+    """Trilinear lookup: blend the two pyramid levels that bracket each pixel's footprint (in level-0 texels)."""
+    lvl = np.clip(np.log2(np.maximum(footprint_texels, 1e-6)), 0, len(levels) - 1 - 1e-6)
+    l0 = np.floor(lvl).astype(np.int64)
+    frac = (lvl - l0).astype(np.float32)[:, None]
+    out = np.empty((len(mx), levels[0].shape[2]), np.float32)
+    for k in np.unique(l0):
+        sel = l0 == k
+        a = _remap(levels[k], (mx[sel] + 0.5) / 2 ** k - 0.5, (my[sel] + 0.5) / 2 ** k - 0.5)
+        if k + 1 < len(levels):
+            b = _remap(levels[k + 1], (mx[sel] + 0.5) / 2 ** (k + 1) - 0.5, (my[sel] + 0.5) / 2 ** (k + 1) - 0.5)
+            out[sel] = a + (b - a) * frac[sel]
+        else:
+            out[sel] = a
+    return out
+
+
 def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_dir: np.ndarray):
     """Trace and shade one camera: (linear radiance (H, W, 3) float32, trace)."""
     tr = trace(scene, pose, width)
@@ -142,11 +171,15 @@ def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_
     dx = np.broadcast_to(np.cos(tr.azimuth)[None, :], (hgt, wdt))
     dy = np.broadcast_to(np.sin(tr.azimuth)[None, :], (hgt, wdt))
     surf = tr.surface
-    for sid, img in ((FLOOR, atlas.floor), (CEILING, atlas.ceiling)):
+    alpha = np.pi / hgt  # angular size of a pixel
+    for sid, levels, dz in ((FLOOR, atlas.mips("floor"), hc), (CEILING, atlas.mips("ceiling"), ceil - hc)):
         jj, ii = np.nonzero(surf == sid)
         d = tr.distance[jj, ii]
         px, py = cx + d * dx[jj, ii], cy + d * dy[jj, ii]
-        out[jj, ii] = _remap(img, (px - x0) / t - 0.5, (py - y0) / t - 0.5)
+        # footprint on a horizontal plane: radial R^2 a / dz, tangential d a (geometric mean)
+        r2 = d * d + dz * dz
+        fp = alpha * np.sqrt(r2 / dz * np.maximum(d, 1e-3)) / t
+        out[jj, ii] = _sample_mip(levels, (px - x0) / t - 0.5, (py - y0) / t - 0.5, fp)
     jj, ii = np.nonzero(surf == WALL)
     if len(jj):
         d = tr.distance[jj, ii]
@@ -157,7 +190,11 @@ def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_
         ln = np.linalg.norm(seg, axis=1)
         s = ((px - w[:, 0]) * seg[:, 0] + (py - w[:, 1]) * seg[:, 1]) / ln
         z = hc + d * tr.tan_eps[jj]
-        out[jj, ii] = _remap(atlas.walls, (s + atlas.wall_offset[k]) / t - 0.5, (ceil - z) / t - 0.5)
+        zrel = z - hc
+        cos_inc = np.abs((dx[jj, ii] * seg[:, 1] - dy[jj, ii] * seg[:, 0]) / ln)  # horizontal incidence
+        rng_ = np.sqrt(d * d + zrel * zrel)
+        fp = alpha * rng_ / np.sqrt(np.maximum(cos_inc, 0.05) * np.maximum(d / rng_, 0.05)) / t
+        out[jj, ii] = _sample_mip(atlas.mips("walls"), (s + atlas.wall_offset[k]) / t - 0.5, (ceil - z) / t - 0.5, fp)
     jj, ii = np.nonzero(surf == OBJECT)
     if len(jj):
         pr = scene.prisms
