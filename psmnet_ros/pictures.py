@@ -23,8 +23,11 @@ def _xyyaw(d: Dict[str, float]) -> np.ndarray:
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
     out = img.copy()
-    cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    scale = max(0.4, img.shape[1] / 1000.0)  # readable at any panorama size
+    org = (int(8 * scale), int(26 * scale))
+    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.7 * scale, (0, 0, 0), max(2, int(4 * scale)), cv2.LINE_AA)
+    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.7 * scale, (255, 255, 255), max(1, int(1.5 * scale)),
+                cv2.LINE_AA)
     return out
 
 
@@ -57,8 +60,7 @@ def compose_pair_picture(path: Path, rec: Any, anchor_msg: Any, secondary_msg: A
     layers: List[Tuple[str, np.ndarray, Tuple[int, int, int]]] = []
     if gt_layout is not None:
         layers.append(("truth", gt_layout, TRUTH_RGB))
-    if len(layout) >= 3:
-        layers.append(("estimate", layout, ESTIMATE_RGB))
+    layers.append(("estimate", layout, ESTIMATE_RGB))  # an empty one is listed as "(none)"
     cameras = [("A", np.zeros(3))]
     if rec.guess is not None:
         cameras.append(("guess", np.asarray(rec.guess, dtype=np.float64)))

@@ -162,3 +162,42 @@ def test_replay_the_example_bag(tmp_path, storage):
     _check_output_bag(tmp_path / "out", n, ["/anchor/image/compressed", "/secondary/image/compressed", "/pose_guess"],
                       [[p["pose_guess"][k] for k in ("x", "y", "yaw")] for p in truth["pairs"]],
                       camera_height=truth["camera_height"])
+
+
+@pytest.mark.skipif(not EXAMPLE_BAG.is_dir(), reason="example bag not built")
+def test_demo_replay_summary_against_the_ground_truth(tmp_path, monkeypatch, capsys):
+    """The demo's table and summary: a double that returns the truth for some pairs scores IoU 1 and no error."""
+    from psmnet_ros import demo_replay
+
+    truth = json.loads((EXAMPLE_BAG / "ground_truth.json").read_text())
+    by_guess = {round(p["pose_guess"]["x"], 6): p for p in truth["pairs"]}
+
+    class Oracle:
+        """Returns the true pose and layout for even pairs, the guess and a shifted layout for odd ones."""
+
+        def estimate(self, anchor, secondary, guess, camera_height):
+            p = by_guess[round(float(guess[0]), 6)]
+            layout = np.asarray(p["joint_layout"])
+            pose = [p["pose_true"][k] for k in ("x", "y", "yaw")]
+            if p["index"] % 2:
+                pose, layout = np.asarray(guess), layout + [100.0, 0.0]
+            return PairEstimate(pose=np.asarray(pose), covariance=np.eye(3), layout=layout,
+                                topdown_prob=np.zeros((2, 2)))
+
+    monkeypatch.setattr("psmnet_ros.estimator_factory.default_estimator_factory", lambda *a: Oracle())
+    out = tmp_path / "demo"
+    assert demo_replay.main(["--out", str(out), "--no-pictures"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    rows = summary["pairs"]
+    assert len(rows) == len(truth["pairs"])
+    for row, p in zip(rows, truth["pairs"]):
+        if p["index"] % 2:
+            assert row["iou"] == 0.0 and row["refined_error"] == row["guess_error"]
+        else:
+            assert row["iou"] == pytest.approx(1.0, abs=1e-6) and row["refined_error"]["m"] < 1e-9
+            assert row["layout_area_m2"] == pytest.approx(row["true_area_m2"])
+    assert summary["aggregate"]["refined_closer"] == sum(1 for p in truth["pairs"] if p["index"] % 2 == 0)
+    text = capsys.readouterr().out
+    assert "mean IoU" in text and rows[0]["id"] in text
+    # a second run replaces the demo's own output bag
+    assert demo_replay.main(["--out", str(out), "--no-pictures"]) == 0
