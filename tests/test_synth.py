@@ -138,11 +138,16 @@ def test_some_rooms_are_not_manhattan():
     assert 0.08 <= np.mean(angled) <= 0.35
 
 
+def _band(img: np.ndarray) -> np.ndarray:
+    import cv2
+    return cv2.GaussianBlur(img, (0, 0), 0.7) - cv2.GaussianBlur(img, (0, 0), 4.0)
+
+
 def test_cp2_of_secondary_matches_anchor_e2p_with_true_pose():
     """The rendered pair is geometrically consistent: B warped by the true pose lines up with A on the floor."""
     grid = TopDownGrid(128, 150.0)
     scores = []
-    for seed in (31, 32, 34):
+    for seed in (31, 32, 34, 35):
         p = make_pair(seed, 512)
         h = p.camera_height
 
@@ -164,8 +169,9 @@ def test_cp2_of_secondary_matches_anchor_e2p_with_true_pose():
             pb = pose2d.apply_inverse(pose_t[0].double().numpy(), pts.reshape(-1, 2)).reshape(pts.shape)
             far_b = np.linalg.norm(pb, axis=-1) > math.tan(math.radians(13))
             ok = (a_ok & b_ok).numpy() & far_a & far_b
-            x = a_td[0].mean(0).numpy()[ok]
-            y = b_td[0].mean(0).numpy()[ok]
+            # band-pass both views so that texture, not the smooth light falloff, decides the match
+            x = _band(a_td[0].mean(0).numpy())[ok]
+            y = _band(b_td[0].mean(0).numpy())[ok]
             x, y = x - x.mean(), y - y.mean()
             return float((x * y).sum() / math.sqrt((x * x).sum() * (y * y).sum() + 1e-12)), int(ok.sum())
 
@@ -176,4 +182,4 @@ def test_cp2_of_secondary_matches_anchor_e2p_with_true_pose():
         scores.append((true_ncc, bad_ncc))
     print("ncc true vs perturbed", scores)
     for true_ncc, bad_ncc in scores:
-        assert true_ncc > 0.6 and true_ncc > bad_ncc + 0.1, scores
+        assert true_ncc > 0.3 and true_ncc > bad_ncc + 0.15, scores
