@@ -47,10 +47,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default=os.path.join("docs", "img", "synth_contact_sheet.png"))
     ap.add_argument("--seeds", type=int, nargs="*", default=DEFAULT_SEEDS)
-    ap.add_argument("--width", type=int, default=640, help="panorama width in the sheet")
+    ap.add_argument("--width", type=int, default=560, help="panorama width in the sheet")
+    ap.add_argument("--max-mb", type=float, default=1.45, help="size budget of the PNG")
     args = ap.parse_args()
     sheet = np.vstack([row(s, args.width) for s in args.seeds])
-    viz.write_png(args.out, sheet)
+    # keep the PNG small: drop low bits (sensor noise) until it fits the size budget
+    for mask in (0xFF, 0xFC, 0xF8, 0xF0):
+        small = sheet & np.uint8(mask)
+        ok, buf = cv2.imencode(".png", small)
+        if ok and len(buf) < args.max_mb * 1e6:
+            break
+    viz.write_png(args.out, small)
     print(f"wrote {args.out} ({sheet.shape[1]}x{sheet.shape[0]}, {os.path.getsize(args.out) / 1e6:.2f} MB)")
 
 
