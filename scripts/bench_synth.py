@@ -34,13 +34,15 @@ def main() -> None:
         t.append(time.perf_counter() - t0)
     print(f"ground truth only      : median {statistics.median(t) * 1000:7.1f} ms/pair over {len(t)} seeds")
     for width in (512, 1024):
-        t = []
+        t, c = [], []
         for s in range(args.runs):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             make_pair(1000 + s, width)
             t.append(time.perf_counter() - t0)
-        print(f"{width // 2:4d}x{width:<4d} pair (render): median {statistics.median(t) * 1000:7.1f} ms/pair "
-              f"(min {min(t) * 1000:.1f}, max {max(t) * 1000:.1f}) over {args.runs} seeds, one core")
+            c.append(time.process_time() - c0)
+        print(f"{width // 2:4d}x{width:<4d} pair (render): median {statistics.median(t) * 1000:7.1f} ms/pair wall, "
+              f"{statistics.median(c) * 1000:7.1f} ms CPU (wall min {min(t) * 1000:.1f}, max {max(t) * 1000:.1f}) "
+              f"over {args.runs} seeds, one core")
 
 
 if __name__ == "__main__":

@@ -19,11 +19,12 @@ def _mount(rng: np.random.Generator, img: np.ndarray) -> None:
     wave = (rng.uniform(0.5, 2.0) * np.sin(2 * math.pi * cols / w * rng.integers(1, 4) + rng.uniform(0, 6.3))
             + rng.uniform(0.2, 0.8) * np.sin(2 * math.pi * cols / w * rng.integers(4, 9) + rng.uniform(0, 6.3)))
     top = base - wave * h / 180.0
-    rows = np.arange(h)[:, None]
-    edge = np.clip((rows - top[None, :]) / max(h / 200.0, 0.7), 0, 1)[..., None]
-    col = np.array([0.05, 0.05, 0.07], np.float32) * rng.uniform(0.5, 2.0)
-    shade = col * (0.7 + 0.6 * rng.random((h, 1, 1), dtype=np.float32) * 0.3)
-    img[:] = img * (1 - edge) + shade * edge
+    r0 = max(int(np.floor(top.min())) - 2, 0)  # only the bottom rows change
+    rows = np.arange(r0, h, dtype=np.float32)[:, None]
+    edge = np.clip((rows - top[None, :].astype(np.float32)) / max(h / 200.0, 0.7), 0, 1)[..., None]
+    col = np.array([0.05, 0.05, 0.07], np.float32) * np.float32(rng.uniform(0.5, 2.0))
+    shade = col * (0.7 + 0.18 * rng.random((h - r0, 1, 1), dtype=np.float32))
+    img[r0:] = img[r0:] * (1 - edge) + shade * edge
 
 
 def develop(linear: np.ndarray, rng: np.random.Generator, cfg: SynthConfig, exposure_bias: float,
@@ -34,23 +35,26 @@ def develop(linear: np.ndarray, rng: np.random.Generator, cfg: SynthConfig, expo
     lum = img.mean(-1)
     # auto exposure on the clipped mean, as the camera would meter it
     target = 0.42 * exposure_bias
-    img = img * (target / max(float(np.clip(lum, 0, 2.0).mean()), 1e-4))
-    img = img * white_balance[None, None, :].astype(np.float32)
+    img = img * (np.float32(target / max(float(np.clip(lum, 0, 2.0).mean()), 1e-4))
+                 * white_balance[None, None, :].astype(np.float32))
     # glare: bright windows and lamps bloom into their surroundings
     bright = np.clip(img - 1.0, 0, 6.0)
     if bright.max() > 0:
         sig = h / rng.uniform(35, 80)
-        img = img + rng.uniform(0.15, 0.4) * cv2.GaussianBlur(bright, (0, 0), sig)
-        img = img + 0.5 * cv2.GaussianBlur(bright, (0, 0), sig / 6)
+        # the wide halo is smooth: blur it at a quarter of the resolution
+        small = cv2.resize(bright, (max(w // 4, 1), max(h // 4, 1)), interpolation=cv2.INTER_AREA)
+        halo = cv2.resize(cv2.GaussianBlur(small, (0, 0), sig / 4), (w, h), interpolation=cv2.INTER_LINEAR)
+        img = img + np.float32(rng.uniform(0.15, 0.4)) * halo
+        img = img + np.float32(0.5) * cv2.GaussianBlur(bright, (0, 0), sig / 6)
     # soft-shoulder tone curve then display gamma
-    img = img / (1.0 + 0.18 * img)
-    img = np.clip(img * 1.18, 0, 1) ** (1 / 2.2)
+    img = img / (1.0 + np.float32(0.18) * img)
+    img = np.clip(img * np.float32(1.18), 0, 1) ** np.float32(1 / 2.2)
     if cfg.camera_mount:
         _mount(rng, img)
     img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.35, 0.8))
     if cfg.photometric:
         sigma = rng.uniform(*cfg.noise_sigma_range)
-        img = img + rng.normal(0, sigma, img.shape).astype(np.float32) * (0.5 + img)
+        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(sigma) * (0.5 + img)
     out = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     if cfg.photometric:
         q = int(rng.integers(cfg.jpeg_quality_range[0], cfg.jpeg_quality_range[1] + 1))
