@@ -304,18 +304,22 @@ def test_estimator_failure_does_not_stop_the_node(ros_context):
 
 def test_busy_estimator_drops_older_pending_pairs(ros_context):
     gate = threading.Event()
+    started = threading.Event()
 
     class Slow(GuessPlusDelta):
         def estimate(self, *args):
+            started.set()
             gate.wait(10.0)
             return super().estimate(*args)
 
     rig = Rig(ros_context, estimator=Slow())
     try:
         stamps = [(500 + i) * NS_PER_S for i in range(4)]
-        for s in stamps:
+        for k, s in enumerate(stamps):
             rig.publish(rig.image(_pano(), s, "pano_a"), rig.image(_pano(), s, "pano_b"),
                         make_pose_stamped(TYPES, s, "pano_a", (0, 0, 0)))
+            if k == 0:  # the estimator is busy with the first pair before the others arrive
+                assert started.wait(10.0)
         assert wait_for(lambda: rig.node.stats.pairs == 4)
         gate.set()
         # the first runs, the second and third are replaced by the fourth: 2 answered, 2 dropped
@@ -554,3 +558,30 @@ def test_shipped_model_on_the_example_pairs(ros_context, compressed):
 
 def polygon_of(msg) -> np.ndarray:
     return np.array([[p.x, p.y] for p in msg.polygon.points], dtype=np.float64).reshape(-1, 2)
+
+
+def test_sim_time_jump_backwards_resets_the_synchroniser(ros_context):
+    from rosgraph_msgs.msg import Clock
+
+    rig = Rig(ros_context, use_sim_time=True)
+    try:
+        clock_pub = rig.peer.create_publisher(Clock, "/clock", RELIABLE)
+        assert wait_for(lambda: clock_pub.get_subscription_count() > 0)
+
+        def set_clock(sec):
+            clock_pub.publish(Clock(clock=make_header(TYPES, sec * NS_PER_S, "").stamp))
+            assert wait_for(lambda: rig.node.get_clock().now().nanoseconds == sec * NS_PER_S), "sim time not used"
+
+        set_clock(100)
+        stamp = 100 * NS_PER_S
+        rig.pub_a.publish(rig.image(_pano(), stamp, "pano_a"))
+        assert wait_for(lambda: rig.node._sync.queue_lengths()[0] == 1)
+        set_clock(50)  # the bag looped
+        rig.pub_b.publish(rig.image(_pano(), stamp, "pano_b"))
+        rig.pub_p.publish(make_pose_stamped(TYPES, stamp, "pano_a", (1.0, 0.0, 0.0)))
+        assert wait_for(lambda: rig.node.stats.sync_resets == 1)
+        assert wait_for(lambda: rig.node._sync.queue_lengths() == [0, 1, 1])  # the old anchor is gone
+        assert not rig.layouts and any(kind == "clock_jump" for kind, _ in rig.node.recent_warnings)
+        assert rig.send_pair(_pano(), _pano(), np.array([1.0, 0.0, 0.0]), 51 * NS_PER_S)
+    finally:
+        rig.close()
