@@ -195,7 +195,7 @@ class PsmnetNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self.configure_error = None
         self._device = device
-        self._model_name = str(getattr(self._estimator, "model_name", None) or checkpoint or "shipped default")
+        self._model_name = str(getattr(self._estimator, "checkpoint_path", None) or checkpoint or "shipped default")
         self._sync = ApproximateTimeSynchronizer(3, self._on_triple, queue_size=int(self._p("sync_queue_size")),
                                                  slop=float(self._p("sync_slop")))
         self._worker = EstimatorWorker(self._process, on_error=self._on_estimator_error)
