@@ -96,17 +96,17 @@ def _paint_rect(img: np.ndarray, c0: float, c1: float, r0: float, r1: float, val
         img[j0:j1, i0:i1] = value
 
 
-def _window_view(rng, hpx: int, wpx: int, radiance: float) -> np.ndarray:
+def _window_view(rng, hpx: int, wpx: int, radiance: float, cell_px: float) -> np.ndarray:
     """Bright outdoor view, mostly blown out: sky above, soft darker foliage or houses low in the frame."""
     y = np.linspace(0, 1, hpx, dtype=np.float32)[:, None, None]
     sky = np.array([0.92, 0.96, 1.0], np.float32) * (1.0 - 0.25 * y) + 0.1
     img = np.broadcast_to(sky, (hpx, wpx, 3)).copy() * radiance
     if hpx > 3 and wpx > 3 and rng.random() < 0.8:
-        fol = tx.fbm(rng, (hpx, wpx), max(min(hpx, wpx) / 6, 1.5), 3)
+        fol = tx.fbm(rng, (hpx, wpx), max(cell_px, 1.5), 4)
         level = rng.uniform(0.25, 0.8)  # how high the outdoor clutter reaches
         m = np.clip((fol - (1.0 - y[..., 0]) / level * 0.6) * 4.0, 0, 1)[..., None]
         tint = np.array([0.55, 0.62, 0.45], np.float32) if rng.random() < 0.7 else np.array([0.6, 0.58, 0.55], np.float32)
-        dark = tint * radiance * rng.uniform(0.12, 0.35)
+        dark = tint * radiance * rng.uniform(0.2, 0.5)
         img = img * (1 - m) + dark * m
     return img
 
@@ -149,8 +149,8 @@ def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, t
             f = 0.06 / texel
             _paint_rect(walls, c0 - f, c1 + f, r0 - f, r1 + f, trim)
             hpx, wpx = max(int(round(r1 - r0)), 1), max(int(round(c1 - c0)), 1)
-            view = _window_view(rng, hpx, wpx, window_radiance)
-            if rng.random() < 0.3:  # blinds
+            view = _window_view(rng, hpx, wpx, window_radiance, rng.uniform(0.15, 0.4) / texel)
+            if rng.random() < 0.45:  # blinds
                 rows = np.arange(hpx)[:, None] * texel
                 slat = (np.mod(rows, 0.025) < 0.017)[..., None]
                 closed = rng.uniform(0.0, 0.7)
@@ -220,7 +220,7 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
         cx, cy = poly.representative_point().coords[0]
         rw, rh = rng.uniform(1.2, 3.0), rng.uniform(0.8, 2.2)
         i0, j0 = int((cx - rw / 2 - x0) / texel), int((cy - rh / 2 - y0) / texel)
-        tint = (rng.uniform(0.5, 1.2) * rng.uniform(0.85, 1.15, 3)).astype(np.float32)
+        tint = (rng.uniform(0.5, 1.2) * np.array([1.0, rng.uniform(0.85, 1.0), rng.uniform(0.7, 1.0)])).astype(np.float32)
         rug = tx.carpet(rng, (int(rh / texel), int(rw / texel)), texel) * tint
         _paint_rect(floor, i0, i0 + rug.shape[1], j0, j0 + rug.shape[0], rug.clip(0, 1))
 

@@ -54,7 +54,7 @@ def develop(linear: np.ndarray, rng: np.random.Generator, cfg: SynthConfig, expo
     img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.35, 0.8))
     if cfg.photometric:
         sigma = rng.uniform(*cfg.noise_sigma_range)
-        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(sigma) * (0.5 + img)
+        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(sigma) * (1.2 - 0.6 * img)  # shadows are noisier
     out = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     if cfg.photometric:
         q = int(rng.integers(cfg.jpeg_quality_range[0], cfg.jpeg_quality_range[1] + 1))

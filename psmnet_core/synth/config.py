@@ -32,7 +32,7 @@ class SynthConfig:
     photometric: bool = True  # exposure / white balance / sensor noise / JPEG
     camera_mount: bool = True  # dark tripod blob at the bottom of the image
     jpeg_quality_range: Tuple[int, int] = (55, 95)
-    noise_sigma_range: Tuple[float, float] = (0.002, 0.02)
+    noise_sigma_range: Tuple[float, float] = (0.002, 0.012)
     sun_prob: float = 0.35
     texel_m: Optional[float] = None  # texture resolution; None picks it from the image width
 

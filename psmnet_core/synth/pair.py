@@ -84,7 +84,9 @@ def render_geometry(geo: PairGeometry, width: int, cfg: SynthConfig):
     ang = rng.uniform(-math.pi, math.pi)
     key = np.array([math.cos(ang), math.sin(ang)])
     bias = rng.uniform(0.8, 1.3)  # both shots of a tour share the camera's look, each meters itself
-    wb = rng.normal(1.0, 0.05, 3)
+    # white balance: mostly a little warm (incandescent light, cream walls), sometimes cool
+    warm = rng.normal(0.05, 0.06)
+    wb = np.array([1.0 + warm, 1.0, 1.0 - 1.3 * warm]) * rng.normal(1.0, 0.02, 3)
     out = []
     for cam, pose in enumerate((geo.pose_a, geo.pose_b)):
         lin, tr = render_linear(geo.scene, atlas, pose, width, key)

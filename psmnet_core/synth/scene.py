@@ -234,6 +234,26 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
         pb.add(_rect(a - n * 0.06, e, float(np.linalg.norm(b - a)), 0.12), zb, ceiling, LINTEL,
                np.array([0.9, 0.9, 0.88]), 2)
 
+    # open doors: the leaf stands in the room, swung about its hinge
+    for k, s0, s1, z0, z1, kind in decor:
+        if kind != DOORWAY or rng.random() < 0.3:
+            continue
+        k = int(k)
+        a, b = walls[k, :2], walls[k, 2:]
+        e = (b - a) / np.linalg.norm(b - a)
+        nrm = np.array([-e[1], e[0]])
+        width = s1 - s0
+        hinge_at_start = rng.random() < 0.5
+        hinge = a + e * (s0 if hinge_at_start else s1) + nrm * 0.03
+        swing = math.radians(rng.uniform(60, 100))
+        base = e if hinge_at_start else -e
+        d = base * math.cos(swing) + nrm * math.sin(swing)
+        quad = _rect(hinge, d, width * 0.95, 0.04 if hinge_at_start else -0.04)
+        if inner.contains(Polygon(quad)) and not any(Polygon(quad).intersects(o) for o in occupied):
+            color = _WOODS[0] * rng.uniform(0.9, 1.2) if rng.random() < 0.6 else np.array([0.92, 0.92, 0.9])
+            pb.add(quad, 0.0, z1 - 0.01, FURNITURE, np.clip(color, 0, 1), 0 if color[0] < 0.8 else 2)
+            occupied.append(Polygon(quad).buffer(0.05))
+
     # against the walls
     lo, hi = cfg.furniture_count_range
     n_items = int(rng.integers(lo, hi + 1)) if hi > lo else lo

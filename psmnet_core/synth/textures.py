@@ -60,7 +60,7 @@ def wood_planks(rng: np.random.Generator, shape: Tuple[int, int], texel: float) 
     row = np.floor(y / pw)
     off = _hash(table, row, row * 0 + 7) * pl
     col = np.floor((x + off) / pl)
-    tone = 0.78 + 0.44 * _hash(table, row, col)
+    tone = 0.84 + 0.32 * _hash(table, row, col)
     grain_n = value_noise(rng, shape, (0.004 / texel + 1, 0.35 / texel))
     grain = 0.85 + 0.3 * (0.5 + 0.5 * np.sin((y * rng.uniform(60, 140) + grain_n * 12.0) * 2.0))
     fy = np.mod(y, pw) / pw
@@ -68,7 +68,7 @@ def wood_planks(rng: np.random.Generator, shape: Tuple[int, int], texel: float) 
     seam_w = max(0.003, texel * 0.7)
     seam = (fy < seam_w / pw) | (fx < seam_w / pl)
     shade = tone * (0.75 + 0.25 * grain)
-    shade = np.where(seam, 0.55 * shade, shade)
+    shade = np.where(seam, 0.72 * shade, shade)
     return base[None, None, :] * shade[..., None]
 
 
@@ -79,7 +79,7 @@ def tiles(rng: np.random.Generator, shape: Tuple[int, int], texel: float) -> np.
     g = rng.uniform(0.003, 0.008)
     palette = np.array([[0.85, 0.83, 0.78], [0.6, 0.58, 0.55], [0.4, 0.38, 0.36], [0.75, 0.68, 0.58], [0.92, 0.92, 0.92]],
                        np.float32)
-    base = palette[rng.integers(len(palette))] * rng.uniform(0.85, 1.1, 3).astype(np.float32)
+    base = palette[rng.integers(len(palette))] * np.float32(rng.uniform(0.8, 1.1)) * rng.uniform(0.97, 1.03, 3).astype(np.float32)
     grout = np.float32(rng.uniform(0.35, 0.9)) * np.ones(3, np.float32)
     x, y = _coords(shape, texel, swap=False)
     table = rng.random(4096).astype(np.float32)
@@ -94,7 +94,7 @@ def tiles(rng: np.random.Generator, shape: Tuple[int, int], texel: float) -> np.
 def carpet(rng: np.random.Generator, shape: Tuple[int, int], texel: float) -> np.ndarray:
     palette = np.array([[0.55, 0.5, 0.45], [0.45, 0.43, 0.42], [0.62, 0.58, 0.5], [0.35, 0.33, 0.33], [0.5, 0.46, 0.4]],
                        np.float32)
-    base = palette[rng.integers(len(palette))] * rng.uniform(0.9, 1.1, 3).astype(np.float32)
+    base = palette[rng.integers(len(palette))] * np.float32(rng.uniform(0.8, 1.15)) * rng.uniform(0.97, 1.03, 3).astype(np.float32)
     fine = rng.random(shape, dtype=np.float32)
     fine = cv2.GaussianBlur(fine, (0, 0), max(0.5, 0.004 / texel))
     low = fbm(rng, shape, 0.6 / texel)
