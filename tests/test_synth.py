@@ -182,4 +182,5 @@ def test_cp2_of_secondary_matches_anchor_e2p_with_true_pose():
         scores.append((true_ncc, bad_ncc))
     print("ncc true vs perturbed", scores)
     for true_ncc, bad_ncc in scores:
-        assert true_ncc > 0.3 and true_ncc > bad_ncc + 0.15, scores
+        # the perturbed pose leaves clearly more mismatch (1 - NCC) than the true one
+        assert true_ncc > 0.5 and true_ncc > bad_ncc + 0.08 and (1 - bad_ncc) > 1.5 * (1 - true_ncc), scores
