@@ -501,11 +501,19 @@ def test_real_estimator_with_a_random_tiny_checkpoint(ros_context, tiny_checkpoi
         assert rig.node.configure_error is None
         assert type(rig.node._estimator).__name__ == "PSMNetEstimator"
         assert rig.node._estimator.checkpoint_path is not None
-        pairs = [(_pano(h=32, seed=i), _pano(h=32, seed=50 + i), np.array([1.0, 0.3 * i, 0.1])) for i in range(2)]
+        if EXAMPLE_BAG.is_dir():  # the publisher plays (the first two) example pairs, 512x1024
+            pairs = [(a, b, guess, stamp) for a, b, guess, stamp, _ in _example_pairs()[0][:2]]
+        else:
+            import cv2
+
+            pairs = [(cv2.imencode(".jpg", _pano(h=32, seed=i))[1].tobytes(),
+                      cv2.imencode(".jpg", _pano(h=32, seed=50 + i))[1].tobytes(),
+                      np.array([1.0, 0.3 * i, 0.1]), (600 + i) * NS_PER_S + 5) for i in range(2)]
         stamps = []
-        for i, (a, b, guess) in enumerate(pairs):
-            stamp = (600 + i) * NS_PER_S + 5
-            assert rig.send_pair(a, b, guess, stamp, timeout=30.0), f"pair {i} not answered"
+        for i, (a_jpeg, b_jpeg, guess, stamp) in enumerate(pairs):
+            a, b = _pair_messages(rig, a_jpeg, b_jpeg, stamp)
+            assert rig.send_pair(None, None, guess, stamp, anchor_msg=a, secondary_msg=b, timeout=30.0), \
+                f"pair {i} not answered"
             stamps.append(stamp)
         assert [stamp_to_ns(m.header.stamp) for m in rig.poses] == stamps
         assert [stamp_to_ns(m.header.stamp) for m in rig.layouts] == stamps
