@@ -201,3 +201,25 @@ def test_demo_replay_summary_against_the_ground_truth(tmp_path, monkeypatch, cap
     assert "mean IoU" in text and rows[0]["id"] in text
     # a second run replaces the demo's own output bag
     assert demo_replay.main(["--out", str(out), "--no-pictures"]) == 0
+
+
+def test_only_the_node_imports_rclpy():
+    """psmnet_core and the bag tools work without ROS: importing them must not pull in rclpy."""
+    import subprocess
+    import sys
+
+    code = ("import sys, importlib, pkgutil, psmnet_core\n"
+            "mods = ['psmnet_core.' + m.name for m in pkgutil.walk_packages(psmnet_core.__path__) ]\n"
+            "mods += ['psmnet_ros.replay', 'psmnet_ros.demo_replay', 'psmnet_ros.example_bag', 'psmnet_ros.sync',\n"
+            "         'psmnet_ros.image_conversion', 'psmnet_ros.pose_conversion', 'psmnet_ros.pictures',\n"
+            "         'psmnet_ros.estimator_worker', 'psmnet_ros.diagnostics', 'psmnet_ros.pair_processing']\n"
+            "failed = []\n"
+            "for m in mods:\n"
+            "    try:\n"
+            "        importlib.import_module(m)\n"
+            "    except Exception as exc:\n"
+            "        failed.append((m, repr(exc)))\n"
+            "print([m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rcl_interfaces')])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
