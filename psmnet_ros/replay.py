@@ -264,8 +264,13 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
                                 writer.write(result_conns[key], timestamp,
                                              ts.serialize_cdr(out_msg, out_msg.__msgtype__))
                         if options.pictures is not None:
-                            rec.picture = _draw_picture(Path(options.pictures), rec, triple[0], triple[1],
-                                                        camera_height, ceiling_height, gt_by_stamp.get(rec.stamp_ns))
+                            try:
+                                rec.picture = _draw_picture(Path(options.pictures), rec, triple[0], triple[1],
+                                                            camera_height, ceiling_height,
+                                                            gt_by_stamp.get(rec.stamp_ns))
+                            except Exception as exc:  # noqa: BLE001 - a picture is not worth the run
+                                tqdm.write(f"pair {rec.pair_id}: no picture: {type(exc).__name__}: {exc}",
+                                           file=sys.stderr)
                     bar.set_postfix(pairs=len(records))
             bar.close()
         os.replace(partial, output_bag)
