@@ -285,12 +285,44 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
                 m = cv2.GaussianBlur(m, (0, 0), max(0.01 / texel, 0.5))
                 sun = rng.uniform(0.8, 2.5) * ambient
                 floor = floor + (floor / np.maximum(lf_full[..., None], 1e-3)) * m[..., None] * sun
-    # ceiling fixtures (emissive)
+    # ceiling fixtures (emissive): flush domes, small recessed cans, fans with a light kit
+    px = lambda x, y: (int(round((x - x0) / texel)), int(round((y - y0) / texel)))  # noqa: E731
+    glow = lambda: tuple(float(v) for v in np.array([6.0, 5.8, 5.2]) * rng.uniform(0.7, 1.3))  # noqa: E731
+    style = int(rng.choice(3, p=[0.6, 0.25, 0.15]))
     for lx, ly in scene.lights:
+        c = px(lx, ly)
+        if style == 1:
+            r = rng.uniform(0.05, 0.08)
+            cv2.circle(ceiling, c, int(round((r + 0.02) / texel)), (0.75, 0.75, 0.75), -1)
+            cv2.circle(ceiling, c, max(int(round(r / texel)), 1), glow(), -1)
+            continue
+        if style == 2:
+            blade_col = (0.25, 0.17, 0.1) if rng.random() < 0.6 else (0.85, 0.85, 0.83)
+            a0 = rng.uniform(0, math.pi / 2)
+            for b in range(4):
+                ang = a0 + b * math.pi / 2
+                d = np.array([math.cos(ang), math.sin(ang)])
+                nrm = np.array([-d[1], d[0]])
+                quad = np.array([[lx, ly] + d * 0.15 + nrm * 0.06, [lx, ly] + d * 0.65 + nrm * 0.07,
+                                 [lx, ly] + d * 0.65 - nrm * 0.07, [lx, ly] + d * 0.15 - nrm * 0.06])
+                cv2.fillPoly(ceiling, [np.round((quad - [x0, y0]) / texel).astype(np.int32)], blade_col)
         r = rng.uniform(0.1, 0.25)
-        c = (int(round((lx - x0) / texel)), int(round((ly - y0) / texel)))
         cv2.circle(ceiling, c, int(round((r + 0.03) / texel)), (0.6, 0.6, 0.6), -1)
-        cv2.circle(ceiling, c, int(round(r / texel)), tuple(float(v) for v in np.array([6.0, 5.8, 5.2]) * rng.uniform(0.7, 1.3)), -1)
+        cv2.circle(ceiling, c, int(round(r / texel)), glow(), -1)
+    # air vents on the ceiling and the floor
+    for target, n_v, col in ((ceiling, int(rng.integers(0, 3)), 0.55), (floor, int(rng.integers(0, 3)), 0.25)):
+        for _ in range(n_v):
+            p = np.asarray(poly.buffer(-0.3).representative_point().coords[0]) if not poly.buffer(-0.3).is_empty else None
+            if p is None:
+                break
+            p = p + rng.uniform(-2, 2, 2)
+            if not poly.buffer(-0.2).contains(Polygon([p, p + [0.3, 0], p + [0.3, 0.15], p + [0, 0.15]])):
+                continue
+            c0, r0 = px(*p)
+            c1, r1 = px(*(p + [0.3, 0.15]))
+            target[r0:r1, c0:c1] = target[r0:r1, c0:c1] * col
+            for rr in range(r0, r1, max(int(0.02 / texel), 2)):
+                target[rr, c0:c1] *= 0.6
     # walls: light from fixtures and windows on a coarse (s, z) grid per wall
     chz = max(2, int(math.ceil(hc / cs)))
     zc = hc - (np.arange(chz) + 0.5) * hc / chz

@@ -18,6 +18,7 @@ class SynthConfig:
     camera_height_range: Tuple[float, float] = (1.2, 1.7)
     # clutter
     furniture_count_range: Tuple[int, int] = (0, 9)
+    empty_room_prob: float = 0.35  # share of rooms with at most two pieces of furniture
     half_wall_prob: float = 0.25
     island_prob: float = 0.3  # for open-plan and large rooms
     # camera pairs: target shares of the overlap strata High (> 0.9), Medium (0.5-0.9), Low (< 0.5)

@@ -257,6 +257,8 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
     # against the walls
     lo, hi = cfg.furniture_count_range
     n_items = int(rng.integers(lo, hi + 1)) if hi > lo else lo
+    if rng.random() < cfg.empty_room_prob:  # many tours are of empty homes for sale
+        n_items = min(n_items, int(rng.integers(0, 3)))
     catalogue = ["sofa", "cabinet", "tall", "bed", "counter", "low", "armchair", "appliance"]
     cat_p = np.array([0.16, 0.2, 0.14, 0.1, 0.12, 0.14, 0.08, 0.06])
     for _ in range(n_items * 3):
