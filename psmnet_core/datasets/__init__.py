@@ -40,12 +40,13 @@ def detect_kind(path: Path | str) -> str:
         raise FileNotFoundError(f"data folder {p} not found")
     from .synthetic import SyntheticSetDataset
 
+    # a ZInD-format synthetic tour has both zind_data.json and synth_pairs.jsonl: read it as ZInD
+    if (p / "zind_data.json").is_file() or any((d / "zind_data.json").is_file() for d in p.iterdir() if d.is_dir()):
+        return "zind"
     if any((p / n).is_file() for n in SyntheticSetDataset.TRUTH_NAMES):
         return "synthetic_set"
     if next(p.glob("pair_*.npz"), None) is not None:
         return "cache"
-    if (p / "zind_data.json").is_file() or any((d / "zind_data.json").is_file() for d in p.iterdir() if d.is_dir()):
-        return "zind"
     if next(p.glob("home_*.json"), None) is not None:
         return "pair_files"
     raise ValueError(

@@ -73,8 +73,11 @@ def pair_file_from_geometry(pose: np.ndarray, joint_layout: np.ndarray, covisibi
     }
 
 
-def write_pair_files_for_tour(tour_dir: Path, out_dir: Path) -> List[Path]:
-    """Write one pair file per pair of a ZInD tour (how tests and users without the release make some)."""
+def write_pair_files_for_tour(tour_dir: Path, out_dir: Path, home_id: Optional[str] = None) -> List[Path]:
+    """Write one pair file per pair of a ZInD tour (how tests and users without the release make some).
+
+    ``home_id`` names the files (default: the tour folder's name when it is a number, else 0000).
+    """
     from .zind import estimate_covisibility, index_tours, spatial_overlap
 
     out_dir = Path(out_dir)
@@ -89,7 +92,8 @@ def write_pair_files_for_tour(tour_dir: Path, out_dir: Path) -> List[Path]:
             spatial_overlap(g["layout_anchor"], g["layout_secondary_in_anchor"]),
             g["ceiling_height"],
         )
-        path = out_dir / f"home_{pair.a.tour_id}_{pair.a.stem}_{pair.b.stem}.json"
+        home = home_id or (pair.a.tour_id if pair.a.tour_id.isdigit() else "0000")
+        path = out_dir / f"home_{home}_{pair.a.stem}_{pair.b.stem}.json"
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(body))
         tmp.replace(path)

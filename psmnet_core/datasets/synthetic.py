@@ -10,7 +10,6 @@ import io
 import json
 import math
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional
 
@@ -180,14 +179,6 @@ class CachedPairDataset(PairDataset):
 # ---- fixed sets written by psmnet-synth --format jsonl -----------------------------------------------
 
 
-@dataclass
-class SetEntry:
-    id: str
-    anchor: Path
-    secondary: Path
-    truth: Dict[str, Any]
-
-
 def _read_jsonl(path: Path) -> List[Dict[str, Any]]:
     out = []
     with open(path, encoding="utf-8") as f:
@@ -214,11 +205,14 @@ def _pose_of(d: Any, where: str) -> np.ndarray:
 class SyntheticSetDataset(PairDataset):
     """A fixed synthetic set on disk (``psmnet-synth --format jsonl``), read through its ground-truth JSONL.
 
-    The ground truth lives in metres (CONVENTIONS 7 style); records convert it to
-    camera-height units like every other source.
+    ``ground_truth.jsonl`` holds one pair per line in metres (``pose``, ``camera_height``,
+    ``ceiling_height``, ``joint_layout``, ``layout_anchor``, ``layout_secondary_in_secondary``,
+    ``overlap``, ``covisibility``); the image paths come from the same line when it has
+    them, else from ``pairs.jsonl`` (the inference input) by id. A ZInD-format synthetic
+    tour's ``synth_pairs.jsonl`` reads the same way. Records convert to camera-height units.
     """
 
-    TRUTH_NAMES = ("ground_truth.jsonl", "truth.jsonl", "gt.jsonl")
+    TRUTH_NAMES = ("ground_truth.jsonl", "synth_pairs.jsonl")
 
     def __init__(self, folder: Path | str, height: int, grid: TopDownGrid, augment: Optional[AugmentConfig] = None,
                  seed: int = 0, limit: Optional[int] = None):
@@ -233,6 +227,10 @@ class SyntheticSetDataset(PairDataset):
         self.rows = rows[:limit] if limit else rows
         if not self.rows:
             raise ValueError(f"synthetic set: {self.truth_file} has no pairs")
+        self.images: Dict[str, Dict[str, Any]] = {}
+        inputs = self.folder / "pairs.jsonl"
+        if inputs.is_file():
+            self.images = {str(r.get("id")): r for r in _read_jsonl(inputs)}
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -241,25 +239,31 @@ class SyntheticSetDataset(PairDataset):
         q = Path(p)
         return q if q.is_absolute() else self.truth_file.parent / q
 
+    def _image(self, d: Mapping[str, Any], key: str, where: str) -> np.ndarray:
+        rel = d.get(key) or self.images.get(str(d.get("id")), {}).get(key)
+        if rel is None:
+            raise ValueError(f"no {key} on the line nor in pairs.jsonl")
+        img = cv2.imread(str(self._path(rel)), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError(f"cannot read {key} {self._path(rel)}")
+        return resize_equirect(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), self.height)
+
     def record(self, index: int) -> PairRecord:
         d = self.rows[index]
         where = f"{self.truth_file} pair {d.get('id', index)}"
         try:
             h = float(d["camera_height"])
-            pose = _pose_of(d.get("pose_true", d.get("pose")), where)
-            imgs = []
-            for key in ("anchor_image", "secondary_image"):
-                img = cv2.imread(str(self._path(d[key])), cv2.IMREAD_COLOR)
-                if img is None:
-                    raise ValueError(f"cannot read {key} {self._path(d[key])}")
-                imgs.append(resize_equirect(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), self.height))
+            if not (math.isfinite(h) and h > 0):
+                raise ValueError(f"camera_height {h} is not positive")
+            pose = _pose_of(d["pose"], where)
             lay_a = as_polygon_array(d["layout_anchor"], f"{where} layout_anchor")
-            lay_b = as_polygon_array(d["layout_secondary"], f"{where} layout_secondary")
-            joint = as_polygon_array(d.get("joint_layout", d.get("layout")), f"{where} joint_layout")
+            lay_b = as_polygon_array(d.get("layout_secondary_in_secondary", d.get("layout_secondary")),
+                                     f"{where} layout_secondary_in_secondary")
+            joint = as_polygon_array(d["joint_layout"], f"{where} joint_layout")
             rec = PairRecord(
                 id=str(d.get("id", index)),
-                anchor_rgb=imgs[0],
-                secondary_rgb=imgs[1],
+                anchor_rgb=self._image(d, "anchor_image", where),
+                secondary_rgb=self._image(d, "secondary_image", where),
                 pose=np.array([pose[0] / h, pose[1] / h, pose[2]]),
                 layout_anchor=ccw(lay_a / h),
                 layout_secondary=ccw(lay_b / h),

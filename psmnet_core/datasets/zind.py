@@ -16,6 +16,7 @@ import csv
 import itertools
 import json
 import logging
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -83,6 +84,11 @@ def _load_json(path: Path) -> dict:
         raise ValueError(f"ZInD tour: {path} is not valid JSON ({exc})") from None
 
 
+def _natural(key: str) -> list:
+    """Sort key that orders pano_9 before pano_10."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", key)]
+
+
 def parse_tour(tour_dir: Path) -> Tuple[List[ZindPano], List[str]]:
     """Panoramas of one tour (those with a ``layout_visible``) and the skipped ones with a reason."""
     tour_dir = Path(tour_dir)
@@ -92,10 +98,11 @@ def parse_tour(tour_dir: Path) -> Tuple[List[ZindPano], List[str]]:
     scales = data.get("scale_meters_per_coordinate") or {}
     panos: List[ZindPano] = []
     skipped: List[str] = []
-    for floor, rooms in sorted(data["merger"].items()):
-        for croom, partials in sorted(rooms.items()):
-            for proom, entries in sorted(partials.items()):
-                for pano_id, p in sorted(entries.items()):
+    by_key = lambda kv: _natural(kv[0])  # noqa: E731
+    for floor, rooms in sorted(data["merger"].items(), key=by_key):
+        for croom, partials in sorted(rooms.items(), key=by_key):
+            for proom, entries in sorted(partials.items(), key=by_key):
+                for pano_id, p in sorted(entries.items(), key=by_key):
                     where = f"{tour_dir.name}/{p.get('image_path', pano_id)}"
                     try:
                         vis = p.get("layout_visible")
@@ -197,11 +204,12 @@ def index_tours(tours: Sequence[Path]) -> ZindIndex:
 def estimate_covisibility(layout_a: np.ndarray, layout_b_in_a: np.ndarray) -> float:
     """Co-visibility estimate when the release has no scores: the mean share of each view's visible floor
     that the other view also sees (area of the intersection over each area, averaged)."""
+    from ..synth.visibility import covisibility  # the definition the synthetic scenes use
+
     pa, pb = Polygon(layout_a).buffer(0), Polygon(layout_b_in_a).buffer(0)
     if pa.is_empty or pb.is_empty:
         return 0.0
-    inter = pa.intersection(pb).area
-    return 0.5 * (inter / pa.area + inter / pb.area)
+    return float(covisibility(pa, pb))
 
 
 def spatial_overlap(layout_a: np.ndarray, layout_b_in_a: np.ndarray) -> float:
