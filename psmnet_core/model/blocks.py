@@ -13,11 +13,12 @@ def conv_bn_relu(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequent
 
 
 class UpConv(nn.Module):
-    """x2 bilinear upsampling, concatenation with a skip feature, two 3x3 conv-BN-ReLU."""
+    """x2 bilinear upsampling, concatenation with a skip feature, ``convs`` 3x3 conv-BN-ReLU."""
 
-    def __init__(self, cin: int, cskip: int, cout: int) -> None:
+    def __init__(self, cin: int, cskip: int, cout: int, convs: int = 2) -> None:
         super().__init__()
-        self.conv = nn.Sequential(conv_bn_relu(cin + cskip, cout), conv_bn_relu(cout, cout))
+        layers = [conv_bn_relu(cin + cskip, cout)] + [conv_bn_relu(cout, cout) for _ in range(convs - 1)]
+        self.conv = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor, skip: Optional[torch.Tensor]) -> torch.Tensor:
         size = skip.shape[-2:] if skip is not None else (x.shape[-2] * 2, x.shape[-1] * 2)

@@ -22,7 +22,7 @@ class PSMNetConfig:
     topdown_size: int = 128                     # S of the S x S top-down view
     topdown_fov_deg: float = 160.0              # field of view of the top-down view
     encoder_width: float = 0.5                  # ResNet-18 width multiplier (1.0 = torchvision ResNet-18)
-    equi_decoder_channels: Tuple[int, ...] = (128, 64, 32, 32, 16)    # Up-Conv at 1/16 .. 1/1
+    equi_decoder_channels: Tuple[int, ...] = (128, 64, 32, 16, 8)    # Up-Conv at 1/16 .. 1/1
     topdown_decoder_channels: Tuple[int, ...] = (128, 64, 32, 32, 16)  # Up-Conv at 1/16 .. 1/1
     se_reduction: int = 8
     fusion_weight: float = 0.3                  # projected equirect features at scale i weighted w * (1/3)^i

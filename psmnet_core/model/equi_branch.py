@@ -23,7 +23,10 @@ class EquiDecoder(nn.Module):
         d = list(decoder_channels)
         skips = [c3, c2, c1, c0, 3]  # the last stage sees the image itself for sharp boundaries
         ins = [c4] + d[:-1]
-        self.ups = nn.ModuleList(UpConv(ci, cs, co) for ci, cs, co in zip(ins, skips, d))
+        # the two finest stages (1/2, 1/1) use one convolution: they hold most of the pixels
+        self.ups = nn.ModuleList(
+            UpConv(ci, cs, co, convs=2 if k < 3 else 1) for k, (ci, cs, co) in enumerate(zip(ins, skips, d))
+        )
         self.head = nn.Conv2d(d[-1], 1, 1)
         self.feature_channels = [c4] + d
 

@@ -38,7 +38,10 @@ class TopDownDecoder(nn.Module):
         stage_out = [d[0]] + d                                       # decoder channels at 1/32 .. 1/1
         self.bottleneck = conv_bn_relu(enc[4], d[0], k=1)
         skips = [enc[3], enc[2], enc[1], enc[0], 3 * views]
-        self.ups = nn.ModuleList(UpConv(ci, cs, co) for ci, cs, co in zip(stage_out[:-1], skips, d))
+        # the two finest stages (1/2, 1/1) use one convolution: they hold most of the pixels
+        self.ups = nn.ModuleList(
+            UpConv(ci, cs, co, convs=2 if k < 3 else 1) for k, (ci, cs, co) in enumerate(zip(stage_out[:-1], skips, d))
+        )
         proj_in = [views * c for c in equi_feature_channels]         # 1/32 .. 1/1
         self.proj_se = nn.ModuleList(make_se(c, se_reduction, use_se) for c in proj_in)
         # 1x1 at the coarsest scale, where the map is only a few pixels wide and the channels are many
