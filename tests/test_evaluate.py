@@ -1,0 +1,104 @@
+"""psmnet-eval: oracle gives IoU 1, real (tiny) checkpoints run end to end, the union baseline's warp."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from psmnet_core import evaluate, metrics
+from psmnet_core.checkpoint import save_checkpoint
+from psmnet_core.datasets.synthetic import cache_path, write_cached_record
+from psmnet_core.datasets.toy import toy_pair
+from psmnet_core.geometry import pose2d
+from psmnet_core.geometry.topdown import TopDownGrid
+from psmnet_core.model import PSMNet, PSMNetConfig
+
+
+@pytest.fixture(scope="module")
+def toy_set(tmp_path_factory):
+    d = tmp_path_factory.mktemp("toyset")
+    for s in range(5):
+        write_cached_record(cache_path(d, s), toy_pair(2_000_000 + s, 128))
+    return d
+
+
+def test_oracle_scores_one_with_the_true_pose(toy_set, tmp_path):
+    out = tmp_path / "eval"
+    assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(out), "--sweep-levels", "4"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    t1 = res["table1"]
+    assert res["pairs"] == 5 and res["counts"]["high"] == 5  # the toy rooms are convex: overlap 1
+    assert t1["psmnet/gt"]["iou"]["overall"]["mean"] == pytest.approx(1.0, abs=1e-6)
+    assert t1["psmnet/gt"]["delta1"]["overall"]["mean"] == pytest.approx(1.0, abs=1e-6)
+    assert t1["union/gt"]["iou"]["overall"]["mean"] == pytest.approx(1.0, abs=1e-6)
+    # the oracle union has no pose refinement: noise costs it IoU, more with more noise
+    assert t1["union/noisy"]["iou"]["overall"]["mean"] < 0.97
+    sweep = res["sweep"]["union"]["overall"]
+    assert sweep[0] == pytest.approx(1.0) and sweep[3] < sweep[1] < 1.0
+    assert res["sweep"]["psmnet"]["overall"] == pytest.approx([1.0] * 4)
+    assert res["pose"]["noisy"]["refined_t_m"] == 0.0 and res["pose"]["noisy"]["guess_t_m"] > 0.1
+    assert 0.2 < res["pose"]["noisy"]["guess_r_deg"] < 40
+    assert res["postprocessing"]["gt/douglas_peucker"]["overall"]["mean"] == pytest.approx(1.0)
+    md = (out / "results.md").read_text()
+    assert "| true pose | PSMNet | 100.00 | 1.000 |" in md
+    assert (out / "noise_sweep.png").stat().st_size > 1000
+
+
+def test_the_same_noise_for_every_row_and_run():
+    true = np.array([1.0, 0.5, 0.3])
+    a = evaluate.noisy_guess(true, 1.5, 3, seed=0)
+    assert np.array_equal(a, evaluate.noisy_guess(true, 1.5, 3, seed=0))
+    assert not np.array_equal(a, evaluate.noisy_guess(true, 1.5, 4, seed=0))
+    t, r = metrics.pose_errors(evaluate.sweep_guess(true, 1.5, 0, 0, level=5), true)
+    assert t * 1.5 == pytest.approx(0.5) and r == pytest.approx(20.0)
+
+
+def test_union_baseline_warps_b_into_a(toy_set):
+    grid = TopDownGrid(128, 160.0)
+    rec = toy_pair(7, 64)
+    rec.layout_secondary = rec.layout_secondary * 0.6  # something smaller than A's view, to see it move
+    prob_b = grid.rasterize(rec.layout_secondary).astype(np.float32)
+    warped = evaluate.warp_topdown(prob_b, rec.pose, grid) > 0.5
+    expect = grid.rasterize(pose2d.apply(rec.pose, rec.layout_secondary))
+    iou = (warped & expect).sum() / (warped | expect).sum()
+    assert iou > 0.95
+    wrong = evaluate.warp_topdown(prob_b, rec.pose + np.array([0.0, 0.0, 0.5]), grid) > 0.5
+    assert (wrong & expect).sum() / (wrong | expect).sum() < 0.9
+
+
+def _tiny_checkpoints(tmp_path):
+    paths = {}
+    for sv in (False, True):
+        cfg = PSMNetConfig.tiny(single_view=sv)
+        torch.manual_seed(0)
+        model = PSMNet(cfg)
+        p = tmp_path / ("sv.pt" if sv else "psmnet.pt")
+        save_checkpoint(p, cfg.to_dict(), model.state_dict(), {"note": "untrained, for tests"})
+        paths[sv] = p
+    return paths
+
+
+def test_eval_runs_end_to_end_with_checkpoints_on_a_synthetic_set(tmp_path):
+    data = tmp_path / "set"
+    subprocess.run([sys.executable, "-m", "psmnet_core.synth.cli", "--out", str(data), "--pairs", "2", "--seed",
+                    "2000000", "--width", "128", "--format", "jsonl"], check=True, capture_output=True)
+    ck = _tiny_checkpoints(tmp_path)
+    out = tmp_path / "eval"
+    rc = evaluate.main(["--checkpoint", str(ck[False]), "--single-view-checkpoint", str(ck[True]), "--data", str(data),
+                        "--out", str(out), "--sweep-levels", "2", "--threads", "1"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["pairs"] == 2 and res["meta"]["kind"] == "synthetic_set"
+    for key in ("psmnet/gt", "psmnet/noisy", "union/gt", "union/noisy"):
+        v = res["table1"][key]["iou"]["overall"]["mean"]
+        assert 0.0 <= v <= 1.0
+    assert set(res["pose"]["noisy"]) == {"guess_t_m", "guess_r_deg", "refined_t_m", "refined_r_deg"}
+    assert len(res["sweep"]["psmnet"]["overall"]) == 2
+    # a single-view checkpoint where PSMNet's belongs is refused with a reason
+    rc = evaluate.main(["--checkpoint", str(ck[True]), "--single-view-checkpoint", str(ck[True]), "--data", str(data),
+                        "--out", str(out)])
+    assert rc == 2
