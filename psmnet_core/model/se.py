@@ -14,7 +14,7 @@ class SEBlock(nn.Module):
 
     def __init__(self, channels: int, reduction: int = 8) -> None:
         super().__init__()
-        hidden = max(4, channels // reduction)
+        hidden = max(8, channels // reduction)
         self.fc1 = nn.Linear(channels, hidden)
         self.fc2 = nn.Linear(hidden, channels)
 
