@@ -102,8 +102,15 @@ _FABRICS = np.array([[0.45, 0.45, 0.47], [0.25, 0.28, 0.35], [0.6, 0.55, 0.48], 
 _PAINTS = np.array([[0.92, 0.92, 0.9], [0.85, 0.85, 0.83], [0.2, 0.2, 0.22], [0.75, 0.8, 0.85]])
 
 
+def _countertop(rng) -> Tuple[np.ndarray, int]:
+    stones = np.array([[0.85, 0.84, 0.8], [0.25, 0.24, 0.24], [0.6, 0.55, 0.48], [0.75, 0.74, 0.72]])
+    return np.clip(stones[rng.integers(len(stones))] * rng.uniform(0.9, 1.1), 0, 1), 2
+
+
 def _material(rng, kind: str) -> Tuple[np.ndarray, int]:
-    if kind in ("sofa", "bed", "chair", "armchair"):
+    if kind == "box":  # moving boxes, bins, baskets
+        c, m = np.array([0.62, 0.48, 0.32]) if rng.random() < 0.6 else rng.uniform(0.15, 0.8, 3), 2
+    elif kind in ("sofa", "bed", "chair", "armchair"):
         c, m = _FABRICS[rng.integers(len(_FABRICS))], 1
     elif kind in ("appliance",):
         c, m = np.array([0.8, 0.8, 0.82]) * rng.uniform(0.3, 1.1), 3
@@ -259,8 +266,8 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
     n_items = int(rng.integers(lo, hi + 1)) if hi > lo else lo
     if rng.random() < cfg.empty_room_prob:  # many tours are of empty homes for sale
         n_items = min(n_items, int(rng.integers(0, 3)))
-    catalogue = ["sofa", "cabinet", "tall", "bed", "counter", "low", "armchair", "appliance"]
-    cat_p = np.array([0.16, 0.2, 0.14, 0.1, 0.12, 0.14, 0.08, 0.06])
+    catalogue = ["sofa", "cabinet", "tall", "bed", "counter", "low", "armchair", "appliance", "box"]
+    cat_p = np.array([0.14, 0.18, 0.13, 0.09, 0.11, 0.12, 0.07, 0.06, 0.1])
     for _ in range(n_items * 3):
         if n_items <= 0:
             break
@@ -268,7 +275,8 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
         dims = {"sofa": ((1.5, 2.4), (0.8, 1.0), (0.75, 0.9)), "cabinet": ((0.6, 1.6), (0.4, 0.6), (0.7, 1.05)),
                 "tall": ((0.6, 2.0), (0.35, 0.6), (1.7, 2.2)), "bed": ((0.9, 1.8), (1.9, 2.1), (0.45, 0.6)),
                 "counter": ((1.5, 4.0), (0.58, 0.65), (0.88, 0.94)), "low": ((1.0, 2.0), (0.35, 0.5), (0.4, 0.6)),
-                "armchair": ((0.7, 0.95), (0.7, 0.9), (0.75, 0.95)), "appliance": ((0.6, 0.9), (0.6, 0.75), (0.85, 1.8))}[kind]
+                "armchair": ((0.7, 0.95), (0.7, 0.9), (0.75, 0.95)), "appliance": ((0.6, 0.9), (0.6, 0.75), (0.85, 1.8)),
+                "box": ((0.25, 0.6), (0.25, 0.5), (0.2, 0.6))}[kind]
         length, depth, height = (rng.uniform(*d) for d in dims)
         height = min(height, ceiling - 0.1)
         k = int(rng.choice(n_boundary, p=lens / lens.sum()))
@@ -291,7 +299,8 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
             pb.add(_rect(a + e * s + nrm * (gap + 0.08), e, length, depth - 0.08), 0.0, height, FURNITURE,
                    np.clip(rng.uniform(0.6, 0.95) * np.ones(3) * rng.uniform(0.9, 1.1, 3), 0, 1), 1)
         elif kind == "counter":
-            pb.add(quad, 0.0, height, FURNITURE, color, mat)
+            pb.add(quad, 0.0, height - 0.04, FURNITURE, color, mat)
+            pb.add(quad, height - 0.04, height, FURNITURE, *_countertop(rng))
             if rng.random() < 0.6 and ceiling > 2.3:  # upper cabinets: their underside is visible
                 pb.add(_rect(a + e * s + nrm * gap, e, length, 0.35), rng.uniform(1.4, 1.55), min(2.25, ceiling - 0.02),
                        FURNITURE, color, mat)
@@ -332,7 +341,8 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
                     pb.add(_rect(p0 + e * fx + n * fy, e, 0.05, 0.05), 0.0, H - 0.04, FURNITURE, color, mat)
             elif kind == "island":
                 color, mat = _material(rng, "island")
-                pb.add(quad, 0.0, H, ISLAND, color, mat)
+                pb.add(quad, 0.0, H - 0.04, ISLAND, color, mat)
+                pb.add(quad, H - 0.04, H, ISLAND, *_countertop(rng))
             else:
                 pb.add(quad, 0.0, H, HALF_WALL, np.array([0.9, 0.9, 0.88]), 2)
             occupied.append(Polygon(quad).buffer(0.05))

@@ -162,7 +162,7 @@ def object_material(rng: np.random.Generator, kind: int, size_px: int, texel: fl
         g = value_noise(rng, shape, (0.004 / texel + 1, 0.3 / texel))
         y = (np.arange(size_px, dtype=np.float32)[:, None] + 0.5) * texel
         # periodic along both axes so the tile wraps cleanly
-        tex = 0.85 + 0.15 * np.sin(2 * math.pi * (np.round(size_px * texel * 90) * y / (size_px * texel)) + 3 * g)
+        tex = 0.92 + 0.06 * np.sin(2 * math.pi * (np.round(size_px * texel * 25) * y / (size_px * texel)) + 3 * g) + 0.1 * (g - 0.5)
     elif kind == 1:
         tex = 0.85 + 0.3 * cv2.GaussianBlur(rng.random(shape, dtype=np.float32), (0, 0), 0.7)
     elif kind == 2:
