@@ -184,3 +184,22 @@ def test_cp2_of_secondary_matches_anchor_e2p_with_true_pose():
     for true_ncc, bad_ncc in scores:
         # the perturbed pose leaves clearly more mismatch (1 - NCC) than the true one
         assert true_ncc > 0.5 and true_ncc > bad_ncc + 0.08 and (1 - bad_ncc) > 1.5 * (1 - true_ncc), scores
+
+
+def test_visibility_polygon_is_exact_behind_a_partition():
+    """Square room 4 x 4 m with a 2 m partition stub from (2, 0) to (2, 2); camera at (1, 1).
+
+    Points with x > 2 are hidden when their line to the camera crosses the stub, i.e.
+    0 <= y <= x: a shadow of area 6 m^2, leaving 10 m^2 visible.
+    """
+    from psmnet_core.synth.visibility import ray_segment_distances, visibility_polygon
+
+    room = np.array([[0, 0], [4, 0], [4, 4], [0, 4]], float)
+    walls = np.concatenate([np.concatenate([room, np.roll(room, -1, 0)], 1), [[2, 0, 2, 2]]], 0)
+    vis = visibility_polygon(np.array([1.0, 1.0]), walls)
+    assert abs(vis.area - 10.0) < 1e-5
+    shadow = Polygon([(2, 0), (4, 0), (4, 4), (2, 2)])
+    assert vis.intersection(shadow).area < 1e-5
+    # a ray straight right meets the stub at 1 m; straight up, the far wall at 3 m
+    d, idx = ray_segment_distances(np.array([1.0, 1.0]), np.array([0.0, math.pi / 2]), walls)
+    assert np.allclose(d, [1.0, 3.0]) and idx[0] == 4
