@@ -265,3 +265,13 @@ def test_config_round_trip_and_validation():
         PSMNetConfig(equi_height=100)
     with pytest.raises(ValueError, match="field of view"):
         PSMNetConfig(topdown_fov_deg=180)
+
+
+def test_linear_attention_stays_finite_in_half_precision():
+    """The token-sum normaliser overflows float16 for large maps; the attention computes in float32."""
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (3.0 * torch.randn(1, 2, 4096, 32, generator=g) + 4.0 for _ in range(3))
+    ref = linear_attention(q, k, v)
+    out = linear_attention(q.half(), k.half(), v.half())
+    assert out.dtype == torch.float16 and torch.isfinite(out).all()
+    assert torch.allclose(out.float(), ref, rtol=2e-2, atol=2e-2)

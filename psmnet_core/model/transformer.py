@@ -14,14 +14,22 @@ import torch.nn.functional as F
 
 
 def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """q (N, H, L, D), k and v (N, H, S, D) -> (N, H, L, D)."""
-    q = F.elu(q) + 1.0
-    k = F.elu(k) + 1.0
-    s = v.shape[-2]
-    v = v / s  # keeps the key-value products in range; undone below
-    kv = torch.matmul(k.transpose(-1, -2), v)                          # (N, H, D, D)
-    z = 1.0 / (torch.matmul(q, k.sum(dim=-2, keepdim=True).transpose(-1, -2)) + eps)  # (N, H, L, 1)
-    return torch.matmul(q, kv) * z * s
+    """q (N, H, L, D), k and v (N, H, S, D) -> (N, H, L, D).
+
+    Computed in float32 even under autocast: the normaliser sums over all tokens
+    and overflows float16 for large maps.
+    """
+    dtype = q.dtype
+    with torch.autocast(device_type=q.device.type, enabled=False):
+        q = F.elu(q.float()) + 1.0
+        k = F.elu(k.float()) + 1.0
+        v = v.float()
+        s = v.shape[-2]
+        v = v / s  # keeps the key-value products in range; undone below
+        kv = torch.matmul(k.transpose(-1, -2), v)                          # (N, H, D, D)
+        z = 1.0 / (torch.matmul(q, k.sum(dim=-2, keepdim=True).transpose(-1, -2)) + eps)  # (N, H, L, 1)
+        out = torch.matmul(q, kv) * z * s
+    return out.to(dtype)
 
 
 class AttentionLayer(nn.Module):
