@@ -134,6 +134,12 @@ def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, t
                 for pr0, pr1 in ((0.12, 0.45), (0.55, 0.9)):  # recessed panels
                     zt, zb = z0 + (z1 - z0) * pr1, z0 + (z1 - z0) * pr0
                     _paint_rect(walls, c0 + 0.1 / texel, c1 - 0.1 / texel, zrow(zt), zrow(zb), door_slab * 0.88)
+                if s1 - s0 > 1.1:  # double or closet doors: two leaves, sometimes mirrored sliders
+                    cm = (c0 + c1) / 2
+                    if rng.random() < 0.3:
+                        mirror = (wall_color * 0.55 + 0.15).astype(np.float32)
+                        _paint_rect(walls, c0 + 0.02 / texel, c1 - 0.02 / texel, r0 + 0.02 / texel, r1, mirror)
+                    _paint_rect(walls, cm - 0.01 / texel, cm + 0.01 / texel, r0, r1, door_slab * 0.6)
                 kx = c1 - 0.08 / texel if rng.random() < 0.5 else c0 + 0.06 / texel
                 _paint_rect(walls, kx, kx + 0.03 / texel, zrow(0.98), zrow(0.93), np.array([0.25, 0.22, 0.18]))
             else:
@@ -162,6 +168,18 @@ def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, t
                 _paint_rect(walls, cm - 0.02 / texel, cm + 0.02 / texel, r0, r1, trim)
             if z0 > 0.2:
                 _paint_rect(walls, c0 - 2 * f, c1 + 2 * f, r1, r1 + 0.04 / texel, trim * 1.05)
+            if rng.random() < 0.3:  # curtains either side, with soft vertical folds
+                cw = rng.uniform(0.2, 0.4) / texel
+                top = r0 - 0.12 / texel
+                bottom = zrow(0.02) if rng.random() < 0.5 else r1 + 0.1 / texel
+                fabric = np.clip(rng.uniform(0.3, 0.9) * np.array([1.0, rng.uniform(0.85, 1.0), rng.uniform(0.7, 1.0)]),
+                                 0, 1).astype(np.float32)
+                wpx = max(int(round(cw)), 1)
+                folds = (0.8 + 0.2 * np.sin(np.arange(wpx) * texel * 2 * math.pi / rng.uniform(0.06, 0.12)))
+                strip = np.broadcast_to((fabric[None, :] * folds[:, None].astype(np.float32))[None],
+                                        (max(int(round(bottom - top)), 1), wpx, 3))
+                _paint_rect(walls, c0 - f - cw * 0.6, c0 - f + cw * 0.4, top, bottom, strip)
+                _paint_rect(walls, c1 + f - cw * 0.4, c1 + f + cw * 0.6, top, bottom, strip)
         elif kind in (PICTURE, TV):
             if kind == TV:
                 _paint_rect(walls, c0, c1, r0, r1, np.array([0.03, 0.03, 0.035], np.float32))
