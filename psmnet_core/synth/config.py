@@ -11,7 +11,7 @@ from .footprints import KINDS
 class SynthConfig:
     # room shapes
     kinds: Tuple[str, ...] = KINDS
-    kind_weights: Tuple[float, ...] = (0.22, 0.16, 0.08, 0.08, 0.08, 0.2, 0.18)
+    kind_weights: Tuple[float, ...] = (0.3, 0.16, 0.07, 0.07, 0.07, 0.18, 0.15)
     angled_prob: float = 0.2  # share of rooms with non-Manhattan walls
     size_range: Tuple[float, float] = (2.2, 15.0)
     ceiling_height_range: Tuple[float, float] = (2.2, 3.2)

@@ -57,12 +57,13 @@ def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
 
 def _rect_room(rng, size) -> Tuple[Polygon, list, list]:
     lo, hi = size
-    w, d = _u(rng, lo, min(hi, 9.0)), _u(rng, lo, min(hi, 8.0))
+    top = 5.5 if rng.random() < 0.7 else 9.0  # mostly bedroom / bathroom sized, some large
+    w, d = _u(rng, lo, min(hi, top)), _u(rng, lo, min(hi, top))
     return box(0, 0, w, d), [], []
 
 
 def _l_room(rng, size):
-    w, d = _u(rng, 3.5, min(size[1], 11.0)), _u(rng, 3.5, min(size[1], 10.0))
+    w, d = _u(rng, 3.0, min(size[1], 9.0)), _u(rng, 3.0, min(size[1], 8.0))
     cw, cd = w * _u(rng, 0.3, 0.65), d * _u(rng, 0.3, 0.65)
     return box(0, 0, w, d).difference(box(w - cw, d - cd, w + 1, d + 1)), [], []
 
@@ -188,6 +189,18 @@ def _clip_segments(segs: Sequence, poly: Polygon, min_len: float, extra: int = 0
 def sample_footprint(rng: np.random.Generator, kinds: Sequence[str], weights: Sequence[float],
                      angled_prob: float, size_range: Tuple[float, float] = (2.2, 15.0),
                      extra_partition_prob: float = 0.15) -> Footprint:
+    """A footprint no wider than ``size_range[1]`` (redrawn up to 8 times, see :func:`_sample_footprint`)."""
+    for _ in range(8):
+        fp = _sample_footprint(rng, kinds, weights, angled_prob, size_range, extra_partition_prob)
+        x0, y0, x1, y1 = fp.polygon.bounds
+        if max(x1 - x0, y1 - y0) <= size_range[1]:
+            break
+    return fp
+
+
+def _sample_footprint(rng: np.random.Generator, kinds: Sequence[str], weights: Sequence[float],
+                      angled_prob: float, size_range: Tuple[float, float],
+                      extra_partition_prob: float) -> Footprint:
     """Draw a footprint of one of ``kinds`` (probabilities ``weights``); ``angled_prob`` of them get
     non-Manhattan walls (a cut corner, or the whole plan sheared)."""
     w = np.asarray(weights, dtype=np.float64)
