@@ -92,3 +92,21 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys):
     bad.write_text("no_such_field: 1\n")
     assert main(["--out", str(tmp_path), "--pairs", "1", "--config", str(bad)]) == 2
     assert "no_such_field" in capsys.readouterr().err
+
+
+def test_cli_skips_a_failing_seed_and_goes_on(tmp_path, monkeypatch, capsys):
+    import psmnet_core.synth.cli as cli
+
+    real = cli.make_pair
+
+    def flaky(seed, width, cfg):
+        if seed == 101:
+            raise RuntimeError("no room with space for two cameras")
+        return real(seed, width, cfg)
+
+    monkeypatch.setattr(cli, "make_pair", flaky)
+    assert cli.main(["--out", str(tmp_path), "--pairs", "3", "--seed", "100", "--width", "32"]) == 0
+    lines = [json.loads(l) for l in (tmp_path / "pairs.jsonl").read_text().splitlines()]
+    assert [l["id"] for l in lines] == ["synth_00000100", "synth_00000102"]
+    out = capsys.readouterr()
+    assert "seed 101 failed" in out.out + out.err and "1 failed" in out.out

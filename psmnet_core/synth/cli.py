@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import sys
 from typing import List, Optional
 
@@ -11,6 +12,14 @@ from tqdm import tqdm
 from .config import SynthConfig
 from .export import JsonlWriter, ZindWriter
 from .pair import make_pair
+
+
+def _render(job):
+    seed, width, cfg = job
+    try:
+        return seed, make_pair(seed, width, cfg), None
+    except Exception as e:  # reported by the caller, which goes on with the next seed
+        return seed, None, f"{type(e).__name__}: {e}"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -24,6 +33,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-noise-deg", type=float, default=40.0, help="largest rotation error of the pose guess")
     p.add_argument("--jpeg-quality", type=int, default=95)
     p.add_argument("--config", help="YAML file with SynthConfig fields")
+    p.add_argument("--workers", type=int, default=1, help="processes rendering in parallel (output order is kept)")
     return p
 
 
@@ -31,6 +41,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = _parser().parse_args(argv)
     if args.pairs <= 0:
         print(f"psmnet-synth: --pairs must be positive, got {args.pairs}", file=sys.stderr)
+        return 2
+    if args.workers < 1:
+        print(f"psmnet-synth: --workers must be at least 1, got {args.workers}", file=sys.stderr)
         return 2
     if args.width < 16 or args.width % 2:
         print(f"psmnet-synth: --width must be an even number >= 16, got {args.width}", file=sys.stderr)
@@ -46,14 +59,23 @@ def main(argv: Optional[List[str]] = None) -> int:
     writer_cls = JsonlWriter if args.format == "jsonl" else ZindWriter
     writer = writer_cls(args.out, args.pose_noise_m, args.pose_noise_deg, args.jpeg_quality)
     failed = 0
-    for i in tqdm(range(args.pairs), desc="psmnet-synth", unit="pair"):
-        seed = args.seed + i
-        try:
-            pair = make_pair(seed, args.width, cfg)
-            writer.add(pair)
-        except Exception as e:  # one bad scene must not stop a long export
-            failed += 1
-            tqdm.write(f"psmnet-synth: seed {seed} failed and was skipped: {type(e).__name__}: {e}")
+    jobs = [(args.seed + i, args.width, cfg) for i in range(args.pairs)]
+    pool = multiprocessing.get_context("spawn").Pool(args.workers) if args.workers > 1 else None
+    try:
+        results = pool.imap(_render, jobs) if pool else map(_render, jobs)
+        for seed, pair, err in tqdm(results, total=len(jobs), desc="psmnet-synth", unit="pair"):
+            try:
+                if err is None:
+                    writer.add(pair)
+            except OSError as e:
+                err = f"{type(e).__name__}: {e}"
+            if err is not None:  # one bad scene must not stop a long export
+                failed += 1
+                tqdm.write(f"psmnet-synth: seed {seed} failed and was skipped: {err}")
+    finally:
+        if pool:
+            pool.close()
+            pool.join()
     writer.close()
     print(f"psmnet-synth: wrote {args.pairs - failed} pairs ({args.format}) to {args.out}"
           + (f"; {failed} failed" if failed else ""))
