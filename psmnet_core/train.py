@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -406,6 +407,8 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
     history: List[Dict[str, float]] = []
     acc: Dict[str, List[float]] = {}
     it = iter(loader)
+    stopper = _StopOnSignal()
+    done = start
     t0 = time.time()
     step = start
     last_val: Dict[str, float] = {}
@@ -456,12 +459,41 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
                 plot_log(log_path, png_path)
             except Exception as exc:  # noqa: BLE001 - a plot must never stop training
                 log.warning("could not draw %s: %s", png_path, exc)
-        if done % int(t["checkpoint_every"]) == 0 or done == steps:
+        stop = stopper.requested if dd.world == 1 else dd.mean({"stop": float(stopper.requested)})["stop"] > 0
+        if done % int(t["checkpoint_every"]) == 0 or done == steps or stop:
             checkpoint(done, done == steps)
         dd.barrier()
+        if stop:
+            if dd.main:
+                log.info("stopped by a signal after step %d; state saved, continue with --resume", done)
+            break
+    stopper.restore()
     if bar is not None:
         bar.close()
-    return {"steps": steps, "start": start, "history": history, "val": last_val, "out_dir": str(out_dir)}
+    return {"steps": steps, "start": start, "done": done if steps > start else start, "history": history,
+            "val": last_val, "out_dir": str(out_dir)}
+
+
+class _StopOnSignal:
+    """SIGTERM / SIGINT ask the loop to finish its step, save the state and stop (resumable)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: leave signals alone
+                pass
+
+    def _handle(self, signum, frame) -> None:  # noqa: ARG002
+        if self.requested:  # a second signal stops at once
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

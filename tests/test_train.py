@@ -117,3 +117,31 @@ def test_two_process_ddp_matches_one_process_with_the_same_global_batch(tmp_path
     other = tmp_path / "other"
     train.run(tiny_config(other, steps, batch_size=2, checkpoint_every=100))
     assert _losses(other) != pytest.approx(l1, rel=1e-4)
+
+
+def test_sigterm_saves_the_state_and_resume_continues(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import yaml
+
+    out = tmp_path / "run"
+    cfg = tiny_config(out, 500, checkpoint_every=1000)
+    cfg["data"]["val"] = None
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    proc = subprocess.Popen([sys.executable, "-m", "psmnet_core.train", "--config", str(path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    log = out / "log.jsonl"
+    deadline = time.time() + 60
+    while time.time() < deadline and not (log.is_file() and len(train.read_log(log)) >= 2):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 0, proc.stderr.read().decode()[-2000:]
+    state = torch.load(out / "resume.pt", weights_only=True)
+    meta = load_checkpoint(out / "last.pt").metadata
+    assert 2 <= state["step"] < 500 and meta["step"] == state["step"] and meta["finished"] is False
+    summary = train.run(tiny_config(out, state["step"] + 1, checkpoint_every=1000), resume=True)
+    assert summary["start"] == state["step"] and load_checkpoint(out / "last.pt").metadata["step"] == state["step"] + 1
