@@ -158,7 +158,8 @@ def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, t
             view = _window_view(rng, hpx, wpx, window_radiance, rng.uniform(0.15, 0.4) / texel)
             if rng.random() < 0.45:  # blinds
                 rows = np.arange(hpx)[:, None] * texel
-                slat = (np.mod(rows, 0.025) < 0.017)[..., None]
+                period = rng.uniform(0.04, 0.07)
+                slat = (np.mod(rows, period) < period * 0.75)[..., None]
                 closed = rng.uniform(0.0, 0.7)
                 view = np.where(slat & (np.arange(hpx)[:, None, None] < closed * hpx), trim * 1.2, view)
             _paint_rect(walls, c0, c1, r0, r1, view)
@@ -210,6 +211,21 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
 
     # ---- materials
     floor_name, floor = tx.floor_material(rng, (ny, nx), texel)
+    # a second floor beyond a partition line or across the room (carpet meets planks or tiles)
+    parts = scene.footprint.partitions
+    if (len(parts) and rng.random() < 0.5) or rng.random() < 0.12:
+        if len(parts):
+            p0, p1 = parts[0, :2], parts[0, 2:]
+        else:
+            c = np.asarray(poly.centroid.coords[0]) + rng.uniform(-1, 1, 2)
+            p0 = c
+            p1 = c + (np.array([1.0, 0.0]) if rng.random() < 0.5 else np.array([0.0, 1.0]))
+        _, other = tx.floor_material(rng, (ny, nx), texel)
+        gx = x0 + (np.arange(nx, dtype=np.float32) + 0.5) * texel
+        gy = y0 + (np.arange(ny, dtype=np.float32) + 0.5) * texel
+        d = p1 - p0
+        side = (gx[None, :] - p0[0]) * d[1] - (gy[:, None] - p0[1]) * d[0] > 0
+        floor = np.where(side[..., None], other, floor)
     ceiling = tx.ceiling_surface(rng, (ny, nx), texel)
     a, e, n, lens = _wall_frames(scene)
     gap = 4 * texel
