@@ -3,14 +3,13 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 
 import cv2
 import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
+from psmnet_core.synth import cli as synth_cli
 from psmnet_core import metrics
 from psmnet_core.datasets import build_dataset, detect_kind
 from psmnet_core.datasets.common import equirect_floor_mask
@@ -89,8 +88,8 @@ def test_sample_tour_dataset_items(zind_sample_dir):
 
 def _synth(tmp_path, fmt: str, pairs: int = 3):
     out = tmp_path / fmt
-    subprocess.run([sys.executable, "-m", "psmnet_core.synth.cli", "--out", str(out), "--pairs", str(pairs),
-                    "--seed", "2000000", "--width", "128", "--format", fmt], check=True, capture_output=True)
+    assert synth_cli.main(["--out", str(out), "--pairs", str(pairs), "--seed", "2000000", "--width", "128",
+                           "--format", fmt]) == 0
     return out
 
 

@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 
+from psmnet_core.synth import cli as synth_cli
 from psmnet_core import evaluate, metrics
 from psmnet_core.checkpoint import save_checkpoint
 from psmnet_core.datasets.synthetic import cache_path, write_cached_record
@@ -84,8 +83,8 @@ def _tiny_checkpoints(tmp_path):
 
 def test_eval_runs_end_to_end_with_checkpoints_on_a_synthetic_set(tmp_path):
     data = tmp_path / "set"
-    subprocess.run([sys.executable, "-m", "psmnet_core.synth.cli", "--out", str(data), "--pairs", "2", "--seed",
-                    "2000000", "--width", "128", "--format", "jsonl"], check=True, capture_output=True)
+    assert synth_cli.main(["--out", str(data), "--pairs", "2", "--seed", "2000000", "--width", "128",
+                           "--format", "jsonl"]) == 0
     ck = _tiny_checkpoints(tmp_path)
     out = tmp_path / "eval"
     rc = evaluate.main(["--checkpoint", str(ck[False]), "--single-view-checkpoint", str(ck[True]), "--data", str(data),
