@@ -7,7 +7,6 @@ import math
 
 import cv2
 import numpy as np
-import pytest
 from shapely.geometry import Polygon
 
 from psmnet_core.geometry import pose2d, zind_frames

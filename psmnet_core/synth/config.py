@@ -1,7 +1,7 @@
 """Settings of the synthetic scene generator (all lengths in metres)."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from typing import Optional, Tuple
 
 from .footprints import KINDS
