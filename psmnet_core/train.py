@@ -496,14 +496,49 @@ class _StopOnSignal:
             signal.signal(sig, old)
 
 
+MAX_SHIPPED_BYTES = 25_000_000
+
+
+def export_checkpoint(src: Path | str, dst: Path | str, note: str = "", max_bytes: int = MAX_SHIPPED_BYTES) -> dict:
+    """Copy a training checkpoint to a shipped-model path with a note in its metadata (atomic, size-checked)."""
+    from .checkpoint import build_model_from_checkpoint, load_checkpoint
+
+    ck = load_checkpoint(src)
+    build_model_from_checkpoint(ck)  # refuses weights this code cannot load
+    meta = dict(ck.metadata)
+    meta.update({"exported_from": str(src), "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+    if note:
+        meta["note"] = note
+    dst = Path(dst)
+    save_checkpoint(dst, ck.config, ck.state_dict, meta)
+    size = dst.stat().st_size
+    if size > max_bytes:
+        dst.unlink()
+        raise ValueError(f"{dst}: {size} bytes is more than the {max_bytes} allowed for a shipped model")
+    return meta
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     p = argparse.ArgumentParser(prog="psmnet-train", description=__doc__.split("\n")[0])
-    p.add_argument("--config", required=True, help="training YAML (see psmnet_core/configs/)")
+    p.add_argument("--config", help="training YAML (see psmnet_core/configs/)")
+    p.add_argument("--export", nargs=2, metavar=("CHECKPOINT", "DEST"),
+                   help="instead of training: copy CHECKPOINT to DEST (e.g. psmnet_core/weights/) with --note")
+    p.add_argument("--note", default="", help="text stored in the exported checkpoint's metadata")
     p.add_argument("--resume", action="store_true", help="continue from OUT/resume.pt when it exists")
     p.add_argument("--out", help="override train.out_dir")
     p.add_argument("--steps", type=int, help="override train.steps")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.export:
+        try:
+            meta = export_checkpoint(args.export[0], args.export[1], args.note)
+        except (OSError, ValueError, RuntimeError) as exc:
+            print(f"psmnet-train --export: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps(meta))
+        return 0
+    if not args.config:
+        p.error("--config is required (or --export CHECKPOINT DEST)")
     try:
         cfg = load_config(args.config)
     except (FileNotFoundError, ValueError, TypeError) as exc:

@@ -71,6 +71,13 @@ def test_checkpoints_logs_and_plot_are_written(tmp_path):
     assert sorted(p.name for p in (out / "checkpoints").glob("*.pt")) == ["step_0000002.pt", "step_0000003.pt"]
     state = torch.load(out / "resume.pt", weights_only=True)
     assert state["step"] == 3 and "optimizer" in state
+    # shipping a model: metadata kept and noted, size limited
+    assert train.main(["--export", str(out / "last.pt"), str(tmp_path / "ship.pt"), "--note", "cut short"]) == 0
+    shipped = load_checkpoint(tmp_path / "ship.pt")
+    assert shipped.metadata["note"] == "cut short" and shipped.metadata["step"] == 3
+    with pytest.raises(ValueError, match="allowed"):
+        train.export_checkpoint(out / "last.pt", tmp_path / "big.pt", max_bytes=1000)
+    assert not (tmp_path / "big.pt").exists()
 
 
 def test_bad_config_is_refused_with_the_key(tmp_path):
