@@ -30,7 +30,7 @@ class Atlas:
     origin: Tuple[float, float]  # (x0, y0) of the floor/ceiling atlas corner
     walls: np.ndarray  # (Hz, Wsum, 3): row <-> height from the ceiling down, column <-> s + offset
     wall_offset: np.ndarray  # (S,) column offset of each wall, metres
-    light_map: np.ndarray  # (Hf, Wf) irradiance at floor level (for shading furniture)
+    light_map: np.ndarray  # (Hf, Wf, 3) irradiance at floor level (for shading furniture)
     objects: Dict[int, np.ndarray]  # material -> tiling modulation texture
     object_tile_m: float
     wall_color: np.ndarray
@@ -69,9 +69,12 @@ def _light_sources(scene: Scene, rng: np.random.Generator, window_radiance: floa
     return np.asarray(lights, dtype=np.float64).reshape(-1, 7)
 
 
-def _irradiance(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, ceiling: float) -> np.ndarray:
-    """Diffuse irradiance at 3D points (N, 3) with normals (N, 3) from the point lights (no shadows)."""
-    e = np.zeros(len(points))
+def _irradiance(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, colors: np.ndarray) -> np.ndarray:
+    """Diffuse RGB irradiance (N, 3) at 3D points (N, 3) with normals (N, 3) from the point lights (no shadows).
+
+    ``colors`` (2, 3): the tint of ceiling fixtures (warm) and of windows (daylight).
+    """
+    e = np.zeros((len(points), 3))
     for lx, ly, lz, power, kind, nx, ny in lights:
         v = np.array([lx, ly, lz]) - points
         r2 = np.maximum((v * v).sum(-1), 0.04)
@@ -81,7 +84,7 @@ def _irradiance(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, cei
             cos_e = np.clip((lz - points[:, 2]) / r, 0, 1) * 0.85 + 0.15
         else:
             cos_e = np.clip(-(v[:, 0] * nx + v[:, 1] * ny) / r, 0, 1)
-        e += power * cos_r * cos_e / r2
+        e += (power * cos_r * cos_e / r2)[:, None] * colors[int(kind)][None, :]
     return e
 
 
@@ -261,15 +264,21 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     # ---- light
     lights = _light_sources(scene, rng, window_radiance * 0.25)
     ambient = rng.uniform(0.25, 0.6)
+    # colour temperatures: warm lamps, daylight from the windows, ambient in between
+    warm, cool = rng.uniform(0.0, 0.25), rng.uniform(0.0, 0.12)
+    colors = np.array([[1 + warm, 1.0, 1 - 1.6 * warm], [1 - cool, 1.0, 1 + cool]])
+    colors /= colors.mean(1, keepdims=True)
+    n_win = int((lights[:, 4] == 1).sum())
+    amb = ambient * (colors[0] * 0.5 + colors[1] * 0.5 if n_win else colors[0]).astype(np.float32)
     cs = max(texel, 0.06)  # coarse lighting grid
     cnx, cny = max(2, int(math.ceil(nx * texel / cs))), max(2, int(math.ceil(ny * texel / cs)))
     gx = x0 + (np.arange(cnx) + 0.5) * (nx * texel / cnx)
     gy = y0 + (np.arange(cny) + 0.5) * (ny * texel / cny)
     GX, GY = np.meshgrid(gx, gy)
     pts = np.stack([GX.ravel(), GY.ravel(), np.zeros(GX.size)], -1)
-    e_floor = _irradiance(pts, np.tile([0, 0, 1.0], (len(pts), 1)), lights, hc).reshape(cny, cnx)
+    e_floor = _irradiance(pts, np.tile([0, 0, 1.0], (len(pts), 1)), lights, colors).reshape(cny, cnx, 3)
     pts[:, 2] = hc
-    e_ceil = _irradiance(pts, np.tile([0, 0, -1.0], (len(pts), 1)), lights, hc).reshape(cny, cnx)
+    e_ceil = _irradiance(pts, np.tile([0, 0, -1.0], (len(pts), 1)), lights, colors).reshape(cny, cnx, 3)
     # darkening near walls (floor and ceiling) and contact shadows under furniture
     scale = 1.0 / (nx * texel / cnx)
     wall_img = np.full((cny, cnx), 255, np.uint8)
@@ -290,11 +299,12 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     under = cv2.GaussianBlur(under, (0, 0), max(0.15 * scale, 0.5))
     ao_floor = (1 - 0.35 * np.exp(-d_wall / 0.35)) * (1 - 0.55 * np.exp(-d_furn / 0.12)) * (1 - 0.4 * under)
     ao_ceil = 1 - 0.3 * np.exp(-d_wall / 0.4)
-    light_floor = (ambient + e_floor).astype(np.float32)
+    light_floor = (amb + e_floor).astype(np.float32)
     lf_full = cv2.resize(light_floor, (nx, ny), interpolation=cv2.INTER_LINEAR)
-    floor = floor * cv2.resize((light_floor * ao_floor).astype(np.float32), (nx, ny), interpolation=cv2.INTER_LINEAR)[..., None]
-    ceiling = ceiling * cv2.resize(((ambient * 1.25 + 0.8 * e_ceil) * ao_ceil).astype(np.float32), (nx, ny),
-                                   interpolation=cv2.INTER_LINEAR)[..., None]
+    floor = floor * cv2.resize((light_floor * ao_floor[..., None]).astype(np.float32), (nx, ny),
+                               interpolation=cv2.INTER_LINEAR)
+    ceiling = ceiling * cv2.resize(((amb * 1.25 + 0.8 * e_ceil) * ao_ceil[..., None]).astype(np.float32), (nx, ny),
+                                   interpolation=cv2.INTER_LINEAR)
     # sun patches through a window
     if rng.random() < sun_prob:
         wins = [d for d in scene.decor if d[5] == WINDOW]
@@ -318,7 +328,8 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
                         cv2.fillPoly(m, [pp], 1.0, lineType=cv2.LINE_AA, shift=4)
                 m = cv2.GaussianBlur(m, (0, 0), max(0.01 / texel, 0.5))
                 sun = rng.uniform(0.8, 2.5) * ambient
-                floor = floor + (floor / np.maximum(lf_full[..., None], 1e-3)) * m[..., None] * sun
+                sun_col = (colors[1] * np.array([1.08, 1.0, 0.9])).astype(np.float32)  # direct sun is warmer than sky
+                floor = floor + (floor / np.maximum(lf_full, 1e-3)) * m[..., None] * sun * sun_col
     # ceiling fixtures (emissive): flush domes, small recessed cans, fans with a light kit
     px = lambda x, y: (int(round((x - x0) / texel)), int(round((y - y0) / texel)))  # noqa: E731
     glow = lambda: tuple(float(v) for v in np.array([6.0, 5.8, 5.2]) * rng.uniform(0.7, 1.3))  # noqa: E731
@@ -360,7 +371,7 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     # walls: light from fixtures and windows on a coarse (s, z) grid per wall
     chz = max(2, int(math.ceil(hc / cs)))
     zc = hc - (np.arange(chz) + 0.5) * hc / chz
-    wall_light = np.zeros((hz, wsum), np.float32)
+    wall_light = np.zeros((hz, wsum, 3), np.float32)
     for k in range(len(lens)):
         ns = max(2, int(math.ceil(lens[k] / cs)))
         sc = (np.arange(ns) + 0.5) * lens[k] / ns
@@ -368,19 +379,19 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
         p2 = a[k] + e[k] * S.ravel()[:, None]
         P = np.concatenate([p2, Z.ravel()[:, None]], 1)
         nrm = np.tile([n[k, 0], n[k, 1], 0.0], (len(P), 1))
-        ek = _irradiance(P, nrm, lights, hc)
+        ek = _irradiance(P, nrm, lights, colors)
         if k >= scene.n_boundary:  # partitions are seen from both sides
-            ek = 0.5 * (ek + _irradiance(P, -nrm, lights, hc))
-        ek = ek.reshape(chz, ns)
+            ek = 0.5 * (ek + _irradiance(P, -nrm, lights, colors))
+        ek = ek.reshape(chz, ns, 3)
         ao = (1 - 0.3 * np.exp(-Z / 0.25)) * (1 - 0.25 * np.exp(-(hc - Z) / 0.3))
         ao *= (1 - 0.3 * np.exp(-S / 0.3)) * (1 - 0.3 * np.exp(-(lens[k] - S) / 0.3))
-        lk = ((ambient + ek) * ao).astype(np.float32)
+        lk = ((amb + ek) * ao[..., None]).astype(np.float32)
         w_px = int(math.ceil(lens[k] / texel)) + 1
         c0 = int(round(offs_px[k]))
         w_px = min(w_px, wsum - c0)
         wall_light[:, c0:c0 + w_px] = cv2.resize(lk, (w_px, hz), interpolation=cv2.INTER_LINEAR)
     emissive = walls.max(-1) > 1.01  # window views keep their own brightness
-    walls = np.where(emissive[..., None], walls, walls * wall_light[..., None])
+    walls = np.where(emissive[..., None], walls, walls * wall_light)
     tile_m = 1.0
     size_px = max(8, int(round(tile_m / texel)))
     objects = {m: tx.object_material(rng, m, size_px, texel) for m in range(4)}

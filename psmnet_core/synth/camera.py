@@ -47,8 +47,12 @@ def develop(linear: np.ndarray, rng: np.random.Generator, cfg: SynthConfig, expo
         img = img + np.float32(rng.uniform(0.15, 0.4)) * halo
         img = img + np.float32(0.5) * cv2.GaussianBlur(bright, (0, 0), sig / 6)
     # soft-shoulder tone curve then display gamma
-    img = img / (1.0 + np.float32(0.18) * img)
-    img = np.clip(img * np.float32(1.18), 0, 1) ** np.float32(1 / 2.2)
+    # soft-shoulder tone curve, then a display gamma and contrast that vary between cameras
+    k = np.float32(rng.uniform(0.1, 0.3))
+    img = img / (1.0 + k * img)
+    img = np.clip(img * (1.0 + k), 0, 1) ** np.float32(1.0 / rng.uniform(2.0, 2.5))
+    c = np.float32(rng.uniform(-0.08, 0.15))  # S-curve strength around mid-grey
+    img = np.clip(img + c * img * (1.0 - img) * (2.0 * img - 1.0) * 2.0, 0, 1)
     if cfg.camera_mount:
         _mount(rng, img)
     img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.35, 0.8))

@@ -227,8 +227,8 @@ def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_
         tall = (pr.z1[pid] - pr.z0[pid] > 0.5) & (pr.material[pid] != 1) & (pr.kind[pid] == 0) & side
         seam = (np.mod(along, 0.5) < 0.012) | ((pr.z1[pid] - z) < 0.2) & ((pr.z1[pid] - z) > 0.185)
         mod = np.where(tall & seam, mod * 0.7, mod)
-        light = _remap(atlas.light_map, (px - x0) / t - 0.5, (py - y0) / t - 0.5)[:, 0]
+        light = _remap(atlas.light_map, (px - x0) / t - 0.5, (py - y0) / t - 0.5)
         ao = 0.6 + 0.4 * np.clip(z / 0.25, 0, 1)
         ao = np.where(wall_like, 1.0, ao)
-        out[jj, ii] = color * (mod * face_shade * light * ao)[:, None]
+        out[jj, ii] = color * light * (mod * face_shade * ao)[:, None]
     return out, tr
