@@ -136,12 +136,13 @@ def wall_surface(rng: np.random.Generator, shape: Tuple[int, int], texel: float,
     img = color[None, None] * shade[..., None]
     if wallpaper:
         x, y = _coords(shape, texel, swap=False)
-        period = rng.uniform(0.08, 0.4)
-        c2 = (color * rng.uniform(0.7, 0.95, 3)).astype(np.float32)
-        if rng.random() < 0.5:
+        c2 = (color * rng.uniform(0.8, 0.95) * rng.uniform(0.96, 1.04, 3)).astype(np.float32)
+        if rng.random() < 0.6:  # stripes
+            period = rng.uniform(0.08, 0.4)
             m = np.mod(x, period) < period * rng.uniform(0.3, 0.6)
-        else:
-            m = (np.sin(x / period * 2 * math.pi) * np.sin(y / period * 2 * math.pi)) > 0.3
+        else:  # a small repeating motif
+            period = rng.uniform(0.05, 0.15)
+            m = (np.sin(x / period * 2 * math.pi) * np.sin(y / period * 2 * math.pi)) > 0.5
         img = np.where(m[..., None], c2[None, None] * shade[..., None], img)
     return img.astype(np.float32)
 
