@@ -168,40 +168,45 @@ def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_
     x0, y0 = atlas.origin
     hc, ceil = scene.camera_height, scene.ceiling_height
     cx, cy = float(pose[0]), float(pose[1])
-    dx = np.broadcast_to(np.cos(tr.azimuth)[None, :], (hgt, wdt))
-    dy = np.broadcast_to(np.sin(tr.azimuth)[None, :], (hgt, wdt))
-    surf = tr.surface
+    cos_az, sin_az = np.cos(tr.azimuth), np.sin(tr.azimuth)
+    surf = tr.surface.ravel()
+    dist = tr.distance.ravel()
+    flat_out = out.reshape(-1, 3)
     alpha = np.pi / hgt  # angular size of a pixel
     for sid, levels, dz in ((FLOOR, atlas.mips("floor"), hc), (CEILING, atlas.mips("ceiling"), ceil - hc)):
-        jj, ii = np.nonzero(surf == sid)
-        d = tr.distance[jj, ii]
-        px, py = cx + d * dx[jj, ii], cy + d * dy[jj, ii]
+        flat = np.flatnonzero(surf == sid)
+        ii = flat % wdt
+        d = dist[flat]
+        px, py = cx + d * cos_az[ii], cy + d * sin_az[ii]
         # footprint on a horizontal plane: radial R^2 a / dz, tangential d a (geometric mean)
         r2 = d * d + dz * dz
         fp = alpha * np.sqrt(r2 / dz * np.maximum(d, 1e-3)) / t
-        out[jj, ii] = _sample_mip(levels, (px - x0) / t - 0.5, (py - y0) / t - 0.5, fp)
-    jj, ii = np.nonzero(surf == WALL)
-    if len(jj):
-        d = tr.distance[jj, ii]
-        k = tr.wall_index[ii]
+        flat_out[flat] = _sample_mip(levels, (px - x0) / t - 0.5, (py - y0) / t - 0.5, fp)
+    flat = np.flatnonzero(surf == WALL)
+    if len(flat):
+        # walls are vertical: position along the wall and incidence depend on the column only
+        k = tr.wall_index
         w = scene.walls[k]
-        px, py = cx + d * dx[jj, ii], cy + d * dy[jj, ii]
+        dcol = tr.wall_distance
+        pxc, pyc = cx + dcol * cos_az, cy + dcol * sin_az
         seg = w[:, 2:] - w[:, :2]
         ln = np.linalg.norm(seg, axis=1)
-        s = ((px - w[:, 0]) * seg[:, 0] + (py - w[:, 1]) * seg[:, 1]) / ln
-        z = hc + d * tr.tan_eps[jj]
-        zrel = z - hc
-        cos_inc = np.abs((dx[jj, ii] * seg[:, 1] - dy[jj, ii] * seg[:, 0]) / ln)  # horizontal incidence
+        s_col = ((pxc - w[:, 0]) * seg[:, 0] + (pyc - w[:, 1]) * seg[:, 1]) / ln + atlas.wall_offset[k]
+        cos_inc = np.maximum(np.abs((cos_az * seg[:, 1] - sin_az * seg[:, 0]) / ln), 0.05)
+        ii, jj = flat % wdt, flat // wdt
+        d = dcol[ii]
+        zrel = d * tr.tan_eps[jj]
         rng_ = np.sqrt(d * d + zrel * zrel)
-        fp = alpha * rng_ / np.sqrt(np.maximum(cos_inc, 0.05) * np.maximum(d / rng_, 0.05)) / t
-        out[jj, ii] = _sample_mip(atlas.mips("walls"), (s + atlas.wall_offset[k]) / t - 0.5, (ceil - z) / t - 0.5, fp)
-    jj, ii = np.nonzero(surf == OBJECT)
-    if len(jj):
+        fp = alpha * rng_ / np.sqrt(cos_inc[ii] * np.maximum(d / rng_, 0.05)) / t
+        flat_out[flat] = _sample_mip(atlas.mips("walls"), s_col[ii] / t - 0.5, (ceil - hc - zrel) / t - 0.5, fp)
+    flat = np.flatnonzero(surf == OBJECT)
+    if len(flat):
         pr = scene.prisms
-        d = tr.distance[jj, ii]
-        pid = tr.obj_index[jj, ii]
-        fid = tr.obj_face[jj, ii].astype(np.int64)
-        px, py = cx + d * dx[jj, ii], cy + d * dy[jj, ii]
+        ii, jj = flat % wdt, flat // wdt
+        d = dist[flat]
+        pid = tr.obj_index.ravel()[flat]
+        fid = tr.obj_face.ravel()[flat].astype(np.int64)
+        px, py = cx + d * cos_az[ii], cy + d * sin_az[ii]
         z = hc + d * tr.tan_eps[jj]
         side = fid < 4
         fs = np.where(side, fid, 0)
@@ -218,7 +223,7 @@ def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_
         color = pr.color[pid].astype(np.float32)
         wall_like = (pr.kind[pid] == LINTEL) | (pr.kind[pid] == HALF_WALL)
         color = np.where(wall_like[:, None], atlas.wall_color[None, :], color)
-        mod = np.ones(len(jj), np.float32)
+        mod = np.ones(len(flat), np.float32)
         for m, tex in atlas.objects.items():
             sel = pr.material[pid] == m
             if sel.any():
@@ -230,5 +235,5 @@ def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_
         light = _remap(atlas.light_map, (px - x0) / t - 0.5, (py - y0) / t - 0.5)
         ao = 0.6 + 0.4 * np.clip(z / 0.25, 0, 1)
         ao = np.where(wall_like, 1.0, ao)
-        out[jj, ii] = color * light * (mod * face_shade * ao)[:, None]
+        flat_out[flat] = color * light * (mod * face_shade * ao)[:, None]
     return out, tr
