@@ -27,6 +27,9 @@ def _mount(rng: np.random.Generator, img: np.ndarray) -> None:
     img[r0:] = img[r0:] * (1 - edge) + shade * edge
 
 
+_LUT_SIZE = 8192
+
+
 def develop(linear: np.ndarray, rng: np.random.Generator, cfg: SynthConfig, exposure_bias: float,
             white_balance: np.ndarray) -> np.ndarray:
     """Linear radiance (H, W, 3) -> uint8 RGB as a camera would record it."""
@@ -46,13 +49,16 @@ def develop(linear: np.ndarray, rng: np.random.Generator, cfg: SynthConfig, expo
         halo = cv2.resize(cv2.GaussianBlur(small, (0, 0), sig / 4), (w, h), interpolation=cv2.INTER_LINEAR)
         img = img + np.float32(rng.uniform(0.15, 0.4)) * halo
         img = img + np.float32(0.5) * cv2.GaussianBlur(bright, (0, 0), sig / 6)
-    # soft-shoulder tone curve then display gamma
-    # soft-shoulder tone curve, then a display gamma and contrast that vary between cameras
-    k = np.float32(rng.uniform(0.1, 0.3))
-    img = img / (1.0 + k * img)
-    img = np.clip(img * (1.0 + k), 0, 1) ** np.float32(1.0 / rng.uniform(2.0, 2.5))
-    c = np.float32(rng.uniform(-0.08, 0.15))  # S-curve strength around mid-grey
-    img = np.clip(img + c * img * (1.0 - img) * (2.0 * img - 1.0) * 2.0, 0, 1)
+    # soft-shoulder tone curve, then a display gamma and contrast that vary between cameras;
+    # all pointwise, so applied as one lookup table over [0, 1] (values above 1 clip to white)
+    k = rng.uniform(0.1, 0.3)
+    gamma = 1.0 / rng.uniform(2.0, 2.5)
+    c = rng.uniform(-0.08, 0.15)  # S-curve strength around mid-grey
+    x = np.linspace(0.0, 1.0, _LUT_SIZE)
+    y = np.clip(x * (1.0 + k) / (1.0 + k * x), 0, 1) ** gamma
+    lut = np.clip(y + c * y * (1.0 - y) * (2.0 * y - 1.0) * 2.0, 0, 1).astype(np.float32)
+    idx = np.clip(img * np.float32(_LUT_SIZE - 1) + np.float32(0.5), 0, _LUT_SIZE - 1).astype(np.int32)
+    img = np.take(lut, idx)
     if cfg.camera_mount:
         _mount(rng, img)
     img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.35, 0.8))
