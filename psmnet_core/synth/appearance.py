@@ -54,19 +54,19 @@ def _wall_frames(scene: Scene):
 
 
 def _light_sources(scene: Scene, rng: np.random.Generator, window_radiance: float):
-    """Point lights (x, y, z, power, kind: 0 ceiling fixture, 1 window) and the window normals."""
+    """Lights (x, y, z, power, kind: 0 ceiling fixture / 1 window, normal x, normal y, size^2)."""
     lights = []
     a, e, n, lens = _wall_frames(scene)
     for lx, ly in scene.lights:
-        lights.append((lx, ly, scene.ceiling_height - 0.05, rng.uniform(0.6, 1.4), 0, 0.0, 0.0))
+        lights.append((lx, ly, scene.ceiling_height - 0.05, rng.uniform(0.6, 1.4), 0, 0.0, 0.0, 0.35 ** 2))
     for k, s0, s1, z0, z1, kind in scene.decor:
         if kind != WINDOW:
             continue
         k = int(k)
         c = a[k] + e[k] * (s0 + s1) / 2 + n[k] * 0.05
         area = (s1 - s0) * (z1 - z0)
-        lights.append((c[0], c[1], (z0 + z1) / 2, window_radiance * area, 1, n[k, 0], n[k, 1]))
-    return np.asarray(lights, dtype=np.float64).reshape(-1, 7)
+        lights.append((c[0], c[1], (z0 + z1) / 2, window_radiance * area, 1, n[k, 0], n[k, 1], 0.5 * area))
+    return np.asarray(lights, dtype=np.float64).reshape(-1, 8)
 
 
 def _irradiance(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, colors: np.ndarray) -> np.ndarray:
@@ -75,10 +75,12 @@ def _irradiance(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, col
     ``colors`` (2, 3): the tint of ceiling fixtures (warm) and of windows (daylight).
     """
     e = np.zeros((len(points), 3))
-    for lx, ly, lz, power, kind, nx, ny in lights:
+    for lx, ly, lz, power, kind, nx, ny, size2 in lights:
         v = np.array([lx, ly, lz]) - points
-        r2 = np.maximum((v * v).sum(-1), 0.04)
-        r = np.sqrt(r2)
+        r2 = (v * v).sum(-1)
+        r = np.sqrt(np.maximum(r2, 1e-6))
+        # lamps and windows have a size: soften the inverse square near them (no hot spots)
+        r2 = r2 + size2
         cos_r = np.clip((v * normals).sum(-1) / r, 0, 1)
         if kind == 0:  # ceiling fixture: mostly downward, a little sideways and upward spill
             cos_e = np.clip((lz - points[:, 2]) / r, 0, 1) * 0.85 + 0.15
@@ -115,7 +117,8 @@ def _window_view(rng, hpx: int, wpx: int, radiance: float, cell_px: float) -> np
 
 
 def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, texel: float, wall_color,
-                    window_radiance: float, floor_color: np.ndarray) -> None:
+                    window_radiance: float, floor_color: np.ndarray, emissive: np.ndarray) -> None:
+    """Paint doors, windows, pictures and outlets into the wall atlas; window views are marked ``emissive``."""
     hc = scene.ceiling_height
     trim_wood = rng.random() < 0.55
     trim = (np.array([0.62, 0.38, 0.18], np.float32) * rng.uniform(0.8, 1.15)) if trim_wood else \
@@ -166,10 +169,12 @@ def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, t
                 closed = rng.uniform(0.0, 0.7)
                 view = np.where(slat & (np.arange(hpx)[:, None, None] < closed * hpx), trim * 1.2, view)
             _paint_rect(walls, c0, c1, r0, r1, view)
+            _paint_rect(emissive, c0, c1, r0, r1, True)
             n_mull = int(rng.integers(0, 3))
             for m in range(1, n_mull + 1):
                 cm = c0 + (c1 - c0) * m / (n_mull + 1)
                 _paint_rect(walls, cm - 0.02 / texel, cm + 0.02 / texel, r0, r1, trim)
+                _paint_rect(emissive, cm - 0.02 / texel, cm + 0.02 / texel, r0, r1, False)
             if z0 > 0.2:
                 _paint_rect(walls, c0 - 2 * f, c1 + 2 * f, r1, r1 + 0.04 / texel, trim * 1.05)
             if rng.random() < 0.3:  # curtains either side, with soft vertical folds
@@ -251,7 +256,9 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     walls[int((hc - bb_h) / texel)] *= 0.85  # its top edge catches a shadow line
     window_radiance = rng.uniform(3.0, 8.0)
     floor_mean = floor.reshape(-1, 3).mean(0)
-    _decorate_walls(rng, scene, walls, offs_px, texel, wall_color, window_radiance, floor_mean)
+    walls = np.minimum(walls, 0.97)  # reflectance: paint never reflects more than it receives
+    emissive = np.zeros(walls.shape[:2], bool)
+    _decorate_walls(rng, scene, walls, offs_px, texel, wall_color, window_radiance, floor_mean, emissive)
     # rugs
     if rng.random() < 0.3:
         cx, cy = poly.representative_point().coords[0]
@@ -390,8 +397,7 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
         c0 = int(round(offs_px[k]))
         w_px = min(w_px, wsum - c0)
         wall_light[:, c0:c0 + w_px] = cv2.resize(lk, (w_px, hz), interpolation=cv2.INTER_LINEAR)
-    emissive = walls.max(-1) > 1.01  # window views keep their own brightness
-    walls = np.where(emissive[..., None], walls, walls * wall_light)
+    walls = np.where(emissive[..., None], walls, walls * wall_light)  # window views keep their own brightness
     tile_m = 1.0
     size_px = max(8, int(round(tile_m / texel)))
     objects = {m: tx.object_material(rng, m, size_px, texel) for m in range(4)}
