@@ -14,13 +14,20 @@
   <depend>diagnostic_msgs</depend>
   <depend>std_msgs</depend>
   <depend>lifecycle_msgs</depend>
+  <depend>rcl_interfaces</depend>
+  <depend>builtin_interfaces</depend>
+
+  <!-- launch/psmnet.launch.py -->
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
 
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-shapely</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <!-- PyTorch has no standard rosdep key: install it with pip (see README). -->
+  <!-- PyTorch and rosbags have no standard rosdep keys: install them with pip (docs/ros_build.md). -->
 
   <test_depend>python3-pytest</test_depend>
 
