@@ -12,11 +12,12 @@ evaluation figures; it must itself be made of those plain types.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from typing import Any, Dict, Mapping, Optional
 
 import torch
+
+from .atomic_io import atomic_open
 
 FORMAT = "psmnet-checkpoint"
 FORMAT_VERSION = 1
@@ -72,19 +73,8 @@ def save_checkpoint(path: str | os.PathLike, config: Mapping[str, Any], state_di
         "state_dict": {str(k): v.detach().cpu().clone() for k, v in state_dict.items()},
         "metadata": _plain(dict(metadata or {}), "metadata"),
     }
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb", fsync=True) as f:
+        torch.save(payload, f)
     return path
 
 

@@ -29,6 +29,7 @@ from psmnet_core.geometry import equirect as E
 from psmnet_core.geometry import pose2d as P
 from psmnet_core.geometry import projections as PR
 from psmnet_core.geometry import zind_frames as Z
+from psmnet_core.viz import draw_layout_on_pano, write_png
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_ZIND = (REPO_ROOT / ".." / "shared" / "data" / "zind_sample_000").resolve()
@@ -198,52 +199,9 @@ def synthetic_pair(width: int) -> DemoPair:
 # --------------------------------------------------------------------------------------------- drawing
 
 
-def _densify(poly: np.ndarray, step: float = 0.02) -> np.ndarray:
-    out = []
-    for k in range(len(poly)):
-        a, b = poly[k], poly[(k + 1) % len(poly)]
-        n = max(2, int(np.linalg.norm(b - a) / step))
-        out.append(a + (b - a) * np.linspace(0.0, 1.0, n, endpoint=False)[:, None])
-    out.append(poly[:1])
-    return np.concatenate(out)
-
-
-def _polyline_wrapped(img: np.ndarray, cols: np.ndarray, rows: np.ndarray, colour, thickness: int) -> None:
-    """Draw a polyline on an equirectangular image, breaking it where it crosses the left/right seam."""
-    w = img.shape[1]
-    jumps = np.where(np.abs(np.diff(cols)) > w / 2)[0] + 1
-    shift = 4
-    for seg_c, seg_r in zip(np.split(cols, jumps), np.split(rows, jumps)):
-        if len(seg_c) < 2:
-            continue
-        pts = np.round(np.stack([seg_c, seg_r], -1) * (1 << shift)).astype(np.int32)
-        cv2.polylines(img, [pts], False, colour, thickness, cv2.LINE_AA, shift)
-
-
-def draw_layout_minimal(img: np.ndarray, poly: np.ndarray, ceiling: float, colour, thickness: int = 2) -> np.ndarray:
-    """Floor and ceiling outline of a layout (this pano's frame, camera heights) on an equirect image."""
-    out = img.copy()
-    h, w = out.shape[:2]
-    pts = _densify(np.asarray(poly, dtype=np.float64))
-    i, j = E.floor_to_pixel(pts, w, h, 1.0)
-    _polyline_wrapped(out, i, j, colour, thickness)
-    phi, _ = E.floor_to_angles(pts, 1.0)
-    eps = E.height_to_elevation(np.linalg.norm(pts, axis=-1), ceiling - 1.0)
-    i, j = E.angles_to_pixel(phi, eps, w, h)
-    _polyline_wrapped(out, i, j, colour, thickness)
-    return out
-
-
 def draw_layout(img: np.ndarray, poly: np.ndarray, ceiling: float, colour, thickness: int = 2) -> np.ndarray:
-    """The project's layout drawing (psmnet_core.viz) where present, else :func:`draw_layout_minimal`."""
-    try:
-        from psmnet_core import viz  # noqa: WPS433 - optional: written alongside this demo
-    except ImportError:
-        viz = None
-    if viz is not None and hasattr(viz, "draw_layout_on_pano"):
-        return viz.draw_layout_on_pano(img, poly, camera_height=1.0, ceiling_height=ceiling, color=colour,
-                                       thickness=thickness)
-    return draw_layout_minimal(img, poly, ceiling, colour, thickness)
+    """Floor and ceiling outline of a layout (this pano's frame, camera heights) on an equirect image."""
+    return draw_layout_on_pano(img, poly, camera_height=1.0, ceiling_height=ceiling, color=colour, thickness=thickness)
 
 
 def _label(img: np.ndarray, text: str, org=(6, 6), scale: float = 0.5) -> None:
@@ -308,15 +266,6 @@ def floor_agreement(pair: DemoPair, grid: TopDownGrid) -> dict:
 # ------------------------------------------------------------------------------------------------ main
 
 
-def _write_png(path: Path, rgb: np.ndarray) -> None:
-    """Write atomically: a temporary file in the same folder, then os.replace."""
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError(f"PNG encoding failed for {path}")
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
-
 
 def run(pair: DemoPair, out_dir: Path, grid: TopDownGrid) -> List[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -342,7 +291,7 @@ def run(pair: DemoPair, out_dir: Path, grid: TopDownGrid) -> List[Path]:
     written = []
     for name, img in (("pano_a.png", pano_a), ("pano_b.png", pano_b), ("topdown.png", topdown)):
         path = out_dir / name
-        _write_png(path, img)
+        write_png(path, img)
         written.append(path)
     return written
 

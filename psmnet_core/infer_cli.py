@@ -14,7 +14,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -22,6 +21,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 from tqdm import tqdm
+
+from .atomic_io import atomic_open
 
 REQUIRED = ("id", "anchor_image", "secondary_image", "pose_guess", "camera_height")
 
@@ -73,17 +74,9 @@ def parse_line(text: str, base: Path) -> Tuple[Any, Dict[str, Any]]:
 
 
 def _write_atomic(path: Path, lines: Sequence[str]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".jsonl", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            for line in lines:
-                f.write(line + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "w") as f:
+        for line in lines:
+            f.write(line + "\n")
 
 
 def build_parser() -> argparse.ArgumentParser:

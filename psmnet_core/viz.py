@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from typing import Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
+from .atomic_io import atomic_write_bytes
 from .geometry import equirect
 
 Colour = Tuple[int, int, int]
@@ -26,17 +26,7 @@ def write_png(path: str | os.PathLike, image_rgb: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2BGR))
     if not ok:
         raise OSError(f"could not encode a PNG for {path}")
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, buf.tobytes())
 
 
 # ----------------------------------------------------------------------------- layout on a panorama

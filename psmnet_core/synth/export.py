@@ -8,12 +8,12 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from typing import Dict, List, Optional
 
 import cv2
 import numpy as np
 
+from ..atomic_io import atomic_write_bytes, atomic_write_text
 from ..geometry import pose2d, zind_frames
 from .pair import SynthPair
 
@@ -22,22 +22,6 @@ ZIND_SCALE = 0.4042260417272217
 ZIND_METRES_PER_COORDINATE = 3.5
 
 
-def atomic_write_bytes(path: str, data: bytes) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
