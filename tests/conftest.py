@@ -5,6 +5,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("PSMNET_SHARED", REPO.parent / "shared"))
@@ -17,3 +18,12 @@ def zind_sample_dir() -> Path:
     if not (ZIND_SAMPLE / "zind_data.json").is_file():
         pytest.skip(f"shared ZInD sample tour not found at {ZIND_SAMPLE} (set PSMNET_SHARED to the shared/ folder)")
     return ZIND_SAMPLE
+
+
+@pytest.fixture(autouse=True)
+def _single_torch_thread():
+    """One torch thread per test: the tests run tiny models, where a second spinning thread only costs time."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

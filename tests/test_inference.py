@@ -16,15 +16,6 @@ from psmnet_core.inference import PSMNetEstimator
 from psmnet_core.model import PSMNet, PSMNetConfig
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """One torch thread: on a shared, loaded CPU two spinning threads run these small models many times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def ckpt_path(tmp_path_factory):
     torch.manual_seed(0)

@@ -12,15 +12,6 @@ from psmnet_core.model.resnet import ResNet18Encoder
 from psmnet_core.model.transformer import linear_attention
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """One torch thread: on a shared, loaded CPU two spinning threads run these small models many times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _inputs(n, h, seed=0):
     g = torch.Generator().manual_seed(seed)
     a = torch.rand(n, 3, h, 2 * h, generator=g)

@@ -9,15 +9,6 @@ from psmnet_core.model import PSMNet, PSMNetConfig, psmnet_loss
 from test_model_box_room import box_pair
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """One torch thread: on a shared, loaded CPU two spinning threads run these small models many times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def synth_pairs(seeds, cfg):
     """Model-ready batch from the project's synthetic scenes (poses in camera heights)."""
     from psmnet_core.synth import make_pair
