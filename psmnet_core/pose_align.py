@@ -1,0 +1,318 @@
+"""Geometric pose refinement: register the two panoramas' floor boundaries in the top-down plane.
+
+Each view's equirectangular floor probability gives, per column, where the floor ends (the wall
+base): one floor point per column in that camera's frame (camera-height units). B's points, mapped
+into A's frame through a candidate pose, are registered against A's boundary with a robust
+point-to-line ICP (Cauchy weights, shrinking gates, per-point noise from the pixel footprint),
+started from the initial pose and a fan of yaw / translation offsets, all starts at once. The best
+start is chosen with a symmetric score that also counts free-space contradictions: a wall point one
+view sees must not lie inside the floor the other view sees in that direction.
+
+    res = align_pose(prob_a, prob_b, pose_init_units, AlignConfig())
+    res.pose, res.covariance, res.reliable, res.reason
+
+Poses are CONVENTIONS section 3 (B's pano frame in A's), x and y in camera heights.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Optional, Tuple
+
+import cv2
+import numpy as np
+
+from .geometry import equirect, pose2d
+
+
+@dataclass
+class AlignConfig:
+    """Options of :func:`align_pose` (lengths in camera heights, angles in degrees)."""
+
+    threshold: float = 0.5  # floor probability level of the boundary
+    max_distance: float = 8.0  # boundary points farther than this are dropped (near-horizon rows)
+    min_points: int = 24  # per view, below this the view has no usable boundary
+    sigma0: float = 0.03  # noise floor of a boundary point
+    pixel_sigma: float = 0.7  # boundary row noise in pixels (grows with distance as 1 + d^2)
+    yaw_offsets_deg: Tuple[float, ...] = tuple(np.arange(-45.0, 45.01, 7.5))
+    translation_offsets: float = 0.35  # extra starts at +-this along x and y (0 disables)
+    gates: Tuple[float, ...] = (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12, 0.12, 0.12, 0.12)
+    cauchy: float = 2.0  # Cauchy scale in sigmas
+    inlier_sigmas: float = 3.0  # a point is an inlier when its residual is within this many sigmas
+    contradiction_margin: float = 0.25  # fraction of the range by which a wall may lie inside free space
+    contradiction_weight: float = 1.0
+    grid_cell: float = 0.04  # nearest-neighbour lookup grid
+    min_inlier_fraction: float = 0.35
+    min_inliers: int = 30
+    max_condition: float = 1.0e3  # ratio of translation eigenvalues of the normal equations
+    max_change_translation: float = 1.5  # refined pose farther than this from the start is rejected
+    max_change_yaw_deg: float = 60.0
+
+
+@dataclass
+class Boundary:
+    """Per-column floor boundary of one view: points (N, 2), their ranges, columns and outward normals."""
+
+    points: np.ndarray
+    ranges: np.ndarray
+    columns: np.ndarray
+    normals: np.ndarray
+    free_range: np.ndarray  # (W,) boundary range per column (nan: no boundary), for free-space checks
+    width: int
+    height: int
+
+
+@dataclass
+class AlignResult:
+    """Refined pose (camera-height units), quality and uncertainty of one registration."""
+
+    pose: np.ndarray  # (3,) refined (or the initial pose when not reliable)
+    score: float  # symmetric inlier fraction minus contradiction penalty, in [-1, 1]
+    covariance: np.ndarray  # (3, 3) over (x, y, yaw), camera heights^2 / rad^2
+    reliable: bool
+    reason: Optional[str] = None  # why it is not reliable
+    inlier_fraction: float = 0.0
+    residual_rms: float = float("nan")  # of the inliers, camera heights
+    contradiction_fraction: float = 0.0
+    n_points: Tuple[int, int] = (0, 0)
+    pose_unchecked: Optional[np.ndarray] = field(default=None, repr=False)  # best registration before checks
+
+
+# ----------------------------------------------------------------------------------------------
+def extract_boundary(prob: np.ndarray, cfg: AlignConfig) -> Boundary:
+    """Per-column floor boundary (sub-pixel) of an equirect floor probability (H, W), as floor points."""
+    p = np.asarray(prob, dtype=np.float64)
+    if p.ndim != 2:
+        raise ValueError(f"floor probability must be (H, W), got shape {p.shape}")
+    hgt, wdt = p.shape
+    equirect.check_equirect_shape(wdt, hgt, "floor probability")
+    half = hgt // 2
+    low = p[half:]  # rows below the horizon, top to bottom
+    floor = low >= cfg.threshold
+    # scanning up from the bottom: the first non-floor row ends the floor region of the column
+    rev = ~floor[::-1]  # bottom to top
+    has_gap = rev.any(0)
+    first = np.argmax(rev, 0)  # index from the bottom of the first non-floor row
+    ok = floor[-1] & has_gap  # floor under the camera and a boundary below the horizon
+    cols = np.nonzero(ok)[0]
+    j0 = (hgt - 1 - first[cols]).astype(np.int64)  # the non-floor row; j0 + 1 is floor
+    pa, pb = p[j0, cols], p[j0 + 1, cols]
+    t = np.clip((cfg.threshold - pa) / np.maximum(pb - pa, 1e-6), 0.0, 1.0)
+    rows = j0 + t
+    _, eps = equirect.pixel_to_angles(cols.astype(np.float64), rows, wdt, hgt)
+    good = eps < -1e-3
+    cols, rows = cols[good], rows[good]
+    pts = equirect.pixel_to_floor(cols.astype(np.float64), rows, wdt, hgt, 1.0)
+    rng = np.hypot(pts[:, 0], pts[:, 1])
+    free = np.full(wdt, np.nan)
+    free[cols] = rng
+    # columns whose floor reaches the horizon see free space to at least max_distance
+    free[floor[-1] & ~has_gap] = np.inf
+    keep = rng <= cfg.max_distance
+    pts, rng, cols = pts[keep], rng[keep], cols[keep]
+    return Boundary(pts, rng, cols, _normals(pts, cols, rng, wdt), free, wdt, hgt)
+
+
+def _normals(pts: np.ndarray, cols: np.ndarray, rng: np.ndarray, width: int) -> np.ndarray:
+    """Unit normals of the boundary polyline (towards the camera); radial where a point has no neighbour."""
+    n = len(pts)
+    radial = -pts / np.maximum(rng[:, None], 1e-9)
+    if n < 3:
+        return radial
+    tang = np.zeros_like(pts)
+    for k in (1, 2):  # neighbours up to two columns away on each side, across the wrap
+        for s in (-1, 1):
+            nb = np.roll(np.arange(n), -s * k)
+            gap = (cols[nb] - cols) % width if s > 0 else (cols - cols[nb]) % width
+            d = pts[nb] - pts
+            near = (gap <= 2 * k) & (np.hypot(d[:, 0], d[:, 1]) < 0.15 * k * (1.0 + rng))
+            tang += np.where(near[:, None], s * d, 0.0)
+    length = np.hypot(tang[:, 0], tang[:, 1])
+    nrm = np.stack([-tang[:, 1], tang[:, 0]], -1) / np.maximum(length[:, None], 1e-12)
+    nrm = np.where((length > 1e-9)[:, None], nrm, radial)
+    flip = (nrm * radial).sum(1) < 0
+    return np.where(flip[:, None], -nrm, nrm)
+
+
+def _sigma(rng: np.ndarray, height: int, cfg: AlignConfig) -> np.ndarray:
+    """Boundary point noise: a floor plus the range error of a row error (d range / d eps = 1 + d^2)."""
+    return cfg.sigma0 + cfg.pixel_sigma * (math.pi / height) * (1.0 + rng * rng)
+
+
+class _NearestGrid:
+    """Nearest boundary point of any query (distance transform with labels over a fixed grid)."""
+
+    def __init__(self, pts: np.ndarray, cell: float, extent: float):
+        self.cell, self.extent = cell, extent
+        self.size = int(math.ceil(2 * extent / cell))
+        ij = np.floor((pts + extent) / cell).astype(np.int64)
+        inside = ((ij >= 0) & (ij < self.size)).all(1)
+        src = np.full((self.size, self.size), 255, np.uint8)
+        src[ij[inside, 1], ij[inside, 0]] = 0
+        owner = np.full((self.size, self.size), -1, np.int64)
+        owner[ij[inside, 1], ij[inside, 0]] = np.nonzero(inside)[0]
+        _, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+        # labels number the zero pixels in raster order: map each label back to its point
+        zr, zc = np.nonzero(src == 0)
+        lut = np.concatenate([[-1], owner[zr, zc]])
+        self.index = lut[labels]
+
+    def query(self, q: np.ndarray) -> np.ndarray:
+        """Index of the nearest point for queries (..., 2); -1 outside the grid."""
+        ij = np.floor((q + self.extent) / self.cell).astype(np.int64)
+        inside = ((ij >= 0) & (ij < self.size)).all(-1)
+        ij = np.clip(ij, 0, self.size - 1)
+        return np.where(inside, self.index[ij[..., 1], ij[..., 0]], -1)
+
+
+def _transform(poses: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Points (N, 2) through each of K poses -> (K, N, 2)."""
+    return pose2d.apply(poses, pts)
+
+
+def _correspond(poses, bnd_b, bnd_a, grid, sig_b, sig_a):
+    """Point-to-line residuals of B's points in A: (q, idx, residual, sigma, distance)."""
+    q = _transform(poses, bnd_b.points)  # (K, N, 2)
+    idx = grid.query(q)
+    safe = np.maximum(idx, 0)
+    diff = q - bnd_a.points[safe]
+    res = (diff * bnd_a.normals[safe]).sum(-1)
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    sig = np.sqrt(sig_b[None, :] ** 2 + sig_a[safe] ** 2)
+    dist = np.where(idx >= 0, dist, np.inf)
+    return q, safe, res, sig, dist
+
+
+def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid: _NearestGrid, cfg: AlignConfig):
+    """Gauss-Newton point-to-line ICP of all K starts together; returns poses and the last normal equations."""
+    sig_a = _sigma(bnd_a.ranges, bnd_a.height, cfg)
+    sig_b = _sigma(bnd_b.ranges, bnd_b.height, cfg)
+    poses = poses.copy()
+    hess = np.zeros((len(poses), 3, 3))
+    for gate in cfg.gates:
+        q, idx, res, sig, dist = _correspond(poses, bnd_b, bnd_a, grid, sig_b, sig_a)
+        nrm = bnd_a.normals[idx]  # (K, N, 2)
+        e = res / sig
+        w = (dist <= np.maximum(gate, cfg.inlier_sigmas * sig)) / (1.0 + (e / cfg.cauchy) ** 2) / sig**2
+        # d q / d yaw = perp(R p) = perp(q - t)
+        rp = q - poses[:, None, :2]
+        jy = nrm[..., 0] * -rp[..., 1] + nrm[..., 1] * rp[..., 0]
+        jac = np.stack([nrm[..., 0], nrm[..., 1], jy], -1)  # (K, N, 3)
+        hess = np.einsum("kn,kni,knj->kij", w, jac, jac)
+        grad = np.einsum("kn,kni,kn->ki", w, jac, res)
+        damp = (1e-6 + 1e-3 * np.trace(hess, axis1=1, axis2=2))[:, None, None] * np.eye(3)
+        step = -np.linalg.solve(hess + damp, grad[..., None])[..., 0]
+        step[:, 2] = np.clip(step[:, 2], -0.2, 0.2)
+        step[:, :2] = np.clip(step[:, :2], -0.5, 0.5)
+        # the step is a small rotation about A's origin applied after the current pose
+        dy = step[:, 2]
+        c, s = np.cos(dy), np.sin(dy)
+        t = poses[:, :2]
+        new_t = np.stack([c * t[:, 0] - s * t[:, 1], s * t[:, 0] + c * t[:, 1]], -1) + step[:, :2]
+        poses = np.concatenate([new_t, pose2d.wrap_angle(poses[:, 2:] + dy[:, None])], 1)
+    return poses, hess
+
+
+def _free_space_contradictions(q: np.ndarray, other: Boundary, cfg: AlignConfig) -> np.ndarray:
+    """(K, N) True where a wall point q (in the other view's frame) lies inside the other view's free space."""
+    phi = np.arctan2(q[..., 1], q[..., 0])
+    eps = np.full_like(phi, -0.1)
+    col, _ = equirect.angles_to_pixel(phi, eps, other.width, other.height)
+    c = np.clip(np.round(col).astype(np.int64), 0, other.width - 1)
+    free = other.free_range[c]
+    rho = np.hypot(q[..., 0], q[..., 1])
+    inside = np.isfinite(rho) & (rho < np.where(np.isnan(free), -np.inf, free) * (1.0 - cfg.contradiction_margin))
+    return inside & (rho <= cfg.max_distance)
+
+
+def _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg):
+    """Symmetric inlier fraction and free-space contradiction fraction of each pose (K,)."""
+    sig_a = _sigma(bnd_a.ranges, bnd_a.height, cfg)
+    sig_b = _sigma(bnd_b.ranges, bnd_b.height, cfg)
+    q, _, res_b, sb, dist_b = _correspond(poses, bnd_b, bnd_a, grid_a, sig_b, sig_a)
+    inv = pose2d.invert(poses)
+    r, _, res_a, sa, dist_a = _correspond(inv, bnd_a, bnd_b, grid_b, sig_a, sig_b)
+    in_b = (dist_b <= cfg.inlier_sigmas * sb) & (np.abs(res_b) <= cfg.inlier_sigmas * sb)
+    in_a = (dist_a <= cfg.inlier_sigmas * sa) & (np.abs(res_a) <= cfg.inlier_sigmas * sa)
+    n = len(bnd_a.points) + len(bnd_b.points)
+    inl = (in_a.sum(1) + in_b.sum(1)) / n
+    con = (_free_space_contradictions(q, bnd_a, cfg).sum(1) + _free_space_contradictions(r, bnd_b, cfg).sum(1)) / n
+    return inl, con, in_b, res_b, sb
+
+
+def _starts(pose_init: np.ndarray, cfg: AlignConfig) -> np.ndarray:
+    yaws = np.radians(np.asarray(cfg.yaw_offsets_deg, dtype=np.float64))
+    if not np.any(np.isclose(yaws, 0.0)):
+        yaws = np.concatenate([[0.0], yaws])
+    d = cfg.translation_offsets
+    offs = [(0.0, 0.0)] + ([(d, 0.0), (-d, 0.0), (0.0, d), (0.0, -d)] if d > 0 else [])
+    out = [pose_init + np.array([dx, dy, dyaw]) for dyaw in yaws for dx, dy in offs]
+    out = np.array(out)
+    out[:, 2] = pose2d.wrap_angle(out[:, 2])
+    return out
+
+
+def _unreliable(pose_init, reason, n=(0, 0), score=float("nan"), pose_unchecked=None, **kw) -> AlignResult:
+    return AlignResult(np.asarray(pose_init, dtype=np.float64).copy(), score, np.full((3, 3), np.nan), False, reason,
+                       n_points=n, pose_unchecked=pose_unchecked, **kw)
+
+
+def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, pose_init_units,
+               config: Optional[AlignConfig] = None) -> AlignResult:
+    """Refine B's pose in A (camera-height units) from the two equirect floor probabilities (H, W).
+
+    Returns the initial pose unchanged, with ``reliable=False`` and a reason, when the boundaries are
+    too short, the registration has too few inliers, is ill-conditioned (a corridor slides along its
+    axis) or moves implausibly far from the start.
+    """
+    cfg = config or AlignConfig()
+    pose_init = np.asarray(pose_init_units, dtype=np.float64).reshape(-1)
+    if pose_init.shape != (3,) or not np.isfinite(pose_init).all():
+        raise ValueError(f"pose_init_units must be three finite numbers (x, y, yaw), got {pose_units_repr(pose_init)}")
+    bnd_a = extract_boundary(anchor_floor_prob, cfg)
+    bnd_b = extract_boundary(secondary_floor_prob, cfg)
+    n = (len(bnd_a.points), len(bnd_b.points))
+    if min(n) < cfg.min_points:
+        which = "anchor" if n[0] < cfg.min_points else "secondary"
+        return _unreliable(pose_init, f"{which} view has only {min(n)} floor-boundary points (need {cfg.min_points})", n)
+    extent = cfg.max_distance + 1.0
+    grid_a = _NearestGrid(bnd_a.points, cfg.grid_cell, extent)
+    grid_b = _NearestGrid(bnd_b.points, cfg.grid_cell, extent)
+    poses, hess = _icp(_starts(pose_init, cfg), bnd_a, bnd_b, grid_a, cfg)
+    inl, con, in_b, res_b, sig_b = _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg)
+    score = inl - cfg.contradiction_weight * con
+    k = int(np.argmax(score))
+    best = poses[k]
+    stats = dict(inlier_fraction=float(inl[k]), contradiction_fraction=float(con[k]))
+    ninl = int(in_b[k].sum())
+    rms = float(np.sqrt(np.mean(res_b[k][in_b[k]] ** 2))) if ninl else float("nan")
+    stats["residual_rms"] = rms
+    # covariance: inverse Hessian of the weighted point-to-line problem, scaled by the residual variance
+    h = hess[k]
+    e2 = (res_b[k][in_b[k]] / sig_b[k][in_b[k]]) ** 2
+    s2 = float(e2.sum() / max(ninl - 3, 1)) if ninl else float("nan")
+    ev_t = np.linalg.eigvalsh(h[:2, :2])
+    cond = float(ev_t[-1] / max(ev_t[0], 1e-12))
+    dt = float(np.hypot(*(best[:2] - pose_init[:2])))
+    dyaw = abs(float(pose2d.wrap_angle(best[2] - pose_init[2])))
+    reason = None
+    if ninl < cfg.min_inliers:
+        reason = f"only {ninl} inlier boundary points (need {cfg.min_inliers})"
+    elif inl[k] < cfg.min_inlier_fraction:
+        reason = f"inlier fraction {inl[k]:.2f} below {cfg.min_inlier_fraction:.2f}"
+    elif cond > cfg.max_condition:
+        reason = f"degenerate geometry (translation conditioning {cond:.0f} > {cfg.max_condition:.0f}, e.g. a corridor)"
+    elif dt > cfg.max_change_translation or dyaw > math.radians(cfg.max_change_yaw_deg):
+        reason = f"registration moved {dt:.2f} units / {math.degrees(dyaw):.0f} deg from the start"
+    if reason is not None:
+        return _unreliable(pose_init, reason, n, float(score[k]), best.copy(), **stats)
+    try:
+        cov = s2 * np.linalg.inv(h)
+    except np.linalg.LinAlgError:
+        return _unreliable(pose_init, "singular normal equations", n, float(score[k]), best.copy(), **stats)
+    cov = 0.5 * (cov + cov.T)
+    return AlignResult(best.copy(), float(score[k]), cov, True, None, n_points=n, pose_unchecked=best.copy(), **stats)
+
+
+def pose_units_repr(p: np.ndarray) -> str:
+    return np.array2string(np.asarray(p), precision=4)
