@@ -36,17 +36,20 @@ class AlignConfig:
     pixel_sigma: float = 0.7  # boundary row noise in pixels (grows with distance as 1 + d^2)
     yaw_offsets_deg: Tuple[float, ...] = tuple(np.arange(-45.0, 45.01, 7.5))
     translation_offsets: float = 0.35  # extra starts at +-this along x and y (0 disables)
-    gates: Tuple[float, ...] = (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12, 0.12, 0.12, 0.12)
+    gates: Tuple[float, ...] = (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12, 0.12, 0.12, 0.12)  # per iteration
+    coarse_iterations: int = 6  # the first gates run every start on a thinned point set
+    coarse_points: int = 96
+    fine_starts: int = 6  # the best starts after the coarse pass go on with all points
     cauchy: float = 2.0  # Cauchy scale in sigmas
     inlier_sigmas: float = 3.0  # a point is an inlier when its residual is within this many sigmas
-    contradiction_margin: float = 0.25  # fraction of the range by which a wall may lie inside free space
-    contradiction_weight: float = 1.0
+    contradiction_margin: float = 0.1  # least depth by which a wall point must lie inside free space to contradict it
+    contradiction_weight: float = 3.0
     grid_cell: float = 0.04  # nearest-neighbour lookup grid
     min_inlier_fraction: float = 0.35
     min_inliers: int = 30
     max_condition: float = 1.0e3  # ratio of translation eigenvalues of the normal equations
-    max_change_translation: float = 1.5  # refined pose farther than this from the start is rejected
-    max_change_yaw_deg: float = 60.0
+    max_change_translation: float = 1.0  # registrations farther than this from the start are not considered
+    max_change_yaw_deg: float = 50.0
 
 
 @dataclass
@@ -60,6 +63,21 @@ class Boundary:
     free_range: np.ndarray  # (W,) boundary range per column (nan: no boundary), for free-space checks
     width: int
     height: int
+    free_lo: np.ndarray = None  # (W,) lowest / highest boundary range over the column and its neighbours
+    free_hi: np.ndarray = None
+
+    def __post_init__(self):
+        # a point next to a depth discontinuity counts neither as occluded nor as a contradiction;
+        # no boundary at all (nan) means nothing to contradict and nothing visible
+        stack = np.stack([np.roll(self.free_range, o) for o in (-1, 0, 1)], -1)
+        known = ~np.isnan(stack)
+        lo = np.where(known, stack, np.inf).min(-1)
+        self.free_lo = np.where(known.any(-1), lo, -np.inf)
+        self.free_hi = np.where(known, stack, -np.inf).max(-1)
+
+    def subset(self, keep: np.ndarray) -> "Boundary":
+        return Boundary(self.points[keep], self.ranges[keep], self.columns[keep], self.normals[keep],
+                        self.free_range, self.width, self.height, self.free_lo, self.free_hi)
 
 
 @dataclass
@@ -159,10 +177,11 @@ class _NearestGrid:
 
     def query(self, q: np.ndarray) -> np.ndarray:
         """Index of the nearest point for queries (..., 2); -1 outside the grid."""
-        ij = np.floor((q + self.extent) / self.cell).astype(np.int64)
-        inside = ((ij >= 0) & (ij < self.size)).all(-1)
-        ij = np.clip(ij, 0, self.size - 1)
-        return np.where(inside, self.index[ij[..., 1], ij[..., 0]], -1)
+        ix = np.floor((q[..., 0] + self.extent) / self.cell).astype(np.int64)
+        iy = np.floor((q[..., 1] + self.extent) / self.cell).astype(np.int64)
+        inside = (ix >= 0) & (ix < self.size) & (iy >= 0) & (iy < self.size)
+        out = self.index[np.clip(iy, 0, self.size - 1), np.clip(ix, 0, self.size - 1)]
+        return np.where(inside, out, -1)
 
 
 def _transform(poses: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -183,46 +202,73 @@ def _correspond(poses, bnd_b, bnd_a, grid, sig_b, sig_a):
     return q, safe, res, sig, dist
 
 
-def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid: _NearestGrid, cfg: AlignConfig):
-    """Gauss-Newton point-to-line ICP of all K starts together; returns poses and the last normal equations."""
-    sig_a = _sigma(bnd_a.ranges, bnd_a.height, cfg)
-    sig_b = _sigma(bnd_b.ranges, bnd_b.height, cfg)
+def _weights(res, sig, dist, q, other, gate, cfg):
+    """Cauchy weights / sigma^2 of gated, visible correspondences."""
+    slack = np.maximum(gate, cfg.inlier_sigmas * sig)
+    # walls hidden behind the other view's walls have no counterpart there: leave them out
+    use = (dist <= slack) & _visible(q, other, cfg.inlier_sigmas * sig)
+    return use / (1.0 + (res / sig / cfg.cauchy) ** 2) / sig**2
+
+
+def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestGrid", grid_b: "_NearestGrid",
+         gates, cfg: AlignConfig, query_a: Optional[Boundary] = None, query_b: Optional[Boundary] = None):
+    """Symmetric Gauss-Newton point-to-line ICP of all K starts together (B's walls on A's lines and A's
+    walls on B's lines); ``query_*`` are the points moved (a subset for a coarse pass), ``bnd_*`` and the
+    grids the full targets. Returns the poses and the last normal equations."""
+    qa = bnd_a if query_a is None else query_a
+    qb = bnd_b if query_b is None else query_b
+    sig_a, sig_b = _sigma(bnd_a.ranges, bnd_a.height, cfg), _sigma(bnd_b.ranges, bnd_b.height, cfg)
+    sig_qa, sig_qb = _sigma(qa.ranges, qa.height, cfg), _sigma(qb.ranges, qb.height, cfg)
     poses = poses.copy()
     hess = np.zeros((len(poses), 3, 3))
-    for gate in cfg.gates:
-        q, idx, res, sig, dist = _correspond(poses, bnd_b, bnd_a, grid, sig_b, sig_a)
-        nrm = bnd_a.normals[idx]  # (K, N, 2)
-        e = res / sig
-        w = (dist <= np.maximum(gate, cfg.inlier_sigmas * sig)) / (1.0 + (e / cfg.cauchy) ** 2) / sig**2
-        # d q / d yaw = perp(R p) = perp(q - t)
+    for gate in gates:
+        # B's points on A's lines: r = n_A . (R p + t - a); dr/dt = n_A, dr/dyaw = n_A . perp(R p)
+        q, idx, res, sig, dist = _correspond(poses, qb, bnd_a, grid_a, sig_qb, sig_a)
+        w = _weights(res, sig, dist, q, bnd_a, gate, cfg)
+        nrm = bnd_a.normals[idx]
         rp = q - poses[:, None, :2]
-        jy = nrm[..., 0] * -rp[..., 1] + nrm[..., 1] * rp[..., 0]
-        jac = np.stack([nrm[..., 0], nrm[..., 1], jy], -1)  # (K, N, 3)
-        hess = np.einsum("kn,kni,knj->kij", w, jac, jac)
-        grad = np.einsum("kn,kni,kn->ki", w, jac, res)
+        jac = np.stack([nrm[..., 0], nrm[..., 1], nrm[..., 1] * rp[..., 0] - nrm[..., 0] * rp[..., 1]], -1)
+        hess = np.matmul(jac.transpose(0, 2, 1) * w[:, None, :], jac)
+        grad = np.matmul(jac.transpose(0, 2, 1), (w * res)[..., None])[..., 0]
+        # A's points on B's lines: r = n_B . (R^T (a - t) - b) = (R n_B) . (a - t) - n_B . b
+        inv = pose2d.invert(poses)
+        q2, idx2, res2, sig2, dist2 = _correspond(inv, qa, bnd_b, grid_b, sig_qa, sig_b)
+        w2 = _weights(res2, sig2, dist2, q2, bnd_b, gate, cfg)
+        c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+        nb = bnd_b.normals[idx2]
+        rn = np.stack([c * nb[..., 0] - s * nb[..., 1], s * nb[..., 0] + c * nb[..., 1]], -1)  # R n_B
+        at = qa.points[None] - poses[:, None, :2]
+        # perp(R n_B) = (-(Rn)_y, (Rn)_x); dr/dyaw = perp(R n_B) . (a - t)
+        jac2 = np.stack([-rn[..., 0], -rn[..., 1], rn[..., 0] * at[..., 1] - rn[..., 1] * at[..., 0]], -1)
+        hess = hess + np.matmul(jac2.transpose(0, 2, 1) * w2[:, None, :], jac2)
+        grad = grad + np.matmul(jac2.transpose(0, 2, 1), (w2 * res2)[..., None])[..., 0]
         damp = (1e-6 + 1e-3 * np.trace(hess, axis1=1, axis2=2))[:, None, None] * np.eye(3)
         step = -np.linalg.solve(hess + damp, grad[..., None])[..., 0]
         step[:, 2] = np.clip(step[:, 2], -0.2, 0.2)
         step[:, :2] = np.clip(step[:, :2], -0.5, 0.5)
-        # the step is a small rotation about A's origin applied after the current pose
-        dy = step[:, 2]
-        c, s = np.cos(dy), np.sin(dy)
-        t = poses[:, :2]
-        new_t = np.stack([c * t[:, 0] - s * t[:, 1], s * t[:, 0] + c * t[:, 1]], -1) + step[:, :2]
-        poses = np.concatenate([new_t, pose2d.wrap_angle(poses[:, 2:] + dy[:, None])], 1)
+        poses = np.concatenate([poses[:, :2] + step[:, :2], pose2d.wrap_angle(poses[:, 2:] + step[:, 2:])], 1)
     return poses, hess
+
+
+def _free_at(q: np.ndarray, other: Boundary):
+    """Range of points q (other view's frame) and the other view's lowest / highest boundary range there."""
+    phi = np.arctan2(q[..., 1], q[..., 0])
+    # column of azimuth phi (CONVENTIONS 2): i = (0.5 - phi / 2 pi) W - 0.5
+    c = np.round((0.5 - phi / (2.0 * math.pi)) * other.width - 0.5).astype(np.int64) % other.width
+    return np.hypot(q[..., 0], q[..., 1]), other.free_lo[c], other.free_hi[c]
 
 
 def _free_space_contradictions(q: np.ndarray, other: Boundary, cfg: AlignConfig) -> np.ndarray:
     """(K, N) True where a wall point q (in the other view's frame) lies inside the other view's free space."""
-    phi = np.arctan2(q[..., 1], q[..., 0])
-    eps = np.full_like(phi, -0.1)
-    col, _ = equirect.angles_to_pixel(phi, eps, other.width, other.height)
-    c = np.clip(np.round(col).astype(np.int64), 0, other.width - 1)
-    free = other.free_range[c]
-    rho = np.hypot(q[..., 0], q[..., 1])
-    inside = np.isfinite(rho) & (rho < np.where(np.isnan(free), -np.inf, free) * (1.0 - cfg.contradiction_margin))
-    return inside & (rho <= cfg.max_distance)
+    rho, lo, _ = _free_at(q, other)
+    margin = np.maximum(cfg.contradiction_margin, cfg.inlier_sigmas * _sigma(np.minimum(np.abs(lo), cfg.max_distance), other.height, cfg))
+    return (rho < lo - margin) & (rho <= cfg.max_distance)
+
+
+def _visible(q: np.ndarray, other: Boundary, slack: np.ndarray) -> np.ndarray:
+    """(K, N) True unless a wall point q lies behind the other view's boundary by more than ``slack``."""
+    rho, _, hi = _free_at(q, other)
+    return rho <= hi + slack
 
 
 def _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg):
@@ -278,10 +324,24 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     extent = cfg.max_distance + 1.0
     grid_a = _NearestGrid(bnd_a.points, cfg.grid_cell, extent)
     grid_b = _NearestGrid(bnd_b.points, cfg.grid_cell, extent)
-    poses, hess = _icp(_starts(pose_init, cfg), bnd_a, bnd_b, grid_a, cfg)
+    # coarse pass: every start with a thinned point set; fine pass: the best few with all points
+    sub_a = bnd_a.subset(slice(None, None, max(1, len(bnd_a.points) // cfg.coarse_points)))
+    sub_b = bnd_b.subset(slice(None, None, max(1, len(bnd_b.points) // cfg.coarse_points)))
+    nc = cfg.coarse_iterations
+    poses, _ = _icp(_starts(pose_init, cfg), bnd_a, bnd_b, grid_a, grid_b, cfg.gates[:nc], cfg, sub_a, sub_b)
+    inl, con, *_ = _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg)
+    keep = np.argsort(-(inl - cfg.contradiction_weight * con), kind="stable")[: cfg.fine_starts]
+    poses, hess = _icp(poses[keep], bnd_a, bnd_b, grid_a, grid_b, cfg.gates[nc:], cfg)
     inl, con, in_b, res_b, sig_b = _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg)
     score = inl - cfg.contradiction_weight * con
-    k = int(np.argmax(score))
+    # the start is trusted to within the noise: symmetric rooms have equally good far-away fits
+    move_t = np.hypot(poses[:, 0] - pose_init[0], poses[:, 1] - pose_init[1])
+    move_r = np.abs(pose2d.wrap_angle(poses[:, 2] - pose_init[2]))
+    plausible = (move_t <= cfg.max_change_translation) & (move_r <= math.radians(cfg.max_change_yaw_deg))
+    if not plausible.any():
+        return _unreliable(pose_init, f"every registration moved more than {cfg.max_change_translation:.2f} units / "
+                           f"{cfg.max_change_yaw_deg:.0f} deg from the start", n)
+    k = int(np.argmax(np.where(plausible, score, -np.inf)))
     best = poses[k]
     stats = dict(inlier_fraction=float(inl[k]), contradiction_fraction=float(con[k]))
     ninl = int(in_b[k].sum())
@@ -293,8 +353,6 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     s2 = float(e2.sum() / max(ninl - 3, 1)) if ninl else float("nan")
     ev_t = np.linalg.eigvalsh(h[:2, :2])
     cond = float(ev_t[-1] / max(ev_t[0], 1e-12))
-    dt = float(np.hypot(*(best[:2] - pose_init[:2])))
-    dyaw = abs(float(pose2d.wrap_angle(best[2] - pose_init[2])))
     reason = None
     if ninl < cfg.min_inliers:
         reason = f"only {ninl} inlier boundary points (need {cfg.min_inliers})"
@@ -302,8 +360,6 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
         reason = f"inlier fraction {inl[k]:.2f} below {cfg.min_inlier_fraction:.2f}"
     elif cond > cfg.max_condition:
         reason = f"degenerate geometry (translation conditioning {cond:.0f} > {cfg.max_condition:.0f}, e.g. a corridor)"
-    elif dt > cfg.max_change_translation or dyaw > math.radians(cfg.max_change_yaw_deg):
-        reason = f"registration moved {dt:.2f} units / {math.degrees(dyaw):.0f} deg from the start"
     if reason is not None:
         return _unreliable(pose_init, reason, n, float(score[k]), best.copy(), **stats)
     try:
