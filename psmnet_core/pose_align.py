@@ -29,7 +29,7 @@ from .geometry import equirect, pose2d
 class AlignConfig:
     """Options of :func:`align_pose` (lengths in camera heights, angles in degrees)."""
 
-    threshold: float = 0.5  # floor probability level of the boundary
+    threshold: Optional[float] = None  # floor probability level of the boundary; None: per image (see below)
     max_distance: float = 8.0  # boundary points farther than this are dropped (near-horizon rows)
     min_points: int = 24  # per view, below this the view has no usable boundary
     sigma0: float = 0.03  # noise floor of a boundary point
@@ -46,6 +46,7 @@ class AlignConfig:
     contradiction_weight: float = 3.0
     grid_cell: float = 0.04  # nearest-neighbour lookup grid
     min_inlier_fraction: float = 0.35
+    min_score: float = 0.5  # inlier fraction minus the weighted contradiction fraction
     min_inliers: int = 30
     max_condition: float = 1.0e3  # ratio of translation eigenvalues of the normal equations
     max_change_translation: float = 1.0  # registrations farther than this from the start are not considered
@@ -97,6 +98,14 @@ class AlignResult:
 
 
 # ----------------------------------------------------------------------------------------------
+def adaptive_threshold(low: np.ndarray) -> float:
+    """Boundary level of one image: halfway between its wall and floor probabilities (5th / 95th
+    percentiles below the horizon). A soft, partly trained network's 0.5 level sits rows above the true
+    wall base; the midpoint follows the network's own contrast (0.5 for a binary mask)."""
+    lo, hi = np.percentile(low, [5.0, 95.0])
+    return float(0.5 * (lo + hi)) if hi - lo > 0.2 else 0.5
+
+
 def extract_boundary(prob: np.ndarray, cfg: AlignConfig) -> Boundary:
     """Per-column floor boundary (sub-pixel) of an equirect floor probability (H, W), as floor points."""
     p = np.asarray(prob, dtype=np.float64)
@@ -106,7 +115,8 @@ def extract_boundary(prob: np.ndarray, cfg: AlignConfig) -> Boundary:
     equirect.check_equirect_shape(wdt, hgt, "floor probability")
     half = hgt // 2
     low = p[half:]  # rows below the horizon, top to bottom
-    floor = low >= cfg.threshold
+    thr = cfg.threshold if cfg.threshold is not None else adaptive_threshold(low)
+    floor = low >= thr
     # scanning up from the bottom: the first non-floor row ends the floor region of the column
     rev = ~floor[::-1]  # bottom to top
     has_gap = rev.any(0)
@@ -115,7 +125,7 @@ def extract_boundary(prob: np.ndarray, cfg: AlignConfig) -> Boundary:
     cols = np.nonzero(ok)[0]
     j0 = (hgt - 1 - first[cols]).astype(np.int64)  # the non-floor row; j0 + 1 is floor
     pa, pb = p[j0, cols], p[j0 + 1, cols]
-    t = np.clip((cfg.threshold - pa) / np.maximum(pb - pa, 1e-6), 0.0, 1.0)
+    t = np.clip((thr - pa) / np.maximum(pb - pa, 1e-6), 0.0, 1.0)
     rows = j0 + t
     _, eps = equirect.pixel_to_angles(cols.astype(np.float64), rows, wdt, hgt)
     good = eps < -1e-3
@@ -298,6 +308,13 @@ def _starts(pose_init: np.ndarray, cfg: AlignConfig) -> np.ndarray:
     return out
 
 
+def _plausible(poses: np.ndarray, pose_init: np.ndarray, cfg: AlignConfig) -> np.ndarray:
+    """The start is trusted to within the pose noise: symmetric rooms have equally good far-away fits."""
+    move_t = np.hypot(poses[:, 0] - pose_init[0], poses[:, 1] - pose_init[1])
+    move_r = np.abs(pose2d.wrap_angle(poses[:, 2] - pose_init[2]))
+    return (move_t <= cfg.max_change_translation) & (move_r <= math.radians(cfg.max_change_yaw_deg))
+
+
 def _unreliable(pose_init, reason, n=(0, 0), score=float("nan"), pose_unchecked=None, **kw) -> AlignResult:
     return AlignResult(np.asarray(pose_init, dtype=np.float64).copy(), score, np.full((3, 3), np.nan), False, reason,
                        n_points=n, pose_unchecked=pose_unchecked, **kw)
@@ -330,14 +347,12 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     nc = cfg.coarse_iterations
     poses, _ = _icp(_starts(pose_init, cfg), bnd_a, bnd_b, grid_a, grid_b, cfg.gates[:nc], cfg, sub_a, sub_b)
     inl, con, *_ = _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg)
-    keep = np.argsort(-(inl - cfg.contradiction_weight * con), kind="stable")[: cfg.fine_starts]
+    coarse = np.where(_plausible(poses, pose_init, cfg), inl - cfg.contradiction_weight * con, -np.inf)
+    keep = np.argsort(-coarse, kind="stable")[: cfg.fine_starts]
     poses, hess = _icp(poses[keep], bnd_a, bnd_b, grid_a, grid_b, cfg.gates[nc:], cfg)
     inl, con, in_b, res_b, sig_b = _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg)
     score = inl - cfg.contradiction_weight * con
-    # the start is trusted to within the noise: symmetric rooms have equally good far-away fits
-    move_t = np.hypot(poses[:, 0] - pose_init[0], poses[:, 1] - pose_init[1])
-    move_r = np.abs(pose2d.wrap_angle(poses[:, 2] - pose_init[2]))
-    plausible = (move_t <= cfg.max_change_translation) & (move_r <= math.radians(cfg.max_change_yaw_deg))
+    plausible = _plausible(poses, pose_init, cfg)
     if not plausible.any():
         return _unreliable(pose_init, f"every registration moved more than {cfg.max_change_translation:.2f} units / "
                            f"{cfg.max_change_yaw_deg:.0f} deg from the start", n)
@@ -358,6 +373,8 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
         reason = f"only {ninl} inlier boundary points (need {cfg.min_inliers})"
     elif inl[k] < cfg.min_inlier_fraction:
         reason = f"inlier fraction {inl[k]:.2f} below {cfg.min_inlier_fraction:.2f}"
+    elif score[k] < cfg.min_score:
+        reason = f"registration score {score[k]:.2f} below {cfg.min_score:.2f} (little overlap or inconsistent free space)"
     elif cond > cfg.max_condition:
         reason = f"degenerate geometry (translation conditioning {cond:.0f} > {cfg.max_condition:.0f}, e.g. a corridor)"
     if reason is not None:
