@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Optional
+from typing import Any, Dict, Optional
 
 import numpy as np
 
@@ -17,6 +17,7 @@ class PairEstimate:
                  shape (0, 2) when none could be extracted, with ``layout_error`` saying why.
     topdown_prob:(S, S) probability of floor in the anchor top-down view (CONVENTIONS 5).
     timing_ms:   per-stage wall-clock times in milliseconds.
+    refinement:  when the geometric alignment ran: method used ("align" or "sp2"), reliable, score, reason.
     """
 
     pose: np.ndarray
@@ -26,6 +27,7 @@ class PairEstimate:
     timing_ms: Dict[str, float] = field(default_factory=dict)
     layout_error: Optional[str] = None
     camera_height: float = 1.0
+    refinement: Optional[Dict[str, Any]] = None  # how the pose was refined, when a refinement step ran
 
     def to_json(self, pair_id: str) -> dict:
         """The batch-inference output line of CONVENTIONS section 7."""
@@ -38,4 +40,6 @@ class PairEstimate:
         }
         if self.layout_error:
             out["layout_error"] = self.layout_error
+        if self.refinement is not None:
+            out["pose_refinement"] = dict(self.refinement)
         return out

@@ -28,6 +28,10 @@ from .geometry.equirect import check_equirect_shape
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
 POLYGON_METHODS = ("mostly_manhattan", "douglas_peucker")
+# "sp2": the network's pose; "sp2+align": then register the two predicted floor boundaries
+# (psmnet_core.pose_align), starting from the network's pose, keeping it when the registration is unreliable
+POSE_REFINEMENTS = ("sp2", "sp2+align")
+DEFAULT_POSE_REFINEMENT = "sp2+align"  # docs/pose_align.md: measured better than "sp2" with the current model
 
 
 def resolve_device(device: Union[str, torch.device]) -> torch.device:
@@ -110,6 +114,9 @@ class PSMNetEstimator:
     device:       "cpu", "cuda", "cuda:N" (CUDA falls back to the CPU with a warning).
     manhattan_threshold_deg, mask_threshold, polygon_method: post-processing options.
     num_threads:  calls ``torch.set_num_threads`` when given (otherwise the caller's setting stands).
+    pose_refinement: "sp2" (the network's pose) or "sp2+align" (then the geometric registration of the
+                  predicted floor boundaries, psmnet_core.pose_align; its covariance is reported when it is
+                  reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
     """
 
     def __init__(
@@ -121,7 +128,11 @@ class PSMNetEstimator:
         polygon_method: str = "mostly_manhattan",
         num_threads: Optional[int] = None,
         model: Optional[torch.nn.Module] = None,
+        pose_refinement: str = DEFAULT_POSE_REFINEMENT,
+        align_config: Optional[Any] = None,
     ) -> None:
+        if pose_refinement not in POSE_REFINEMENTS:
+            raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
         if polygon_method not in POLYGON_METHODS:
             raise ValueError(f"polygon_method must be one of {POLYGON_METHODS}, got {polygon_method!r}")
         if not 0.0 < mask_threshold < 1.0:
@@ -152,6 +163,8 @@ class PSMNetEstimator:
         self.manhattan_threshold_deg = float(manhattan_threshold_deg)
         self.mask_threshold = float(mask_threshold)
         self.polygon_method = polygon_method
+        self.pose_refinement = pose_refinement
+        self.align_config = align_config
 
     # ------------------------------------------------------------------------------------------
     def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:
@@ -182,6 +195,9 @@ class PSMNetEstimator:
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
+            if self.pose_refinement == "sp2+align":
+                equi_a = torch.sigmoid(out["equi_logits_anchor"][:, 0]).float().cpu().numpy()
+                equi_b = torch.sigmoid(out["equi_logits_secondary"][:, 0]).float().cpu().numpy()
         self._sync()
         model_ms = (time.perf_counter() - t0) * 1e3 / len(pairs)
         results = []
@@ -194,27 +210,48 @@ class PSMNetEstimator:
             layout = np.asarray(poly.polygon, dtype=np.float64).reshape(-1, 2) * h
             # Laplace(b) has variance 2 b^2; x and y scales are in camera heights
             var = 2.0 * scale[k] ** 2 * np.array([h * h, h * h, 1.0])
+            pose_units, cov = pose[k], np.diag(var)
             post_ms = (time.perf_counter() - t1) * 1e3
             timing = {
                 "preprocess_ms": p.preprocess_ms,
                 "model_ms": model_ms,
                 "postprocess_ms": post_ms,
-                "total_ms": p.preprocess_ms + model_ms + post_ms,
             }
+            refinement = None
+            if self.pose_refinement == "sp2+align":
+                pose_units, cov, refinement, timing["align"] = self._align(equi_a[k], equi_b[k], pose_units, cov, h)
+            timing["total_ms"] = p.preprocess_ms + model_ms + post_ms + timing.get("align", 0.0)
             if len(pairs) > 1:
                 timing["batch_size"] = float(len(pairs))
             results.append(
                 PairEstimate(
-                    pose=np.array([pose[k, 0] * h, pose[k, 1] * h, pose[k, 2]]),
-                    covariance=np.diag(var),
+                    pose=np.array([pose_units[0] * h, pose_units[1] * h, pose_units[2]]),
+                    covariance=cov,
                     layout=layout,
                     topdown_prob=prob[k],
                     timing_ms=timing,
                     layout_error=None if len(layout) >= 3 else (poly.reason or "no layout polygon found"),
                     camera_height=h,
+                    refinement=refinement,
                 )
             )
         return results
+
+    def _align(self, prob_a: np.ndarray, prob_b: np.ndarray, pose_units: np.ndarray, cov_m: np.ndarray, h: float):
+        """Geometric registration from the network's pose: (pose units, covariance m, info, milliseconds)."""
+        from .pose_align import AlignConfig, align_pose
+
+        t0 = time.perf_counter()
+        res = align_pose(prob_a, prob_b, pose_units, self.align_config or AlignConfig())
+        info = {"method": "align" if res.reliable else "sp2", "reliable": bool(res.reliable), "score": float(res.score),
+                "inlier_fraction": float(res.inlier_fraction)}
+        if res.reason:
+            info["reason"] = res.reason
+        if res.reliable:
+            pose_units = res.pose
+            s = np.array([h, h, 1.0])
+            cov_m = res.covariance * np.outer(s, s)  # camera heights -> metres
+        return pose_units, cov_m, info, (time.perf_counter() - t0) * 1e3
 
     # ------------------------------------------------------------------------------------------
     def estimate(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PairEstimate:

@@ -30,6 +30,7 @@ class AlignConfig:
     """Options of :func:`align_pose` (lengths in camera heights, angles in degrees)."""
 
     threshold: Optional[float] = None  # floor probability level of the boundary; None: per image (see below)
+    blur_px: float = 0.0  # Gaussian smoothing of the probability before the boundary search (0: none)
     max_distance: float = 8.0  # boundary points farther than this are dropped (near-horizon rows)
     min_points: int = 24  # per view, below this the view has no usable boundary
     sigma0: float = 0.03  # noise floor of a boundary point
@@ -43,12 +44,16 @@ class AlignConfig:
     cauchy: float = 2.0  # Cauchy scale in sigmas
     inlier_sigmas: float = 3.0  # a point is an inlier when its residual is within this many sigmas
     contradiction_margin: float = 0.1  # least depth by which a wall point must lie inside free space to contradict it
-    contradiction_weight: float = 3.0
+    contradiction_weight: float = 1.5
     grid_cell: float = 0.04  # nearest-neighbour lookup grid
     min_inlier_fraction: float = 0.35
     min_score: float = 0.5  # inlier fraction minus the weighted contradiction fraction
     min_inliers: int = 30
     max_condition: float = 1.0e3  # ratio of translation eigenvalues of the normal equations
+    # neighbouring columns' errors are strongly correlated (one wall, one network blur), so the
+    # least-squares covariance is far too confident; this variance factor was calibrated on synthetic
+    # pairs with the network's floor probabilities (docs/pose_align.md)
+    covariance_inflation: float = 60.0
     max_change_translation: float = 1.0  # registrations farther than this from the start are not considered
     max_change_yaw_deg: float = 50.0
 
@@ -113,6 +118,11 @@ def extract_boundary(prob: np.ndarray, cfg: AlignConfig) -> Boundary:
         raise ValueError(f"floor probability must be (H, W), got shape {p.shape}")
     hgt, wdt = p.shape
     equirect.check_equirect_shape(wdt, hgt, "floor probability")
+    if cfg.blur_px > 0:
+        # wrap horizontally (the panorama is a cylinder), replicate at the poles
+        pad = int(math.ceil(3 * cfg.blur_px))
+        ext = np.concatenate([p[:, -pad:], p, p[:, :pad]], 1)
+        p = cv2.GaussianBlur(ext, (0, 0), cfg.blur_px, borderType=cv2.BORDER_REPLICATE)[:, pad:-pad]
     half = hgt // 2
     low = p[half:]  # rows below the horizon, top to bottom
     thr = cfg.threshold if cfg.threshold is not None else adaptive_threshold(low)
@@ -380,7 +390,7 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     if reason is not None:
         return _unreliable(pose_init, reason, n, float(score[k]), best.copy(), **stats)
     try:
-        cov = s2 * np.linalg.inv(h)
+        cov = cfg.covariance_inflation * s2 * np.linalg.inv(h)
     except np.linalg.LinAlgError:
         return _unreliable(pose_init, "singular normal equations", n, float(score[k]), best.copy(), **stats)
     cov = 0.5 * (cov + cov.T)
