@@ -22,7 +22,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from psmnet_ros.replay import PairRecord, ReplayError, ReplayOptions, check_bag, replay_bag
+from psmnet_ros.replay import PairRecord, ReplayError, ReplayOptions, check_bag, estimator_options, replay_bag
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_BAG = REPO / "msg_examples" / "example_bag"
@@ -122,6 +122,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (its replay_bag/ is replaced)")
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped model)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--pose-refinement", help="sp2 or sp2+align (default: the estimator's default)")
     p.add_argument("--no-pictures", action="store_true")
     args = p.parse_args(argv)
 
@@ -138,8 +139,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     try:
-        estimator = default_estimator_factory(args.checkpoint, device, {})
-    except FileNotFoundError as exc:
+        estimator = default_estimator_factory(args.checkpoint, device, estimator_options(args))
+    except (FileNotFoundError, ValueError) as exc:
         print(f"psmnet-demo: error: {exc}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)

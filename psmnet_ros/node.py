@@ -81,6 +81,9 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "qos_depth": (5, _descriptor("History depth of the input subscriptions", read_only=True, int_range=(1, 100))),
     "manhattan_threshold_deg": (10.0, _descriptor("Angle (deg) within which layout edges snap to the dominant "
                                                   "directions", read_only=True, float_range=(0.0, 45.0))),
+    "pose_refinement": ("", _descriptor("Pose refinement of the estimator: sp2 (the network) or sp2+align (then "
+                                        "geometric alignment of the floor boundaries); empty = the estimator's "
+                                        "default", read_only=True, constraints="'' | sp2 | sp2+align")),
     "max_tilt_deg": (5.0, _descriptor("Largest roll/pitch (deg) of a pose guess still treated as planar",
                                       float_range=(0.0, 90.0))),
     "publish_marker": (True, _descriptor("Also publish the layout as a LINE_STRIP marker")),
@@ -103,6 +106,12 @@ def validate_parameter(name: str, value: Any) -> Optional[str]:
         return f"qos_reliability must be 'best_effort' or 'reliable', got {value!r}"
     if name == "device" and not _DEVICE_RE.match(str(value)):
         return f"device must be cpu, cuda, cuda:N or mps, got {value!r}"
+    if name == "pose_refinement" and value:
+        from psmnet_ros.estimator_factory import pose_refinements
+
+        known = pose_refinements()
+        if known is not None and value not in known:
+            return f"pose_refinement must be one of {', '.join(known)} (or empty for the default), got {value!r}"
     if name == "marker_color":
         vals = list(value)
         if len(vals) != 4 or not all(0.0 <= float(v) <= 1.0 for v in vals):
@@ -141,6 +150,7 @@ class PsmnetNode(LifecycleNode):
         for name in PARAMETERS:
             reason = validate_parameter(name, self.get_parameter(name).value)
             if reason:
+                self.destroy_node()
                 raise ValueError(f"invalid parameter {name}: {reason}")
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -188,6 +198,8 @@ class PsmnetNode(LifecycleNode):
             self._warn("device", warning)
         try:
             options = {"manhattan_threshold_deg": float(self._p("manhattan_threshold_deg"))}
+            if self._p("pose_refinement"):
+                options["pose_refinement"] = str(self._p("pose_refinement"))
             self._estimator = self._estimator_factory(checkpoint, device, options)
         except Exception as exc:  # noqa: BLE001 - a failed load is reported, the node stays unconfigured
             self.configure_error = f"could not load the model ({checkpoint or 'shipped default'}): {exc}"

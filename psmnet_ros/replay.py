@@ -329,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pictures", type=Path, help="write one PNG per pair into this folder")
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped model)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:N)")
+    p.add_argument("--pose-refinement", help="sp2 or sp2+align (default: the estimator's default)")
     p.add_argument("--camera-height", type=float, help="metres (default: from ground_truth.json, else 1.6)")
     p.add_argument("--slop", type=float, default=0.05, help="synchroniser slop in seconds (default 0.05)")
     p.add_argument("--queue-size", type=int, default=10, help="synchroniser queue size (default 10)")
@@ -346,6 +347,11 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
                          pictures=args.pictures, progress=not args.no_progress)
 
 
+def estimator_options(args: argparse.Namespace) -> Dict[str, Any]:
+    """Estimator keyword options given on the command line."""
+    return {"pose_refinement": args.pose_refinement} if getattr(args, "pose_refinement", None) else {}
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     from psmnet_ros.estimator_factory import default_estimator_factory, resolve_device
@@ -358,9 +364,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         check_bag(args.input_bag, options)  # before the model loads: a wrong bag fails fast
         if args.out.exists():
             raise ReplayError(f"output bag {args.out} already exists; choose a new path")
-        estimator = default_estimator_factory(args.checkpoint, device, {})
+        estimator = default_estimator_factory(args.checkpoint, device, estimator_options(args))
         result = replay_bag(args.input_bag, args.out, estimator, options)
-    except (ReplayError, FileNotFoundError, ImportError) as exc:
+    except (ReplayError, FileNotFoundError, ImportError, ValueError) as exc:
         print(f"psmnet-replay: error: {exc}", file=sys.stderr)
         return 2
     ok = sum(r.estimate is not None for r in result.pairs)

@@ -375,6 +375,9 @@ def test_parameters_are_validated(ros_context):
         descriptor = node.describe_parameter("camera_height")
         assert descriptor.floating_point_range and descriptor.description
         assert node.describe_parameter("checkpoint").read_only
+        with pytest.raises(ValueError, match="pose_refinement"):
+            PsmnetNode(namespace="/bad", context=ros_context[0], estimator_factory=lambda *a: GuessPlusDelta(),
+                       parameter_overrides=[Parameter("pose_refinement", value="magic")])
         with pytest.raises(ValueError, match="image_transport"):
             PsmnetNode(namespace="/bad", context=ros_context[0], estimator_factory=lambda *a: GuessPlusDelta(),
                        parameter_overrides=[Parameter("image_transport", value="theora")])
@@ -385,12 +388,13 @@ def test_parameters_are_validated(ros_context):
 def test_lifecycle_transitions(ros_context):
     ctx = ros_context[0]
     made = []
-    node = PsmnetNode(namespace="/lc", context=ctx, parameter_overrides=[Parameter("autostart", value=False)],
+    node = PsmnetNode(namespace="/lc", context=ctx, parameter_overrides=[Parameter("autostart", value=False),
+                                                                         Parameter("pose_refinement", value="sp2")],
                       estimator_factory=lambda c, d, o: made.append((c, d, o)) or GuessPlusDelta())
     try:
         assert node._estimator is None and not node._subs and not made
         node.trigger_configure()
-        assert made == [(None, "cpu", {"manhattan_threshold_deg": 10.0})]
+        assert made == [(None, "cpu", {"manhattan_threshold_deg": 10.0, "pose_refinement": "sp2"})]
         assert node._estimator is not None and not node._subs
         node.trigger_activate()
         assert len(node._subs) == 3 and node._active
