@@ -49,7 +49,7 @@ class AlignConfig:
     min_inlier_fraction: float = 0.35
     min_score: float = 0.5  # inlier fraction minus the weighted contradiction fraction
     min_inliers: int = 30
-    max_condition: float = 1.0e3  # ratio of translation eigenvalues of the normal equations
+    max_condition: float = 20.0  # ratio of translation eigenvalues (rooms measured <= 13, a corridor >= 31)
     # neighbouring columns' errors are strongly correlated (one wall, one network blur), so the
     # least-squares covariance is far too confident; this variance factor was calibrated on synthetic
     # pairs with the network's floor probabilities (docs/pose_align.md)
@@ -97,6 +97,7 @@ class AlignResult:
     reason: Optional[str] = None  # why it is not reliable
     inlier_fraction: float = 0.0
     residual_rms: float = float("nan")  # of the inliers, camera heights
+    conditioning: float = float("nan")  # largest / smallest eigenvalue of the translation normal equations
     contradiction_fraction: float = 0.0
     n_points: Tuple[int, int] = (0, 0)
     pose_unchecked: Optional[np.ndarray] = field(default=None, repr=False)  # best registration before checks
@@ -378,6 +379,7 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     s2 = float(e2.sum() / max(ninl - 3, 1)) if ninl else float("nan")
     ev_t = np.linalg.eigvalsh(h[:2, :2])
     cond = float(ev_t[-1] / max(ev_t[0], 1e-12))
+    stats["conditioning"] = cond
     reason = None
     if ninl < cfg.min_inliers:
         reason = f"only {ninl} inlier boundary points (need {cfg.min_inliers})"

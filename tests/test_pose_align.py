@@ -1,0 +1,168 @@
+"""Geometric pose refinement (psmnet_core.pose_align) and the estimator's "sp2+align" option."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from psmnet_core.checkpoint import save_checkpoint
+from psmnet_core.geometry import pose2d
+from psmnet_core.inference import PSMNetEstimator
+from psmnet_core.model import PSMNet, PSMNetConfig
+from psmnet_core.pose_align import AlignConfig, align_pose, extract_boundary
+from psmnet_core.synth import make_pair
+from psmnet_core.synth.visibility import ray_segment_distances
+
+# the first eight seeds whose overlap is high or medium (low-overlap pairs are not expected to align)
+SEEDS = (0, 1, 3, 5, 6, 8, 9, 10)
+TOL_M, TOL_DEG = 0.10, 2.0
+
+
+def _perturbation(seed: int, h: float) -> np.ndarray:
+    """0.5 m in a seed-dependent direction and 20 degrees, in camera-height units."""
+    return np.array([0.5 * math.cos(seed) / h, 0.5 * math.sin(seed) / h, math.radians(20.0) * (1 if seed % 2 else -1)])
+
+
+def _mask_from_walls(segments: np.ndarray, width: int) -> np.ndarray:
+    """Equirect floor mask (H, W) of a camera at the origin among wall segments (S, 4), camera heights."""
+    hgt = width // 2
+    phi = (0.5 - (np.arange(width) + 0.5) / width) * 2 * math.pi
+    eps = (0.5 - (np.arange(hgt) + 0.5) / hgt) * math.pi
+    d_wall, _ = ray_segment_distances(np.zeros(2), phi, segments)
+    with np.errstate(divide="ignore"):
+        d_floor = np.where(eps < 0, 1.0 / np.tan(-eps), np.inf)
+    return (eps < 0)[:, None] & (d_floor[:, None] < d_wall[None, :])
+
+
+@pytest.fixture(scope="module")
+def gt_pairs():
+    return [make_pair(s, width=256) for s in SEEDS]
+
+
+def test_recovers_true_pose_from_gt_masks(gt_pairs):
+    within, better = 0, 0
+    for pair in gt_pairs:
+        h = pair.camera_height
+        true = np.array([pair.pose[0] / h, pair.pose[1] / h, pair.pose[2]])
+        init = true + _perturbation(pair.seed, h)
+        init[2] = pose2d.wrap_angle(init[2])
+        res = align_pose(pair.floor_mask_anchor.astype(np.float32), pair.floor_mask_secondary.astype(np.float32), init)
+        assert res.reliable, f"seed {pair.seed}: {res.reason}"
+        t, r = pose2d.pose_error(res.pose, true)
+        t0, r0 = pose2d.pose_error(init, true)
+        within += (t * h <= TOL_M) and (r <= TOL_DEG)
+        better += (t < t0) and (r < r0)
+        assert res.covariance.shape == (3, 3) and np.isfinite(res.covariance).all()
+        assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
+        assert 0.0 < res.inlier_fraction <= 1.0
+    # measured: 6 of 8 within 0.10 m / 2 deg at 128x256 (the other two 0.17 and 0.22 m), all 8 better
+    assert within >= 6
+    assert better == len(gt_pairs)
+
+
+def test_boundary_points_lie_on_the_walls():
+    """A square room 2 x 2 camera heights around the camera: boundary ranges match the walls."""
+    sq = np.array([[2, 2], [-2, 2], [-2, -2], [2, -2]], float)
+    seg = np.concatenate([sq, np.roll(sq, -1, 0)], 1)
+    mask = _mask_from_walls(seg, 512)
+    bnd = extract_boundary(mask.astype(np.float32), AlignConfig())
+    assert len(bnd.points) == 512
+    # every point on the square's boundary: max(|x|, |y|) = 2, to within the row quantisation
+    cheb = np.abs(bnd.points).max(1)
+    rng = np.hypot(*bnd.points.T)
+    dr = (1 + rng**2) * (math.pi / 256)  # one row's range step
+    assert np.all(np.abs(cheb - 2.0) <= dr)
+    # normals point back towards the camera
+    assert np.all((bnd.normals * bnd.points).sum(1) < 0)
+
+
+def test_empty_and_full_masks_are_unreliable():
+    init = np.array([0.3, -0.2, 0.4])
+    empty = np.zeros((128, 256), np.float32)
+    good = make_pair(SEEDS[0], width=256).floor_mask_anchor.astype(np.float32)
+    for a, b in ((empty, good), (good, empty), (np.ones_like(empty), good)):
+        res = align_pose(a, b, init)
+        assert not res.reliable and res.reason and "boundary points" in res.reason
+        assert np.array_equal(res.pose, init)
+        assert np.isnan(res.covariance).all()
+
+
+def test_corridor_is_degenerate():
+    """Two long parallel walls: sliding along the corridor costs nothing, so the result is unreliable."""
+    seg = np.array([[-60.0, 1.5, 60.0, 1.5], [-60.0, -1.2, 60.0, -1.2]])
+    m = _mask_from_walls(seg, 256).astype(np.float32)
+    init = np.array([0.8, 0.1, 0.05])
+    res = align_pose(m, m, init)
+    assert not res.reliable
+    assert "degenerate" in res.reason
+    assert np.array_equal(res.pose, init)
+
+
+def test_bad_inputs_raise():
+    m = np.zeros((64, 128), np.float32)
+    with pytest.raises(ValueError, match="pose_init_units"):
+        align_pose(m, m, [0.0, 1.0])
+    with pytest.raises(ValueError, match="width = 2 x height"):
+        align_pose(np.zeros((64, 64)), m, [0.0, 0.0, 0.0])
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    cfg = PSMNetConfig.tiny()
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, cfg.to_dict(), PSMNet(cfg).state_dict(), {"steps": 0, "data": "random init"})
+    return path
+
+
+class _MaskModel(torch.nn.Module):
+    """The tiny network with its equirect floor logits replaced by fixed (ground-truth) masks."""
+
+    def __init__(self, net: PSMNet, mask_a: np.ndarray, mask_b: np.ndarray):
+        super().__init__()
+        self.net, self.cfg = net, net.cfg
+        self.logit_a = torch.from_numpy(np.where(mask_a, 8.0, -8.0).astype(np.float32))[None, None]
+        self.logit_b = torch.from_numpy(np.where(mask_b, 8.0, -8.0).astype(np.float32))[None, None]
+
+    def forward(self, a, b, guess):
+        out = dict(self.net(a, b, guess))
+        out["equi_logits_anchor"] = self.logit_a.expand(len(a), -1, -1, -1)
+        out["equi_logits_secondary"] = self.logit_b.expand(len(a), -1, -1, -1)
+        out["pose"] = guess  # an SP2 that changes nothing, like the current default model
+        return out
+
+
+def test_estimator_sp2_align_end_to_end(tiny_ckpt):
+    pair = make_pair(SEEDS[0], width=128)  # the tiny model's input size
+    est = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2+align")
+    res = est.estimate(pair.anchor_rgb, pair.secondary_rgb, (0.4, -0.3, 0.3), pair.camera_height)
+    assert np.isfinite(res.pose).all() and np.isfinite(res.covariance).all()
+    assert res.covariance.shape == (3, 3)
+    assert "align" in res.timing_ms and res.timing_ms["align"] >= 0
+    assert res.refinement is not None and res.refinement["method"] in ("align", "sp2")
+    assert "pose_refinement" in res.to_json("p")
+    sp2 = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").estimate(
+        pair.anchor_rgb, pair.secondary_rgb, (0.4, -0.3, 0.3), pair.camera_height)
+    assert sp2.refinement is None and "align" not in sp2.timing_ms
+    with pytest.raises(ValueError, match="pose_refinement"):
+        PSMNetEstimator(tiny_ckpt, pose_refinement="icp")
+
+
+def test_estimator_uses_alignment_when_reliable(tiny_ckpt):
+    pair = make_pair(SEEDS[0], width=128)
+    h = pair.camera_height
+    net = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").model
+    est = PSMNetEstimator(model=_MaskModel(net, pair.floor_mask_anchor, pair.floor_mask_secondary),
+                          pose_refinement="sp2+align")
+    guess = pair.pose + _perturbation(pair.seed, 1.0)  # metres
+    res = est.estimate(pair.anchor_rgb, pair.secondary_rgb, guess, h)
+    assert res.refinement["reliable"] and res.refinement["method"] == "align"
+    t, r = pose2d.pose_error(res.pose, pair.pose)
+    t0, r0 = pose2d.pose_error(guess, pair.pose)
+    assert t < 0.5 * t0 and r < 0.5 * r0
+    # the alignment's covariance (metres), not the network's diagonal one
+    assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
+    assert not np.allclose(res.covariance, np.diag(np.diag(res.covariance)))
