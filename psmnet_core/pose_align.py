@@ -35,8 +35,10 @@ class AlignConfig:
     min_points: int = 24  # per view, below this the view has no usable boundary
     sigma0: float = 0.03  # noise floor of a boundary point
     pixel_sigma: float = 0.7  # boundary row noise in pixels (grows with distance as 1 + d^2)
-    yaw_offsets_deg: Tuple[float, ...] = tuple(np.arange(-45.0, 45.01, 7.5))
-    translation_offsets: float = 0.35  # extra starts at +-this along x and y (0 disables)
+    # starts: the initial pose turned by each offset (the paper's noise reaches 40 deg); translation
+    # starts (+-this along x and y) cost double and measured no better, so they are off by default
+    yaw_offsets_deg: Tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)
+    translation_offsets: float = 0.0
     gates: Tuple[float, ...] = (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12, 0.12, 0.12, 0.12)  # per iteration
     coarse_iterations: int = 6  # the first gates run every start on a thinned point set
     coarse_points: int = 96

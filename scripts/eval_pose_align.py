@@ -14,6 +14,7 @@ up to 40 deg, translation up to 1 m (psmnet_core.synth.export.pose_guess).
 from __future__ import annotations
 
 import argparse
+import ast
 import math
 import shutil
 import sys
@@ -228,12 +229,19 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--seed-offset", type=int, default=900000)
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--zind", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "zind_sample_000"))
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override an AlignConfig field (Python literal), e.g. --set translation_offsets=0.0")
     ap.add_argument("--no-progress", dest="progress", action="store_false")
     args = ap.parse_args(argv)
     args.width = args.width or [256]
     if args.mode == "synth-model" and not args.checkpoint:
         ap.error("--mode synth-model needs --checkpoint")
     cfg = AlignConfig()
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if not hasattr(cfg, key):
+            ap.error(f"--set {item}: AlignConfig has no field {key!r}")
+        setattr(cfg, key, ast.literal_eval(value))
     {"synth-gt": run_synth_gt, "synth-model": run_synth_model, "zind": run_zind}[args.mode](args, cfg)
     return 0
 
