@@ -57,7 +57,7 @@ def test_recovers_true_pose_from_gt_masks(gt_pairs):
         assert res.covariance.shape == (3, 3) and np.isfinite(res.covariance).all()
         assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
         assert 0.0 < res.inlier_fraction <= 1.0
-    # measured: 6 of 8 within 0.10 m / 2 deg at 128x256 (the other two 0.17 and 0.22 m), all 8 better
+    # measured: 6 of 8 within 0.10 m / 2 deg at 128x256 (the other two 0.17 m each), all 8 better
     assert within >= 6
     assert better == len(gt_pairs)
 
