@@ -35,6 +35,8 @@ class AlignConfig:
     min_points: int = 24  # per view, below this the view has no usable boundary
     sigma0: float = 0.03  # noise floor of a boundary point
     pixel_sigma: float = 0.7  # boundary row noise in pixels (grows with distance as 1 + d^2)
+    sharp_slope: float = 0.0  # probability step per row of a sharp boundary; softer ones count as noisier (0: off)
+    max_soft_factor: float = 4.0
     # starts: the initial pose turned by each offset (the paper's noise reaches 40 deg); translation
     # starts (+-this along x and y) cost double and measured no better, so they are off by default
     yaw_offsets_deg: Tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)
@@ -73,6 +75,7 @@ class Boundary:
     height: int
     free_lo: np.ndarray = None  # (W,) lowest / highest boundary range over the column and its neighbours
     free_hi: np.ndarray = None
+    sigma: np.ndarray = None  # (N,) noise of each point (camera heights)
 
     def __post_init__(self):
         # a point next to a depth discontinuity counts neither as occluded nor as a contradiction;
@@ -85,7 +88,7 @@ class Boundary:
 
     def subset(self, keep: np.ndarray) -> "Boundary":
         return Boundary(self.points[keep], self.ranges[keep], self.columns[keep], self.normals[keep],
-                        self.free_range, self.width, self.height, self.free_lo, self.free_hi)
+                        self.free_range, self.width, self.height, self.free_lo, self.free_hi, self.sigma[keep])
 
 
 @dataclass
@@ -150,8 +153,12 @@ def extract_boundary(prob: np.ndarray, cfg: AlignConfig) -> Boundary:
     # columns whose floor reaches the horizon see free space to at least max_distance
     free[floor[-1] & ~has_gap] = np.inf
     keep = rng <= cfg.max_distance
+    slope = (pb - pa)[good][keep]
     pts, rng, cols = pts[keep], rng[keep], cols[keep]
-    return Boundary(pts, rng, cols, _normals(pts, cols, rng, wdt), free, wdt, hgt)
+    # a soft crossing (a blurred wall base) locates the boundary less well than a sharp one
+    soft = np.clip(cfg.sharp_slope / np.maximum(slope, 1e-6), 1.0, cfg.max_soft_factor) if cfg.sharp_slope > 0 else 1.0
+    sig = cfg.sigma0 + cfg.pixel_sigma * soft * (math.pi / hgt) * (1.0 + rng * rng)
+    return Boundary(pts, rng, cols, _normals(pts, cols, rng, wdt), free, wdt, hgt, sigma=sig)
 
 
 def _normals(pts: np.ndarray, cols: np.ndarray, rng: np.ndarray, width: int) -> np.ndarray:
@@ -240,8 +247,8 @@ def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestG
     grids the full targets. Returns the poses and the last normal equations."""
     qa = bnd_a if query_a is None else query_a
     qb = bnd_b if query_b is None else query_b
-    sig_a, sig_b = _sigma(bnd_a.ranges, bnd_a.height, cfg), _sigma(bnd_b.ranges, bnd_b.height, cfg)
-    sig_qa, sig_qb = _sigma(qa.ranges, qa.height, cfg), _sigma(qb.ranges, qb.height, cfg)
+    sig_a, sig_b = bnd_a.sigma, bnd_b.sigma
+    sig_qa, sig_qb = qa.sigma, qb.sigma
     poses = poses.copy()
     hess = np.zeros((len(poses), 3, 3))
     for gate in gates:
@@ -296,8 +303,7 @@ def _visible(q: np.ndarray, other: Boundary, slack: np.ndarray) -> np.ndarray:
 
 def _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg):
     """Symmetric inlier fraction and free-space contradiction fraction of each pose (K,)."""
-    sig_a = _sigma(bnd_a.ranges, bnd_a.height, cfg)
-    sig_b = _sigma(bnd_b.ranges, bnd_b.height, cfg)
+    sig_a, sig_b = bnd_a.sigma, bnd_b.sigma
     q, _, res_b, sb, dist_b = _correspond(poses, bnd_b, bnd_a, grid_a, sig_b, sig_a)
     inv = pose2d.invert(poses)
     r, _, res_a, sa, dist_a = _correspond(inv, bnd_a, bnd_b, grid_b, sig_a, sig_b)
