@@ -103,6 +103,12 @@ def aggregate(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
             if errs:
                 agg[f"mean_{key}"] = {"m": float(np.mean([e["m"] for e in errs])),
                                       "deg": float(np.mean([e["deg"] for e in errs]))}
+        scored = [r for r in with_truth if "guess_error" in r]
+        if scored:  # one number per pose: metres + degrees / 40 (the paper's noise range is 1 m and 40 deg)
+            agg["mean_guess_score"] = float(np.mean([r["guess_error"]["m"] + r["guess_error"]["deg"] / 40.0
+                                                     for r in scored]))
+            agg["mean_refined_score"] = float(np.mean([r["refined_error"]["m"] + r["refined_error"]["deg"] / 40.0
+                                                       for r in scored]))
         agg["refined_closer"] = int(sum(
             (r["refined_error"]["m"] + r["refined_error"]["deg"] / 40.0)
             < (r["guess_error"]["m"] + r["guess_error"]["deg"] / 40.0) for r in with_truth if "guess_error" in r))
@@ -167,6 +173,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         g, r = agg.get("mean_guess_error"), agg.get("mean_refined_error")
         print(f"mean IoU {agg['mean_iou']:.3f} over {len(rows)} pairs; mean pose error guess {_fmt_err(g)} -> "
               f"refined {_fmt_err(r)}; refined closer to the truth in {agg['refined_closer']} of {len(rows)} pairs")
+        if "mean_guess_score" in agg:
+            print(f"mean pose error (m + deg/40): guess {agg['mean_guess_score']:.3f} -> refined "
+                  f"{agg['mean_refined_score']:.3f}")
     else:
         print(f"{agg['estimated']} of {agg['pairs']} pairs estimated (no ground truth in the bag)")
     _write_json_atomic(args.out / "summary.json", {"model": str(model), "device": device, "bag": str(args.bag),

@@ -449,6 +449,7 @@ def test_params_file_matches_the_node(ros_context, tmp_path):
 
 EXAMPLE_BAG = Path(__file__).resolve().parents[1] / "msg_examples" / "example_bag"
 IOU_MIN_MEAN = 0.5  # shipped model on the example bag: mean IoU of the joint layout with the truth
+# and the refined poses must be closer to the truth than the guesses on average (error t + yaw / 40 deg)
 
 
 def _example_pairs():
@@ -553,7 +554,7 @@ def test_shipped_model_on_the_example_pairs(ros_context, compressed):
             a, b = _pair_messages(rig, a_jpeg, b_jpeg, stamp)
             assert rig.send_pair(None, None, guess, stamp, anchor_msg=a, secondary_msg=b, timeout=60.0)
         assert [stamp_to_ns(m.header.stamp) for m in rig.layouts] == [p[3] for p in pairs]
-        ious, better = [], 0
+        ious, err_guess, err_refined = [], [], []
         for (_, _, guess, _, gt), layout, pose_msg in zip(pairs, rig.layouts, rig.poses):
             ious.append(iou_2d(polygon_of(layout), np.asarray(gt["joint_layout"])))
             p = pose_msg.pose.pose
@@ -561,9 +562,11 @@ def test_shipped_model_on_the_example_pairs(ros_context, compressed):
             true = np.array([gt["pose_true"][k] for k in ("x", "y", "yaw")])
             t_g, r_g = pose_errors(guess, true)
             t_r, r_r = pose_errors(refined, true)
-            better += (t_r + r_r / 40.0) < (t_g + r_g / 40.0)  # 1 m of translation weighs as 40 degrees
+            err_guess.append(t_g + r_g / 40.0)  # pose error in metres, 40 degrees weighing as 1 m (the paper's
+            err_refined.append(t_r + r_r / 40.0)  # noise range is 1 m and 40 degrees)
         assert np.mean(ious) >= IOU_MIN_MEAN, f"IoU per pair {np.round(ious, 3)}"
-        assert better > len(pairs) / 2, f"refined pose closer to the truth than the guess in only {better} pairs"
+        assert np.mean(err_refined) < np.mean(err_guess), \
+            f"refined poses no closer to the truth than the guesses: {np.round(err_refined, 3)} vs {np.round(err_guess, 3)}"
     finally:
         rig.close()
 
