@@ -350,7 +350,7 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     cfg = config or AlignConfig()
     pose_init = np.asarray(pose_init_units, dtype=np.float64).reshape(-1)
     if pose_init.shape != (3,) or not np.isfinite(pose_init).all():
-        raise ValueError(f"pose_init_units must be three finite numbers (x, y, yaw), got {pose_units_repr(pose_init)}")
+        raise ValueError(f"pose_init_units must be three finite numbers (x, y, yaw), got {np.array2string(pose_init, precision=4)}")
     bnd_a = extract_boundary(anchor_floor_prob, cfg)
     bnd_b = extract_boundary(secondary_floor_prob, cfg)
     n = (len(bnd_a.points), len(bnd_b.points))
@@ -406,6 +406,3 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     cov = 0.5 * (cov + cov.T)
     return AlignResult(best.copy(), float(score[k]), cov, True, None, n_points=n, pose_unchecked=best.copy(), **stats)
 
-
-def pose_units_repr(p: np.ndarray) -> str:
-    return np.array2string(np.asarray(p), precision=4)

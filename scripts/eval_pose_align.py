@@ -121,9 +121,13 @@ def _load_model(checkpoint: str):
     from psmnet_core.checkpoint import build_model_from_checkpoint, load_checkpoint
 
     torch.set_num_threads(1)
-    tmp = Path(tempfile.mkdtemp(prefix="pose_align_ckpt_")) / "model.pt"
-    shutil.copyfile(checkpoint, tmp)  # never read a checkpoint that a training run may replace
-    ckpt = load_checkpoint(tmp)
+    tmp_dir = tempfile.mkdtemp(prefix="pose_align_ckpt_")
+    try:
+        tmp = Path(tmp_dir) / "model.pt"
+        shutil.copyfile(checkpoint, tmp)  # never read a checkpoint that a training run may replace
+        ckpt = load_checkpoint(tmp)
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
     model = build_model_from_checkpoint(ckpt).eval()
     print(f"checkpoint {checkpoint}: step {ckpt.metadata.get('step', ckpt.metadata.get('steps', '?'))}")
     return model
