@@ -283,8 +283,8 @@ def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestG
 def _free_at(q: np.ndarray, other: Boundary):
     """Range of points q (other view's frame) and the other view's lowest / highest boundary range there."""
     phi = np.arctan2(q[..., 1], q[..., 0])
-    # column of azimuth phi (CONVENTIONS 2): i = (0.5 - phi / 2 pi) W - 0.5
-    c = np.round((0.5 - phi / (2.0 * math.pi)) * other.width - 0.5).astype(np.int64) % other.width
+    col, _ = equirect.angles_to_pixel(phi, np.zeros_like(phi), other.width, other.height)
+    c = np.round(col).astype(np.int64) % other.width
     return np.hypot(q[..., 0], q[..., 1]), other.free_lo[c], other.free_hi[c]
 
 
