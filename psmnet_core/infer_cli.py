@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .atomic_io import atomic_open
+from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS
 
 REQUIRED = ("id", "anchor_image", "secondary_image", "pose_guess", "camera_height")
 
@@ -90,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--mask-threshold", type=float, default=0.5)
     ap.add_argument("--manhattan-threshold-deg", type=float, default=10.0)
     ap.add_argument("--method", choices=("mostly_manhattan", "douglas_peucker"), default="mostly_manhattan")
+    ap.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default=DEFAULT_POSE_REFINEMENT,
+                    help="sp2: the network's pose; sp2+align: then register the predicted floor boundaries "
+                         f"(default {DEFAULT_POSE_REFINEMENT}; docs/pose_align.md)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 
@@ -109,6 +113,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         est = PSMNetEstimator(
             args.checkpoint, device=args.device, manhattan_threshold_deg=args.manhattan_threshold_deg,
             mask_threshold=args.mask_threshold, polygon_method=args.method, num_threads=args.num_threads,
+            pose_refinement=args.pose_refinement,
         )
     except (CheckpointError, FileNotFoundError, ValueError) as exc:
         print(f"psmnet-infer: {exc}", file=sys.stderr)
