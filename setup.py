@@ -33,7 +33,7 @@ setup(
     zip_safe=True,
     entry_points={
         "console_scripts": [
-            "psmnet-demo = psmnet_core.demo:main",
+            "psmnet-demo = psmnet_ros.demo_replay:main",
             "psmnet-synth = psmnet_core.synth.cli:main",
             "psmnet-infer = psmnet_core.infer_cli:main",
             "psmnet-train = psmnet_core.train:main",

@@ -1,6 +1,6 @@
 """Geometry demo: a panorama pair, its true relative pose, layouts drawn on the panoramas, E2P and CP2 views.
 
-    psmnet-demo [--zind TOUR_DIR] [--pair A B] [--out out/demo] [--width 1024] [--size 512] [--fov 160]
+    python -m psmnet_core.demo [--zind TOUR_DIR] [--pair A B] [--out out/demo] [--width 1024] [--size 512] [--fov 160]
 
 With a ZInD tour folder (default: the shared sample tour next to the repository) it takes two panoramas
 of one complete room; without one it renders a pair of a textured box room analytically. It writes
@@ -297,7 +297,7 @@ def run(pair: DemoPair, out_dir: Path, grid: TopDownGrid) -> List[Path]:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    ap = argparse.ArgumentParser(prog="psmnet-demo", description="Geometry demo on a panorama pair: layouts "
+    ap = argparse.ArgumentParser(prog="python -m psmnet_core.demo", description="Geometry demo on a panorama pair: layouts "
                                  "drawn on the panoramas, E2P of A and CP2 of B through the true pose.")
     ap.add_argument("--zind", type=Path, default=DEFAULT_ZIND,
                     help="ZInD tour folder (with zind_data.json); default: the shared sample tour")
@@ -317,25 +317,25 @@ def main(argv: Optional[List[str]] = None) -> int:
         pair = load_zind_pair(args.zind, args.width, args.pair)
     else:
         if not args.synthetic:
-            print(f"[psmnet-demo] no ZInD tour at {args.zind}; rendering an analytic pair instead")
+            print(f"[geometry-demo] no ZInD tour at {args.zind}; rendering an analytic pair instead")
         pair = synthetic_pair(args.width)
 
     x, y, yaw = (float(v) for v in pair.pose)
     unit = "camera heights"
-    print(f"[psmnet-demo] source: {pair.source}")
-    print(f"[psmnet-demo] pair: A = {pair.name_a}, B = {pair.name_b}")
-    print(f"[psmnet-demo] true pose of B in A: x = {x:.3f}, y = {y:.3f} {unit}, yaw = {math.degrees(yaw):.2f} deg")
+    print(f"[geometry-demo] source: {pair.source}")
+    print(f"[geometry-demo] pair: A = {pair.name_a}, B = {pair.name_b}")
+    print(f"[geometry-demo] true pose of B in A: x = {x:.3f}, y = {y:.3f} {unit}, yaw = {math.degrees(yaw):.2f} deg")
     if pair.metres_per_unit is not None:
         m = pair.metres_per_unit
-        print(f"[psmnet-demo]   in metres: x = {x * m:.3f} m, y = {y * m:.3f} m (camera height {m:.3f} m)")
+        print(f"[geometry-demo]   in metres: x = {x * m:.3f} m, y = {y * m:.3f} m (camera height {m:.3f} m)")
     # only the analytic floor is textured and lit alike from both cameras; real floors (carpet, shadows,
     # per-camera exposure) do not tell poses apart photometrically
     agree = floor_agreement(pair, grid) if pair.source.startswith("analytic") else {"pixels": 0}
     if agree["pixels"]:
         parts = ", ".join(f"{k} {v:.3f}" for k, v in agree.items() if k != "pixels")
-        print(f"[psmnet-demo] mean |E2P(A) - CP2(B)| on the shared floor ({agree['pixels']} px): {parts}")
+        print(f"[geometry-demo] mean |E2P(A) - CP2(B)| on the shared floor ({agree['pixels']} px): {parts}")
     for path in run(pair, args.out, grid):
-        print(f"[psmnet-demo] wrote {path}")
+        print(f"[geometry-demo] wrote {path}")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""The geometry demo (psmnet-demo) runs end to end and writes pictures that show what they should."""
+"""The geometry check (python -m psmnet_core.demo) runs end to end and writes pictures that show what they should."""
 from __future__ import annotations
 
 import cv2
