@@ -14,7 +14,6 @@ import argparse
 import itertools
 import json
 import math
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path

@@ -13,15 +13,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from psmnet_core.atomic_io import atomic_write_text
 from psmnet_ros.replay import PairRecord, ReplayError, ReplayOptions, check_bag, estimator_options, replay_bag
 
 REPO = Path(__file__).resolve().parents[1]
@@ -116,10 +115,7 @@ def aggregate(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
 
 
 def _write_json_atomic(path: Path, data: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=1)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=1))
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -1,8 +1,6 @@
 """One PNG per replayed pair: both panoramas with the layout drawn on them, and a top-down plot."""
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -10,6 +8,7 @@ import cv2
 import numpy as np
 
 from psmnet_core.geometry import pose2d
+from psmnet_core.viz import draw_layout_on_pano, plot_topdown, write_png
 from psmnet_ros.pair_processing import image_to_rgb
 
 ESTIMATE_RGB = (40, 220, 60)
@@ -34,7 +33,6 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 def compose_pair_picture(path: Path, rec: Any, anchor_msg: Any, secondary_msg: Any, camera_height: float,
                          ceiling_height: float, truth: Optional[Dict[str, Any]] = None) -> np.ndarray:
     """Draw ``rec`` (a replay PairRecord with an estimate) and write it to ``path`` atomically; returns RGB."""
-    from psmnet_core.viz import draw_layout_on_pano, plot_topdown
 
     est = rec.estimate
     layout = np.asarray(est.layout, dtype=np.float64).reshape(-1, 2)
@@ -75,21 +73,5 @@ def compose_pair_picture(path: Path, rec: Any, anchor_msg: Any, secondary_msg: A
     top = cv2.resize(np.ascontiguousarray(top[..., :3]), (max(1, int(round(top.shape[1] * scale))), h),
                      interpolation=cv2.INTER_AREA)
     picture = np.concatenate([panos, top.astype(np.uint8)], axis=1)
-    write_png_atomic(Path(path), picture)
+    write_png(path, picture)
     return picture
-
-
-def write_png_atomic(path: Path, rgb: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
-    if not ok:
-        raise RuntimeError(f"could not encode picture {path}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -21,6 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from psmnet_core.estimate import PairEstimate
+from psmnet_core.atomic_io import atomic_write_text
 from psmnet_ros.msg_types import typestore_types
 from psmnet_ros.pair_processing import BadInput, MarkerStyle, PairInput, build_outputs, prepare_pair
 from psmnet_ros.sync import ApproximateTimeSynchronizer, stamp_to_ns
@@ -120,17 +121,7 @@ def _pick_topic(role: str, given: Optional[str], topics: Dict[str, Any], wanted_
 
 
 def _write_jsonl_atomic(path: Path, lines: List[Dict[str, Any]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            for line in lines:
-                f.write(json.dumps(line) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, "".join(json.dumps(line) + "\n" for line in lines))
 
 
 def record_to_json(rec: PairRecord) -> Dict[str, Any]:
