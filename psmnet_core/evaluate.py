@@ -45,6 +45,8 @@ from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
 from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_pose_noise
 from .datasets.common import batch_to_device, polygon_union
 from .geometry import pose2d
+from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS
+from .pose_align import BoundaryPoseRefiner
 from .geometry.topdown import TopDownGrid
 from .postprocess import mask_to_polygon
 
@@ -83,13 +85,18 @@ def load_model(path: str, device: str, single_view: Optional[bool] = None) -> to
 
 
 class PSMNetPredictor:
-    def __init__(self, model: torch.nn.Module, device: str = "cpu"):
-        self.model, self.device = model, device
+    """PSMNet as the estimator runs it: ``pose_refinement`` "sp2" or "sp2+align" (psmnet_core.inference)."""
+
+    def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT):
+        if pose_refinement not in POSE_REFINEMENTS:
+            raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
+        self.model, self.device, self.pose_refinement = model, device, pose_refinement
 
     @torch.no_grad()
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
         b = batch_to_device(batch, self.device)
-        out = self.model(b["anchor"], b["secondary"], b["pose_guess"])
+        refiner = BoundaryPoseRefiner() if self.pose_refinement == "sp2+align" else None
+        out = self.model(b["anchor"], b["secondary"], b["pose_guess"], pose_refiner=refiner)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
         return [Prediction(pose=pose[i], prob=prob[i]) for i in range(len(prob))]
@@ -420,6 +427,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--seed", type=int, default=0, help="seed of the noisy poses")
+    p.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default=DEFAULT_POSE_REFINEMENT,
+                   help=f"PSMNet's pose: sp2 (the network) or sp2+align (then the boundary registration; default {DEFAULT_POSE_REFINEMENT})")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--title", help="heading of results.md")
     args = p.parse_args(argv)
@@ -439,7 +448,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             ck = args.checkpoint or str(weights / "psmnet_default.pt")
             model = load_model(ck, args.device, single_view=False)
             cfg = model.cfg
-            psm = PSMNetPredictor(model, args.device)
+            psm = PSMNetPredictor(model, args.device, args.pose_refinement)
             sv = args.single_view_checkpoint or str(weights / "single_view_default.pt")
             uni = None
             if sv and Path(sv).is_file() or args.single_view_checkpoint:

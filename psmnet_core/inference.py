@@ -25,6 +25,7 @@ import torch
 from .checkpoint import Checkpoint, build_model_from_checkpoint, load_checkpoint
 from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
+from .pose_align import BoundaryPoseRefiner
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
 POLYGON_METHODS = ("mostly_manhattan", "douglas_peucker")
@@ -190,16 +191,16 @@ class PSMNetEstimator:
         a = torch.stack([p.anchor for p in pairs]).to(self.device)
         b = torch.stack([p.secondary for p in pairs]).to(self.device)
         guess = torch.as_tensor(np.stack([p.pose_units for p in pairs]), dtype=torch.float32, device=self.device)
+        # the alignment runs between SP2 and the layout branch, so the layout uses the aligned pose
+        refiner = BoundaryPoseRefiner(self.align_config) if self.pose_refinement == "sp2+align" else None
         with torch.inference_mode():
-            out = self.model(a, b, guess)
+            out = self.model(a, b, guess, pose_refiner=refiner)
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
-            if self.pose_refinement == "sp2+align":
-                equi_a = torch.sigmoid(out["equi_logits_anchor"][:, 0]).float().cpu().numpy()
-                equi_b = torch.sigmoid(out["equi_logits_secondary"][:, 0]).float().cpu().numpy()
         self._sync()
-        model_ms = (time.perf_counter() - t0) * 1e3 / len(pairs)
+        align = refiner.results if refiner is not None else []
+        model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs)
         results = []
         for k, p in enumerate(pairs):
             t1 = time.perf_counter()
@@ -218,8 +219,9 @@ class PSMNetEstimator:
                 "postprocess_ms": post_ms,
             }
             refinement = None
-            if self.pose_refinement == "sp2+align":
-                pose_units, cov, refinement, timing["align"] = self._align(equi_a[k], equi_b[k], pose_units, cov, h)
+            if align:
+                cov, refinement = self._alignment_report(align[k][0], cov, h)
+                timing["align"] = align[k][1]
             timing["total_ms"] = p.preprocess_ms + model_ms + post_ms + timing.get("align", 0.0)
             if len(pairs) > 1:
                 timing["batch_size"] = float(len(pairs))
@@ -237,21 +239,17 @@ class PSMNetEstimator:
             )
         return results
 
-    def _align(self, prob_a: np.ndarray, prob_b: np.ndarray, pose_units: np.ndarray, cov_m: np.ndarray, h: float):
-        """Geometric registration from the network's pose: (pose units, covariance m, info, milliseconds)."""
-        from .pose_align import AlignConfig, align_pose
-
-        t0 = time.perf_counter()
-        res = align_pose(prob_a, prob_b, pose_units, self.align_config or AlignConfig())
+    @staticmethod
+    def _alignment_report(res: Any, cov_m: np.ndarray, h: float):
+        """Covariance (metres) and refinement info of one pair's geometric registration."""
         info = {"method": "align" if res.reliable else "sp2", "reliable": bool(res.reliable), "score": float(res.score),
                 "inlier_fraction": float(res.inlier_fraction)}
         if res.reason:
             info["reason"] = res.reason
         if res.reliable:
-            pose_units = res.pose
             s = np.array([h, h, 1.0])
             cov_m = res.covariance * np.outer(s, s)  # camera heights -> metres
-        return pose_units, cov_m, info, (time.perf_counter() - t0) * 1e3
+        return cov_m, info
 
     # ------------------------------------------------------------------------------------------
     def estimate(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PairEstimate:

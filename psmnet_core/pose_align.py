@@ -406,3 +406,36 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     cov = 0.5 * (cov + cov.T)
     return AlignResult(best.copy(), float(score[k]), cov, True, None, n_points=n, pose_unchecked=best.copy(), **stats)
 
+
+
+class BoundaryPoseRefiner:
+    """Test-time pose refinement for ``PSMNet.forward(..., pose_refiner=...)``.
+
+    Called with SP2's pose and the equirectangular floor logits of both views, it registers
+    each pair's floor boundaries from that pose and returns the aligned pose where the
+    registration is reliable (the SP2 pose elsewhere), so the layout branch then warps the
+    secondary view through the better pose. ``results`` keeps, per pair of the last call,
+    the :class:`AlignResult` and its time in milliseconds.
+    """
+
+    def __init__(self, config: Optional[AlignConfig] = None) -> None:
+        self.config = config or AlignConfig()
+        self.results: list = []
+
+    def __call__(self, pose, equi_logits_anchor, equi_logits_secondary):
+        import time
+
+        import torch
+
+        prob_a = torch.sigmoid(equi_logits_anchor[:, 0]).float().cpu().numpy()
+        prob_b = torch.sigmoid(equi_logits_secondary[:, 0]).float().cpu().numpy()
+        init = pose.detach().double().cpu().numpy()
+        out = init.copy()
+        self.results = []
+        for k in range(len(init)):
+            t0 = time.perf_counter()
+            res = align_pose(prob_a[k], prob_b[k], init[k], self.config)
+            self.results.append((res, (time.perf_counter() - t0) * 1e3))
+            if res.reliable:
+                out[k] = res.pose
+        return torch.as_tensor(out, dtype=pose.dtype, device=pose.device)

@@ -266,3 +266,24 @@ def test_linear_attention_stays_finite_in_half_precision():
     out = linear_attention(q.half(), k.half(), v.half())
     assert out.dtype == torch.float16 and torch.isfinite(out).all()
     assert torch.allclose(out.float(), ref, rtol=2e-2, atol=2e-2)
+
+
+def test_pose_refiner_sets_the_pose_the_layout_branch_uses():
+    torch.manual_seed(0)
+    m = PSMNet(PSMNetConfig.tiny()).eval()
+    a, b, p = _inputs(2, 64)
+    fixed = torch.tensor([[0.9, 0.2, -0.4], [0.1, -0.6, 0.2]])
+    seen = {}
+
+    def refiner(pose, equi_a, equi_b):
+        seen["shapes"] = (tuple(pose.shape), tuple(equi_a.shape), tuple(equi_b.shape))
+        return fixed
+
+    with torch.no_grad():
+        plain = m(a, b, p)
+        refined = m(a, b, p, pose_refiner=refiner)
+    assert seen["shapes"] == ((2, 3), tuple(plain["equi_logits_anchor"].shape), tuple(plain["equi_logits_secondary"].shape))
+    assert torch.equal(refined["pose"], fixed)
+    # the secondary is re-rendered through the refiner's pose, so the layout changes with it
+    assert not torch.allclose(refined["topdown_logits"], plain["topdown_logits"])
+    assert torch.equal(refined["equi_logits_anchor"], plain["equi_logits_anchor"])

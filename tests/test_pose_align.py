@@ -127,11 +127,13 @@ class _MaskModel(torch.nn.Module):
         self.logit_a = torch.from_numpy(np.where(mask_a, 8.0, -8.0).astype(np.float32))[None, None]
         self.logit_b = torch.from_numpy(np.where(mask_b, 8.0, -8.0).astype(np.float32))[None, None]
 
-    def forward(self, a, b, guess):
+    def forward(self, a, b, guess, pose_refiner=None):
         out = dict(self.net(a, b, guess))
         out["equi_logits_anchor"] = self.logit_a.expand(len(a), -1, -1, -1)
         out["equi_logits_secondary"] = self.logit_b.expand(len(a), -1, -1, -1)
-        out["pose"] = guess  # an SP2 that changes nothing, like the current default model
+        out["pose"] = guess  # an SP2 that changes nothing
+        if pose_refiner is not None:
+            out["pose"] = pose_refiner(guess, out["equi_logits_anchor"], out["equi_logits_secondary"])
         return out
 
 

@@ -17,7 +17,7 @@ one panorama in, its own visible layout out.
 """
 from __future__ import annotations
 
-from typing import Dict, List, Optional
+from typing import Callable, Dict, List, Optional
 
 import torch
 import torch.nn as nn
@@ -70,8 +70,12 @@ class PSMNet(nn.Module):
         return e2p(feature, grid) if pose is None else cp2(feature, pose, grid)
 
     def forward(
-        self, anchor: torch.Tensor, secondary: Optional[torch.Tensor] = None, pose_guess: Optional[torch.Tensor] = None
+        self, anchor: torch.Tensor, secondary: Optional[torch.Tensor] = None, pose_guess: Optional[torch.Tensor] = None,
+        pose_refiner: Optional[Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]] = None,
     ) -> Dict[str, torch.Tensor]:
+        """``pose_refiner`` (inference only): called as ``pose_refiner(pose, equi_logits_anchor,
+        equi_logits_secondary)`` after SP2, it returns the pose the layout branch uses and the output
+        reports (e.g. :class:`psmnet_core.pose_align.BoundaryPoseRefiner`)."""
         cfg = self.cfg
         self._check("anchor", anchor)
         if cfg.single_view:
@@ -104,6 +108,8 @@ class PSMNet(nn.Module):
         else:
             pose = pose_guess
             log_scale = self.log_scale[None].expand(n, 3)
+        if pose_refiner is not None:
+            pose = pose_refiner(pose.detach(), equi_logits[:n], equi_logits[n:])
         layout_pose = pose.detach() if cfg.detach_refined_pose else pose
 
         td_b = td_b_guess
