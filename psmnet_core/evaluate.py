@@ -472,7 +472,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     res = evaluate(ds, psm, uni, cfg.grid, seed=args.seed, sweep_levels=args.sweep_levels,
                    batch_size=args.batch_size, delta=not args.no_delta)
-    meta = {"data": str(args.data), "kind": kind, "pairs": res["pairs"], "oracle": bool(args.oracle),
+    meta = {"data": str(args.data), "kind": kind, "pairs": res["pairs"], "oracle": bool(args.oracle), "pose_refinement": None if args.oracle else args.pose_refinement,
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "seed": args.seed, "seconds": round(time.time() - t0, 1)}
