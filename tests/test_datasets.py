@@ -99,6 +99,8 @@ def test_each_augmentation_keeps_masks_layouts_and_pose_consistent(synth_record,
     }
     out = ops[name](rec)
     got = geometric_consistency(out)
+    if name in ("swap", "all"):  # the anchor swap exchanges the roles: compare each view with its old self
+        base = {"a": base["b"], "b": base["a"], "joint": base["joint"]}
     for k in ("a", "b", "joint"):
         assert got[k] > min(0.95, base[k] - 0.02), (name, k, got, base)
     assert signed_area(out.joint_layout) > 0 and signed_area(out.layout_secondary) > 0
