@@ -391,11 +391,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     node = None
     code = 0
     try:
+        # built before the node announces it is active, so a Ctrl-C from then on never lands in its constructor
+        executor = SingleThreadedExecutor()
         node = PsmnetNode()
         if node.configure_error:
             code = 1
         else:
-            executor = SingleThreadedExecutor()
             executor.add_node(node)
             executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
