@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import math
-import os
-from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import cv2
@@ -105,19 +103,6 @@ def line_chart(
             cv2.putText(img, label[:22], (w - right - 125, ly), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
         images.append(img)
     return np.concatenate(images, 1) if images else np.full((h, w, 3), 255, np.uint8)
-
-
-def write_png(path: Path | str, image_rgb: np.ndarray) -> None:
-    """Write an RGB image as PNG atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError(f"could not encode PNG for {path}")
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(buf.tobytes())
-    os.replace(tmp, path)
 
 
 def curves_from_log(records: Sequence[Dict], keys: Sequence[str], x_key: str = "step") -> List[Series]:

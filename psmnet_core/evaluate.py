@@ -27,7 +27,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -40,7 +39,9 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from . import metrics
-from .curves import line_chart, write_png
+from .curves import line_chart
+from .atomic_io import atomic_write_text
+from .viz import write_png
 from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
 from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_pose_noise
 from .datasets.common import batch_to_device, polygon_union
@@ -392,19 +393,12 @@ def plot_sweep(res: Mapping[str, Any], path: Path) -> None:
     write_png(path, img)
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_results(res: Mapping[str, Any], out: Path, title: str, meta: Mapping[str, Any]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     full = {"meta": dict(meta), **res}
-    _atomic_write(out / "results.json", json.dumps(full, indent=1, default=float))
+    atomic_write_text(out / "results.json", json.dumps(full, indent=1, default=float))
     md = to_markdown(res, title)
-    _atomic_write(out / "results.md", md + "\n" + "Settings: " + json.dumps(dict(meta)) + "\n")
+    atomic_write_text(out / "results.md", md + "\n" + "Settings: " + json.dumps(dict(meta)) + "\n")
     if any(k in res["sweep"] for k in ("psmnet", "union")):
         plot_sweep(res, out / "noise_sweep.png")
 

@@ -33,8 +33,10 @@ import torch.distributed as dist
 import yaml
 from torch.utils.data import DataLoader
 
-from .checkpoint import save_checkpoint
-from .curves import curves_from_log, line_chart, write_png
+from .checkpoint import load_checkpoint, save_checkpoint
+from .curves import curves_from_log, line_chart
+from .atomic_io import atomic_open, atomic_write_text
+from .viz import write_png
 from .datasets import AugmentConfig, build_dataset, collate_pairs
 from .datasets.augment import sample_pose_noise
 from .datasets.common import batch_to_device
@@ -73,6 +75,9 @@ DEFAULTS: Dict[str, Any] = {
         "checkpoint_every": 200,
         "keep_checkpoints": 3,
         "progress": True,
+        # warm start: weights of this checkpoint (e.g. a shipped model) when there is no resume state;
+        # the optimiser and the data order start afresh, so this is not an exact resume
+        "init_from": None,
     },
 }
 
@@ -194,13 +199,8 @@ def forward(model: torch.nn.Module, batch: Dict[str, Any], single_view: bool) ->
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
+    with atomic_open(path, "wb", fsync=True) as f:
         torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def read_log(path: Path) -> List[Dict[str, Any]]:
@@ -337,8 +337,16 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
         start = int(state["step"])
         if dd.main:
             log.info("resuming from %s at step %d", resume_path, start)
-    elif resume and dd.main:
-        log.info("--resume: no %s yet, starting from step 0", resume_path)
+    else:
+        if resume and dd.main:
+            log.info("--resume: no %s yet, starting from step 0", resume_path)
+        if t["init_from"]:
+            init = load_checkpoint(t["init_from"])
+            if init.config != mcfg.to_dict():
+                raise ValueError(f"train.init_from {t['init_from']}: its model config differs from this config's model section")
+            model.load_state_dict(init.state_dict)
+            if dd.main:
+                log.info("initial weights from %s (%s)", t["init_from"], init.metadata.get("note", "no note"))
 
     net = model
     if dd.world > 1:
@@ -364,9 +372,7 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
         (out_dir / "config.yaml").write_text(yaml.safe_dump(json.loads(json.dumps(cfg)), sort_keys=False))
         if start and log_path.is_file():  # drop lines logged after the state we resume from
             kept = [r for r in read_log(log_path) if int(r.get("step", 0)) <= start]
-            tmp = log_path.with_name(log_path.name + ".tmp")
-            tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
-            os.replace(tmp, log_path)
+            atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in kept))
         elif not start and log_path.is_file():
             log_path.unlink()
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import copy
-import json
 import os
 import socket
 from pathlib import Path
@@ -152,3 +151,20 @@ def test_sigterm_saves_the_state_and_resume_continues(tmp_path):
     assert 2 <= state["step"] < 500 and meta["step"] == state["step"] and meta["finished"] is False
     summary = train.run(tiny_config(out, state["step"] + 1, checkpoint_every=1000), resume=True)
     assert summary["start"] == state["step"] and load_checkpoint(out / "last.pt").metadata["step"] == state["step"] + 1
+
+
+def test_init_from_warm_starts_from_a_checkpoint_and_refuses_another_model(tmp_path):
+    first = tmp_path / "first"
+    train.run(tiny_config(first, 2))
+    warm = tmp_path / "warm"
+    cfg = tiny_config(warm, 1, init_from=str(first / "last.pt"))
+    cfg["train"]["lr"] = 0.0  # no update: the weights must be exactly the initial checkpoint's
+    train.run(cfg)
+    a, b = _weights(first / "last.pt"), _weights(warm / "last.pt")
+    for k in a:
+        if a[k].is_floating_point() and "running" not in k and "num_batches" not in k:
+            assert torch.equal(a[k], b[k]), f"{k} not taken from init_from"
+    other = tiny_config(tmp_path / "other", 1, init_from=str(first / "last.pt"))
+    other["model"] = dict(other["model"], topdown_size=other["model"].get("topdown_size", 64) + 32)
+    with pytest.raises(ValueError, match="init_from"):
+        train.run(other)

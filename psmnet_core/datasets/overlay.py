@@ -19,7 +19,7 @@ from typing import List, Optional
 import cv2
 import numpy as np
 
-from ..curves import write_png
+from ..viz import write_png
 from .zind import index_tours, load_pano_image, pair_geometry, tour_dirs
 
 GREEN, YELLOW, MAGENTA = (40, 230, 40), (255, 220, 0), (255, 40, 255)

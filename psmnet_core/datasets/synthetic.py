@@ -9,13 +9,13 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional
 
 import cv2
 import numpy as np
 
+from ..atomic_io import atomic_write_bytes
 from ..geometry.topdown import TopDownGrid
 from .augment import AugmentConfig
 from .base import PairDataset
@@ -120,10 +120,7 @@ def write_cached_record(path: Path, rec: PairRecord) -> None:
         joint_layout=np.asarray(rec.joint_layout, np.float64),
         scalars=np.array([rec.camera_height, rec.ceiling_height, rec.overlap, rec.covisibility], np.float64),
     )
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(buf.getvalue())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def read_cached_record(path: Path) -> PairRecord:
