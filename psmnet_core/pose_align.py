@@ -282,7 +282,7 @@ def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestG
 
 def _free_at(q: np.ndarray, other: Boundary):
     """Range of points q (other view's frame) and the other view's lowest / highest boundary range there."""
-    phi = np.arctan2(q[..., 1], q[..., 0])
+    phi = pose2d.heading(q)
     col, _ = equirect.angles_to_pixel(phi, np.zeros_like(phi), other.width, other.height)
     c = np.round(col).astype(np.int64) % other.width
     return np.hypot(q[..., 0], q[..., 1]), other.free_lo[c], other.free_hi[c]
