@@ -24,7 +24,7 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 
-from ..geometry import pose2d
+from ..geometry import equirect, pose2d
 from .common import PairRecord
 
 # camera height (m) assumed to convert metric noise when a source has no scale
@@ -95,7 +95,7 @@ def roll_secondary(rec: PairRecord, k: int) -> PairRecord:
     """Roll B's panorama by ``k`` columns (np.roll semantics) and adjust pose and B's layout."""
     out = rec.copy()
     w = rec.secondary_rgb.shape[1]
-    d = 2.0 * math.pi * k / w
+    d = equirect.roll_to_yaw(k, w)
     out.secondary_rgb = np.roll(rec.secondary_rgb, k, axis=1)
     out.layout_secondary = _rotate(rec.layout_secondary, -d)
     out.pose = np.array([rec.pose[0], rec.pose[1], pose2d.wrap_angle(float(rec.pose[2]) + d)])
@@ -109,7 +109,7 @@ def roll_anchor(rec: PairRecord, k: int) -> PairRecord:
     """Roll A's panorama by ``k`` columns and move every A-frame quantity with it."""
     out = rec.copy()
     w = rec.anchor_rgb.shape[1]
-    d = 2.0 * math.pi * k / w
+    d = equirect.roll_to_yaw(k, w)
     out.anchor_rgb = np.roll(rec.anchor_rgb, k, axis=1)
     out.layout_anchor = _rotate(rec.layout_anchor, -d)
     out.joint_layout = _rotate(rec.joint_layout, -d)

@@ -135,6 +135,15 @@ def height_to_elevation(d: Array, z: float | Array) -> Array:
     return _atan2(z + 0.0 * d, d)
 
 
+def roll_to_yaw(columns: float, width: int) -> float:
+    """Yaw (radians, CCW) of a pano frame after ``np.roll(image, columns, axis=1)``, relative to before.
+
+    Rolling right by k columns shows each direction k columns further right, i.e. at an
+    azimuth 2 pi k / W smaller: the new frame is the old one turned by +2 pi k / W.
+    """
+    return 2.0 * math.pi * columns / width
+
+
 def pixel_grid(width: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
     """Column and row index arrays (H, W) of an equirectangular image."""
     jj, ii = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
