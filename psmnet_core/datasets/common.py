@@ -22,6 +22,7 @@ from shapely.geometry import MultiPolygon, Polygon
 
 from ..geometry import equirect
 from ..geometry.topdown import TopDownGrid
+from ..postprocess import signed_area  # noqa: F401 - also part of this module's interface
 
 # metadata keys kept out of default tensor stacking (lists in the collated batch)
 META_KEYS = (
@@ -90,11 +91,6 @@ def as_polygon_array(points: Any, what: str = "polygon") -> np.ndarray:
     if len(arr) > 1 and np.allclose(arr[0], arr[-1]):
         arr = arr[:-1]
     return arr
-
-
-def signed_area(poly: np.ndarray) -> float:
-    x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
 def ccw(poly: np.ndarray) -> np.ndarray:

@@ -11,6 +11,8 @@ from typing import Mapping, Optional
 
 import numpy as np
 
+from . import pose2d
+
 
 def zind_local_to_pano(points: np.ndarray) -> np.ndarray:
     """ZInD local (xz, yz) points (..., 2) to pano-frame (x, y): a swap of the axes."""
@@ -24,8 +26,7 @@ def pano_to_zind_local(points: np.ndarray) -> np.ndarray:
 
 
 def _rccw(theta_rad: float) -> np.ndarray:
-    c, s = math.cos(theta_rad), math.sin(theta_rad)
-    return np.array([[c, -s], [s, c]])
+    return pose2d.rot2(np.float64(theta_rad))
 
 
 def zind_local_to_global(points: np.ndarray, transform: Mapping) -> np.ndarray:
