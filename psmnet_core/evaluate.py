@@ -10,6 +10,10 @@ each panorama's top-down floor probability in its own frame; B's map is warped i
 A's top-down grid through the pose (the same pose PSMNet gets: true or noisy, no
 refinement), the two maps are merged by a per-pixel maximum (the union of the
 thresholded masks) and the union is post-processed once (Mostly Manhattan).
+With the true pose, PSMNet's layout rows keep the pose as given: the paper removes
+pose refinement when the pose is known (``--true-pose-refinement`` changes this);
+the pose table's true-pose row still reports what refinement does to a true pose,
+and the sweep refines at every level, its first included.
 Columns: Overall, Overlap-High (> 0.9), Medium (0.5-0.9), Low (< 0.5); figures:
 2D IoU (%) and delta_1 (psmnet_core.metrics). The noisy pose draws per pair a
 translation of uniform length in [0, 1 m] in a uniform direction and a rotation
@@ -46,8 +50,7 @@ from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
 from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_pose_noise
 from .datasets.common import batch_to_device, polygon_union
 from .geometry import pose2d
-from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS
-from .pose_align import BoundaryPoseRefiner
+from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner
 from .geometry.topdown import TopDownGrid
 from .postprocess import mask_to_polygon
 
@@ -86,7 +89,7 @@ def load_model(path: str, device: str, single_view: Optional[bool] = None) -> to
 
 
 class PSMNetPredictor:
-    """PSMNet as the estimator runs it: ``pose_refinement`` "sp2" or "sp2+align" (psmnet_core.inference)."""
+    """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference)."""
 
     def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT):
         if pose_refinement not in POSE_REFINEMENTS:
@@ -96,7 +99,7 @@ class PSMNetPredictor:
     @torch.no_grad()
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
         b = batch_to_device(batch, self.device)
-        refiner = BoundaryPoseRefiner() if self.pose_refinement == "sp2+align" else None
+        refiner = make_pose_refiner(self.pose_refinement, b["pose_guess"])
         out = self.model(b["anchor"], b["secondary"], b["pose_guess"], pose_refiner=refiner)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
@@ -230,8 +233,12 @@ def evaluate(
     batch_size: int = 4,
     delta: bool = True,
     progress: bool = True,
+    psmnet_true: Optional[Predictor] = None,
 ) -> Dict[str, Any]:
-    """All tables as a JSON-ready dict (see module doc)."""
+    """All tables as a JSON-ready dict (see module doc).
+
+    ``psmnet_true``: PSMNet for the layout rows with the true pose (the paper removes pose refinement
+    there); None uses ``psmnet``. The pose-error row of the true pose always comes from ``psmnet``."""
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0, collate_fn=collate_pairs)
     pairs: List[Dict[str, Any]] = []
     sweep: List[Dict[str, Any]] = []
@@ -256,14 +263,18 @@ def evaluate(
             for row_name, pred_fn, methods in (("psmnet", psmnet, METHODS), ("union", union, METHODS[:1])):
                 if pred_fn is None:
                     continue
-                preds = pred_fn(batch)
+                known = row_name == "psmnet" and cond == "gt" and psmnet_true is not None
+                preds = (psmnet_true if known else pred_fn)(batch)
                 for i, p in enumerate(preds):
                     polys = polygons_of(p, grid, methods)
                     for m, poly in polys.items():
                         s = score(poly, batch, i, with_delta=delta and m == "mostly_manhattan")
                         for k, v in s.items():
                             rows[i][f"{row_name}/{cond}/{m}/{k}"] = v
-                    if row_name == "psmnet":
+                if row_name == "psmnet":
+                    # what refinement does to this guess, also when the layout rows kept the true pose
+                    refined = pred_fn(batch) if known else preds
+                    for i, p in enumerate(refined):
                         h = heights[i] if math.isfinite(heights[i]) else DEFAULT_CAMERA_HEIGHT_M
                         tg, rg = metrics.pose_errors(guesses[i], true[i])
                         tr, rr = metrics.pose_errors(p.pose, true[i])
@@ -423,6 +434,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the noisy poses")
     p.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default=DEFAULT_POSE_REFINEMENT,
                    help=f"PSMNet's pose: sp2 (the network) or sp2+align (then the boundary registration; default {DEFAULT_POSE_REFINEMENT})")
+    p.add_argument("--true-pose-refinement", choices=POSE_REFINEMENTS, default="none",
+                   help="PSMNet's pose in the true-pose rows (default none: the paper removes refinement when the pose is known)")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--title", help="heading of results.md")
     args = p.parse_args(argv)
@@ -437,12 +450,14 @@ def main(argv: Optional[List[str]] = None) -> int:
 
             cfg = PSMNetConfig()
             psm: Predictor = oracle_psmnet
+            psm_true: Optional[Predictor] = None
             uni: Optional[Predictor] = oracle_union
         else:
             ck = args.checkpoint or str(weights / "psmnet_default.pt")
             model = load_model(ck, args.device, single_view=False)
             cfg = model.cfg
             psm = PSMNetPredictor(model, args.device, args.pose_refinement)
+            psm_true = PSMNetPredictor(model, args.device, args.true_pose_refinement)
             sv = args.single_view_checkpoint or str(weights / "single_view_default.pt")
             uni = None
             if sv and Path(sv).is_file() or args.single_view_checkpoint:
@@ -465,8 +480,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f"psmnet-eval: {exc}", file=sys.stderr)
         return 2
     res = evaluate(ds, psm, uni, cfg.grid, seed=args.seed, sweep_levels=args.sweep_levels,
-                   batch_size=args.batch_size, delta=not args.no_delta)
+                   batch_size=args.batch_size, delta=not args.no_delta,
+                   psmnet_true=None if args.true_pose_refinement == args.pose_refinement else psm_true)
     meta = {"data": str(args.data), "kind": kind, "pairs": res["pairs"], "oracle": bool(args.oracle), "pose_refinement": None if args.oracle else args.pose_refinement,
+            "true_pose_refinement": None if args.oracle else args.true_pose_refinement,
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "seed": args.seed, "seconds": round(time.time() - t0, 1)}

@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--method", choices=("mostly_manhattan", "douglas_peucker"), default="mostly_manhattan")
     ap.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default=DEFAULT_POSE_REFINEMENT,
                     help="sp2: the network's pose; sp2+align: then register the predicted floor boundaries "
-                         f"(default {DEFAULT_POSE_REFINEMENT}; docs/pose_align.md)")
+                         f"(default {DEFAULT_POSE_REFINEMENT}; docs/pose_align.md); none: the pose guess is exact")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 

@@ -29,10 +29,22 @@ from .pose_align import BoundaryPoseRefiner
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
 POLYGON_METHODS = ("mostly_manhattan", "douglas_peucker")
+# "none": the pose is known exactly and the layout uses it as given (the paper's ground-truth-pose setting);
 # "sp2": the network's pose; "sp2+align": then register the two predicted floor boundaries
 # (psmnet_core.pose_align), starting from the network's pose, keeping it when the registration is unreliable
-POSE_REFINEMENTS = ("sp2", "sp2+align")
+POSE_REFINEMENTS = ("none", "sp2", "sp2+align")
 DEFAULT_POSE_REFINEMENT = "sp2+align"  # docs/pose_align.md: measured better than "sp2" with the current model
+
+
+def make_pose_refiner(pose_refinement: str, pose_guess: torch.Tensor, align_config: Optional[Any] = None):
+    """The ``pose_refiner`` PSMNet.forward takes for a refinement mode (None for "sp2")."""
+    if pose_refinement not in POSE_REFINEMENTS:
+        raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
+    if pose_refinement == "sp2+align":
+        return BoundaryPoseRefiner(align_config)
+    if pose_refinement == "none":
+        return lambda pose, *_: pose_guess.to(pose.dtype)
+    return None
 
 
 def resolve_device(device: Union[str, torch.device]) -> torch.device:
@@ -118,6 +130,7 @@ class PSMNetEstimator:
     pose_refinement: "sp2" (the network's pose) or "sp2+align" (then the geometric registration of the
                   predicted floor boundaries, psmnet_core.pose_align; its covariance is reported when it is
                   reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
+                  "none" keeps the given pose (for a pose known exactly; the covariance is the network's).
     """
 
     def __init__(
@@ -192,14 +205,14 @@ class PSMNetEstimator:
         b = torch.stack([p.secondary for p in pairs]).to(self.device)
         guess = torch.as_tensor(np.stack([p.pose_units for p in pairs]), dtype=torch.float32, device=self.device)
         # the alignment runs between SP2 and the layout branch, so the layout uses the aligned pose
-        refiner = BoundaryPoseRefiner(self.align_config) if self.pose_refinement == "sp2+align" else None
+        refiner = make_pose_refiner(self.pose_refinement, guess, self.align_config)
         with torch.inference_mode():
             out = self.model(a, b, guess, pose_refiner=refiner)
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
         self._sync()
-        align = refiner.results if refiner is not None else []
+        align = refiner.results if isinstance(refiner, BoundaryPoseRefiner) else []
         model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs)
         results = []
         for k, p in enumerate(pairs):

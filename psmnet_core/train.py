@@ -60,6 +60,8 @@ DEFAULTS: Dict[str, Any] = {
         "lr": 1e-4,
         "lr_schedule": "constant",  # or "cosine" (to lr_min at the last step)
         "lr_min": 1e-6,
+        # cosine only: hold lr until this step, then decay; lets a constant-lr run be continued with a decay
+        "lr_decay_start": 0,
         "warmup_steps": 0,
         "weight_decay": 0.0,
         "grad_clip": 0.0,  # 0: off
@@ -173,8 +175,11 @@ def lr_at(step: int, t: Mapping[str, Any]) -> float:
     if warm and step < warm:
         return base * (step + 1) / warm
     if t["lr_schedule"] == "cosine":
-        total = max(1, int(t["steps"]) - warm)
-        frac = min(1.0, (step - warm) / total)
+        start = max(warm, int(t.get("lr_decay_start", 0)))
+        if step < start:
+            return base
+        total = max(1, int(t["steps"]) - start)
+        frac = min(1.0, (step - start) / total)
         return float(t["lr_min"]) + 0.5 * (base - float(t["lr_min"])) * (1.0 + math.cos(math.pi * frac))
     if t["lr_schedule"] != "constant":
         raise ValueError(f"train.lr_schedule must be 'constant' or 'cosine', got {t['lr_schedule']!r}")

@@ -81,9 +81,10 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "qos_depth": (5, _descriptor("History depth of the input subscriptions", read_only=True, int_range=(1, 100))),
     "manhattan_threshold_deg": (10.0, _descriptor("Angle (deg) within which layout edges snap to the dominant "
                                                   "directions", read_only=True, float_range=(0.0, 45.0))),
-    "pose_refinement": ("", _descriptor("Pose refinement of the estimator: sp2 (the network) or sp2+align (then "
-                                        "geometric alignment of the floor boundaries); empty = the estimator's "
-                                        "default", read_only=True, constraints="'' | sp2 | sp2+align")),
+    "pose_refinement": ("", _descriptor("Pose refinement of the estimator: sp2 (the network), sp2+align (then "
+                                        "geometric alignment of the floor boundaries) or none (the guess is exact); "
+                                        "empty = the estimator's default", read_only=True,
+                                        constraints="'' | none | sp2 | sp2+align")),
     "max_tilt_deg": (5.0, _descriptor("Largest roll/pitch (deg) of a pose guess still treated as planar",
                                       float_range=(0.0, 90.0))),
     "publish_marker": (True, _descriptor("Also publish the layout as a LINE_STRIP marker")),

@@ -96,8 +96,40 @@ def test_eval_runs_end_to_end_with_checkpoints_on_a_synthetic_set(tmp_path):
         v = res["table1"][key]["iou"]["overall"]["mean"]
         assert 0.0 <= v <= 1.0
     assert set(res["pose"]["noisy"]) == {"guess_t_m", "guess_r_deg", "refined_t_m", "refined_r_deg"}
+    # the true-pose layout rows keep the true pose (refinement removed), the pose row still shows refinement
+    assert res["meta"]["true_pose_refinement"] == "none"
+    assert res["pose"]["gt"]["guess_t_m"] == 0.0 and res["pose"]["gt"]["refined_t_m"] > 0.0
+    out2 = tmp_path / "eval_refined"
+    assert evaluate.main(["--checkpoint", str(ck[False]), "--single-view-checkpoint", str(ck[True]), "--data", str(data),
+                          "--out", str(out2), "--sweep-levels", "0", "--threads", "1", "--true-pose-refinement",
+                          "sp2+align"]) == 0
+    res2 = json.loads((out2 / "results.json").read_text())
+    assert res2["meta"]["true_pose_refinement"] == "sp2+align"
+    assert res2["pose"]["gt"] == pytest.approx(res["pose"]["gt"])
     assert len(res["sweep"]["psmnet"]["overall"]) == 2
     # a single-view checkpoint where PSMNet's belongs is refused with a reason
     rc = evaluate.main(["--checkpoint", str(ck[True]), "--single-view-checkpoint", str(ck[True]), "--data", str(data),
                         "--out", str(out)])
     assert rc == 2
+
+
+def test_true_pose_layout_rows_come_from_the_known_pose_predictor(toy_set):
+    """The refining predictor here loses the layout (IoU 0) and moves the pose: the true-pose layout rows
+    must come from the known-pose predictor, the pose rows and the noisy rows from the refining one."""
+    seen = []
+
+    def refining(batch):
+        return [evaluate.Prediction(pose=g.double().numpy() + 0.1, polygon=np.zeros((0, 2))) for g in batch["pose_guess"]]
+
+    def known(batch):
+        seen.append(batch["pose_guess"].clone())
+        return evaluate.oracle_psmnet(batch)
+
+    ds = evaluate.build_dataset({"kind": "cache", "path": str(toy_set)}, 128, TopDownGrid(128, 160.0), augment=None)
+    res = evaluate.evaluate(ds, refining, None, TopDownGrid(128, 160.0), sweep_levels=0, progress=False, psmnet_true=known)
+    assert res["table1"]["psmnet/gt"]["iou"]["overall"]["mean"] == pytest.approx(1.0, abs=1e-6)
+    assert res["table1"]["psmnet/noisy"]["iou"]["overall"]["mean"] == 0.0
+    assert res["pose"]["gt"]["guess_t_m"] == 0.0 and res["pose"]["gt"]["refined_t_m"] > 0.0
+    assert sum(len(s) for s in seen) == 5
+    assert all(torch.equal(s, b["pose_true"].float()) for s, b in zip(seen, evaluate.DataLoader(
+        ds, batch_size=4, collate_fn=evaluate.collate_pairs)))

@@ -149,6 +149,11 @@ def test_estimator_sp2_align_end_to_end(tiny_ckpt):
     sp2 = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").estimate(
         pair.anchor_rgb, pair.secondary_rgb, (0.4, -0.3, 0.3), pair.camera_height)
     assert sp2.refinement is None and "align" not in sp2.timing_ms
+    # "none": the guess is taken as exact, the layout is drawn through it
+    known = PSMNetEstimator(tiny_ckpt, pose_refinement="none").estimate(
+        pair.anchor_rgb, pair.secondary_rgb, (0.4, -0.3, 0.3), pair.camera_height)
+    assert known.pose == pytest.approx([0.4, -0.3, 0.3], abs=1e-6)
+    assert not np.allclose(sp2.pose, known.pose, atol=1e-6)  # the (untrained) SP2 moves the guess
     with pytest.raises(ValueError, match="pose_refinement"):
         PSMNetEstimator(tiny_ckpt, pose_refinement="icp")
 

@@ -168,3 +168,14 @@ def test_init_from_warm_starts_from_a_checkpoint_and_refuses_another_model(tmp_p
     other["model"] = dict(other["model"], topdown_size=other["model"].get("topdown_size", 64) + 32)
     with pytest.raises(ValueError, match="init_from"):
         train.run(other)
+
+
+def test_cosine_can_start_after_a_constant_stretch():
+    t = {"lr": 1e-4, "lr_min": 1e-6, "warmup_steps": 0, "steps": 9000, "lr_schedule": "cosine", "lr_decay_start": 4000}
+    assert train.lr_at(0, t) == train.lr_at(3999, t) == 1e-4
+    assert train.lr_at(4000, t) == pytest.approx(1e-4)
+    assert train.lr_at(6500, t) == pytest.approx(0.5 * (1e-4 + 1e-6))
+    assert train.lr_at(9000, t) == pytest.approx(1e-6)
+    assert train.lr_at(4500, t) > train.lr_at(5000, t) > train.lr_at(8000, t)
+    plain = dict(t, lr_decay_start=0)
+    assert train.lr_at(5000, plain) < 0.5 * (1e-4 + 1e-6)  # past the middle of a decay from step 0

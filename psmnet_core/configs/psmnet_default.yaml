@@ -24,16 +24,18 @@ augment:                       # the paper's pose noise and anchor swap, plus co
   photometric: true
 train:
   out_dir: runs/psmnet_default
-  steps: 100000                # far more than one evening allows: stop any time, --resume continues
+  steps: 9000                  # about 1 s a step on 2 CPU cores; stop any time, --resume continues
   batch_size: 6                # the paper: Adam, lr 1e-4, batch 6
   lr: 1.0e-4
-  lr_schedule: constant
+  lr_schedule: cosine          # constant 1e-4 to step 4000, then cosine down to lr_min at the last step
+  lr_decay_start: 4000
+  lr_min: 1.0e-6
   amp: true                    # CUDA only
   seed: 0
-  threads: 1
+  threads: 2
   workers: 0
   log_every: 10
   val_every: 200
   val_pairs: 64
   checkpoint_every: 200
-  keep_checkpoints: 3
+  keep_checkpoints: 30
