@@ -1,8 +1,8 @@
 # PSMNet, the shipped default model: small CPU-friendly network (128 x 256 panoramas,
 # 128 x 128 top-down view, 160 deg), trained on the project's own synthetic scenes only.
 # Paths are relative to the folder psmnet-train runs in. Pre-render the training pairs first:
-#   python -m psmnet_core.datasets.cache --out runs/cache_128 --pairs 4000 --height 128 --workers 2
-#   python -m psmnet_core.datasets.cache --out runs/val_128 --pairs 64 --seed 1000000 --height 128
+#   python -m psmnet_core.datasets.cache --out runs/cache_128_v2 --pairs 6000 --height 128 --workers 2
+#   python -m psmnet_core.datasets.cache --out runs/val_128_v2 --pairs 64 --seed 1000000 --height 128
 # (or use  train: {kind: synthetic}  to render every sample on the fly, seeds >= 10_000_000)
 model:
   equi_height: 128
@@ -10,8 +10,8 @@ model:
   topdown_fov_deg: 160.0
   single_view: false
 data:
-  train: {kind: cache, path: runs/cache_128}
-  val: {kind: cache, path: runs/val_128}
+  train: {kind: cache, path: runs/cache_128_v2}
+  val: {kind: cache, path: runs/val_128_v2}
 augment:                       # the paper's pose noise and anchor swap, plus consistent image augmentations
   pose_noise: true
   noise_translation_m: 1.0

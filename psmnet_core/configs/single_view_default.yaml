@@ -1,8 +1,8 @@
 # The single-view baseline (one panorama in, its visible layout out), shipped default: small CPU-friendly network (128 x 256 panoramas,
 # 128 x 128 top-down view, 160 deg), trained on the project's own synthetic scenes only.
 # Paths are relative to the folder psmnet-train runs in. Pre-render the training pairs first:
-#   python -m psmnet_core.datasets.cache --out runs/cache_128 --pairs 4000 --height 128 --workers 2
-#   python -m psmnet_core.datasets.cache --out runs/val_128 --pairs 64 --seed 1000000 --height 128
+#   python -m psmnet_core.datasets.cache --out runs/cache_128_v2 --pairs 6000 --height 128 --workers 2
+#   python -m psmnet_core.datasets.cache --out runs/val_128_v2 --pairs 64 --seed 1000000 --height 128
 # (or use  train: {kind: synthetic}  to render every sample on the fly, seeds >= 10_000_000)
 model:
   equi_height: 128
@@ -10,8 +10,8 @@ model:
   topdown_fov_deg: 160.0
   single_view: true
 data:
-  train: {kind: cache, path: runs/cache_128}
-  val: {kind: cache, path: runs/val_128}
+  train: {kind: cache, path: runs/cache_128_v2}
+  val: {kind: cache, path: runs/val_128_v2}
 augment:                       # the paper's pose noise and anchor swap, plus consistent image augmentations
   pose_noise: true
   noise_translation_m: 1.0
@@ -24,16 +24,18 @@ augment:                       # the paper's pose noise and anchor swap, plus co
   photometric: true
 train:
   out_dir: runs/single_view_default
-  steps: 100000                # far more than one evening allows: stop any time, --resume continues
+  steps: 6400                  # stop any time, --resume continues
   batch_size: 6                # the paper: Adam, lr 1e-4, batch 6
   lr: 1.0e-4
-  lr_schedule: constant
+  lr_schedule: cosine          # constant 1e-4 to step 4800, then cosine down to lr_min at the last step
+  lr_decay_start: 4800
+  lr_min: 1.0e-6
   amp: true                    # CUDA only
   seed: 0
-  threads: 1
+  threads: 2
   workers: 0
   log_every: 10
   val_every: 200
   val_pairs: 64
   checkpoint_every: 200
-  keep_checkpoints: 3
+  keep_checkpoints: 30
