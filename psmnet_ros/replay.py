@@ -320,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pictures", type=Path, help="write one PNG per pair into this folder")
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped model)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:N)")
-    p.add_argument("--pose-refinement", help="sp2 or sp2+align (default: the estimator's default)")
+    p.add_argument("--pose-refinement", help="sp2, sp2+align or none (default: the estimator's default)")
     p.add_argument("--camera-height", type=float, help="metres (default: from ground_truth.json, else 1.6)")
     p.add_argument("--slop", type=float, default=0.05, help="synchroniser slop in seconds (default 0.05)")
     p.add_argument("--queue-size", type=int, default=10, help="synchroniser queue size (default 10)")

@@ -24,7 +24,7 @@ augment:                       # the paper's pose noise and anchor swap, plus co
   photometric: true
 train:
   out_dir: runs/psmnet_default
-  steps: 9000                  # about 1 s a step on 2 CPU cores; stop any time, --resume continues
+  steps: 8000                  # about 1 s a step on 2 CPU cores; stop any time, --resume continues
   batch_size: 6                # the paper: Adam, lr 1e-4, batch 6
   lr: 1.0e-4
   lr_schedule: cosine          # constant 1e-4 to step 4000, then cosine down to lr_min at the last step
