@@ -13,7 +13,9 @@ thresholded masks) and the union is post-processed once (Mostly Manhattan).
 With the true pose, PSMNet's layout rows keep the pose as given: the paper removes
 pose refinement when the pose is known (``--true-pose-refinement`` changes this);
 the pose table's true-pose row still reports what refinement does to a true pose,
-and the sweep refines at every level, its first included.
+and the sweep refines at every level, its first included. Where the pose is kept as
+given, PSMNet also runs with B as the anchor and averages the two maps
+(psmnet_core.two_way; ``--two-way`` on / off / auto).
 Columns: Overall, Overlap-High (> 0.9), Medium (0.5-0.9), Low (< 0.5); figures:
 2D IoU (%) and delta_1 (psmnet_core.metrics). The noisy pose draws per pair a
 translation of uniform length in [0, 1 m] in a uniform direction and a rotation
@@ -37,7 +39,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
@@ -50,7 +51,8 @@ from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
 from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_pose_noise
 from .datasets.common import batch_to_device, polygon_union
 from .geometry import pose2d
-from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner
+from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner, two_way_default
+from .two_way import fuse_two_way, reverse_pass_probs, warp_topdown
 from .geometry.topdown import TopDownGrid
 from .postprocess import mask_to_polygon
 
@@ -91,10 +93,13 @@ def load_model(path: str, device: str, single_view: Optional[bool] = None) -> to
 class PSMNetPredictor:
     """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference)."""
 
-    def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT):
+    def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT,
+                 two_way: Optional[bool] = None):
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
         self.model, self.device, self.pose_refinement = model, device, pose_refinement
+        self.two_way = two_way_default(pose_refinement) if two_way is None else bool(two_way)
+        self.grid = model.cfg.grid
 
     @torch.no_grad()
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
@@ -103,16 +108,10 @@ class PSMNetPredictor:
         out = self.model(b["anchor"], b["secondary"], b["pose_guess"], pose_refiner=refiner)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
+        if self.two_way:
+            prob_b = reverse_pass_probs(self.model, b["anchor"], b["secondary"], out["pose"])
+            prob = np.stack([fuse_two_way(prob[i], prob_b[i], pose[i], self.grid) for i in range(len(prob))])
         return [Prediction(pose=pose[i], prob=prob[i]) for i in range(len(prob))]
-
-
-def warp_topdown(prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
-    """B's top-down map resampled into A's top-down grid through the pose of B in A (zero outside B's view)."""
-    pts_a = grid.floor_points()  # (S, S, 2)
-    pts_b = pose2d.apply_inverse(np.asarray(pose, np.float64), pts_a.reshape(-1, 2)).reshape(pts_a.shape)
-    r, c = grid.floor_to_pixel(pts_b)
-    return cv2.remap(prob_b.astype(np.float32), c.astype(np.float32), r.astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
 
 
 class SingleViewUnionPredictor:
@@ -436,6 +435,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                    help=f"PSMNet's pose: sp2 (the network) or sp2+align (then the boundary registration; default {DEFAULT_POSE_REFINEMENT})")
     p.add_argument("--true-pose-refinement", choices=POSE_REFINEMENTS, default="none",
                    help="PSMNet's pose in the true-pose rows (default none: the paper removes refinement when the pose is known)")
+    p.add_argument("--two-way", choices=("auto", "on", "off"), default="auto",
+                   help="PSMNet also run with B as the anchor, maps averaged (psmnet_core.two_way); auto: only "
+                        "where the pose is kept as given (refinement none)")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--title", help="heading of results.md")
     args = p.parse_args(argv)
@@ -456,8 +458,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             ck = args.checkpoint or str(weights / "psmnet_default.pt")
             model = load_model(ck, args.device, single_view=False)
             cfg = model.cfg
-            psm = PSMNetPredictor(model, args.device, args.pose_refinement)
-            psm_true = PSMNetPredictor(model, args.device, args.true_pose_refinement)
+            two_way = {"auto": None, "on": True, "off": False}[args.two_way]
+            psm = PSMNetPredictor(model, args.device, args.pose_refinement, two_way)
+            psm_true = PSMNetPredictor(model, args.device, args.true_pose_refinement, two_way)
             sv = args.single_view_checkpoint or str(weights / "single_view_default.pt")
             uni = None
             if sv and Path(sv).is_file() or args.single_view_checkpoint:
@@ -481,9 +484,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     res = evaluate(ds, psm, uni, cfg.grid, seed=args.seed, sweep_levels=args.sweep_levels,
                    batch_size=args.batch_size, delta=not args.no_delta,
-                   psmnet_true=None if args.true_pose_refinement == args.pose_refinement else psm_true)
+                   psmnet_true=None if args.oracle or (args.true_pose_refinement, psm_true.two_way) == (args.pose_refinement, psm.two_way)
+                   else psm_true)
     meta = {"data": str(args.data), "kind": kind, "pairs": res["pairs"], "oracle": bool(args.oracle), "pose_refinement": None if args.oracle else args.pose_refinement,
             "true_pose_refinement": None if args.oracle else args.true_pose_refinement,
+            "two_way": None if args.oracle else {"noisy": psm.two_way, "true": psm_true.two_way},
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "seed": args.seed, "seconds": round(time.time() - t0, 1)}

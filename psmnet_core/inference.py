@@ -26,6 +26,7 @@ from .checkpoint import Checkpoint, build_model_from_checkpoint, load_checkpoint
 from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
 from .pose_align import BoundaryPoseRefiner
+from .two_way import fuse_two_way, reverse_pass_probs
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
 POLYGON_METHODS = ("mostly_manhattan", "douglas_peucker")
@@ -45,6 +46,11 @@ def make_pose_refiner(pose_refinement: str, pose_guess: torch.Tensor, align_conf
     if pose_refinement == "none":
         return lambda pose, *_: pose_guess.to(pose.dtype)
     return None
+
+
+def two_way_default(pose_refinement: str) -> bool:
+    """Two-way fusion (psmnet_core.two_way) by default only for a pose given as exact."""
+    return pose_refinement == "none"
 
 
 def resolve_device(device: Union[str, torch.device]) -> torch.device:
@@ -131,6 +137,9 @@ class PSMNetEstimator:
                   predicted floor boundaries, psmnet_core.pose_align; its covariance is reported when it is
                   reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
                   "none" keeps the given pose (for a pose known exactly; the covariance is the network's).
+    two_way:      also run the network with the secondary view as the anchor and average the two top-down
+                  maps (psmnet_core.two_way; twice the network time). None: on for pose_refinement "none",
+                  where it measured better, off otherwise.
     """
 
     def __init__(
@@ -144,6 +153,7 @@ class PSMNetEstimator:
         model: Optional[torch.nn.Module] = None,
         pose_refinement: str = DEFAULT_POSE_REFINEMENT,
         align_config: Optional[Any] = None,
+        two_way: Optional[bool] = None,
     ) -> None:
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
@@ -179,6 +189,7 @@ class PSMNetEstimator:
         self.polygon_method = polygon_method
         self.pose_refinement = pose_refinement
         self.align_config = align_config
+        self.two_way = two_way_default(pose_refinement) if two_way is None else bool(two_way)
 
     # ------------------------------------------------------------------------------------------
     def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:
@@ -211,6 +222,9 @@ class PSMNetEstimator:
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
+            if self.two_way:
+                prob_b = reverse_pass_probs(self.model, a, b, out["pose"])
+                prob = np.stack([fuse_two_way(prob[k], prob_b[k], pose[k], self.grid) for k in range(len(prob))])
         self._sync()
         align = refiner.results if isinstance(refiner, BoundaryPoseRefiner) else []
         model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs)

@@ -1,0 +1,50 @@
+"""Top-down maps between the two cameras' grids, and the two-way fusion of PSMNet's output.
+
+``warp_topdown`` resamples B's top-down map into A's grid through the pose of B in A
+(zero outside B's grid); the single-view union baseline and the two-way fusion use it.
+
+Two-way fusion: PSMNet sees the room from the anchor; the part near B is predicted from
+B's features warped far across A's grid. A second pass with B as the anchor (and the
+inverse pose) predicts that part from B's own viewpoint; its map, warped into A's grid,
+is averaged with the first where it is defined. It needs a pose that is already right:
+measured on synthetic validation pairs it adds about 2 points of IoU with the true
+pose and loses a little after refining a noisy one, so the estimator uses it when the
+pose is given as exact (pose_refinement "none"); docs/results.md.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import cv2
+import numpy as np
+import torch
+
+from .geometry import pose2d
+from .geometry.topdown import TopDownGrid
+
+
+def warp_topdown(prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+    """B's top-down map (S, S) resampled into A's top-down grid through the pose of B in A (camera heights);
+    zero where A's cells fall outside B's grid."""
+    pts_a = grid.floor_points()  # (S, S, 2)
+    pts_b = pose2d.apply_inverse(np.asarray(pose, np.float64), pts_a.reshape(-1, 2)).reshape(pts_a.shape)
+    r, c = grid.floor_to_pixel(pts_b)
+    return cv2.remap(np.asarray(prob_b, np.float32), c.astype(np.float32), r.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+
+def fuse_two_way(prob_a: np.ndarray, prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+    """Average A-anchored and B-anchored top-down probabilities in A's grid where B's grid covers a cell."""
+    warped = warp_topdown(prob_b, pose, grid)
+    covered = warp_topdown(np.ones_like(prob_b, dtype=np.float32), pose, grid) > 0.999
+    return np.where(covered, 0.5 * (prob_a + warped), prob_a).astype(np.float32)
+
+
+def reverse_pass_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor,
+                       pose: torch.Tensor) -> np.ndarray:
+    """PSMNet run with B as the anchor through the inverse of ``pose`` (kept as given): (N, S, S) probabilities
+    in B's grid."""
+    inv = pose2d.invert(pose.detach().to(torch.float64)).to(anchor.dtype)
+    keep: Callable = lambda p, *_: inv.to(p.dtype)  # noqa: E731  (no refinement of a pose taken as right)
+    out = model(secondary, anchor, inv, pose_refiner=keep)
+    return torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
