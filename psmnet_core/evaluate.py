@@ -432,7 +432,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--seed", type=int, default=0, help="seed of the noisy poses")
     p.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default=DEFAULT_POSE_REFINEMENT,
-                   help=f"PSMNet's pose: sp2 (the network) or sp2+align (then the boundary registration; default {DEFAULT_POSE_REFINEMENT})")
+                   help=f"PSMNet's pose with the noisy guess: sp2 (the network), sp2+align (then the boundary registration; default {DEFAULT_POSE_REFINEMENT}) or none")
     p.add_argument("--true-pose-refinement", choices=POSE_REFINEMENTS, default="none",
                    help="PSMNet's pose in the true-pose rows (default none: the paper removes refinement when the pose is known)")
     p.add_argument("--two-way", choices=("auto", "on", "off"), default="auto",
