@@ -52,7 +52,7 @@ from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_
 from .datasets.common import batch_to_device, polygon_union
 from .geometry import pose2d
 from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner, two_way_default
-from .two_way import fuse_two_way, reverse_pass_probs, warp_topdown
+from .two_way import two_way_probs, warp_topdown
 from .geometry.topdown import TopDownGrid
 from .postprocess import mask_to_polygon
 
@@ -109,8 +109,7 @@ class PSMNetPredictor:
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
         if self.two_way:
-            prob_b = reverse_pass_probs(self.model, b["anchor"], b["secondary"], out["pose"])
-            prob = np.stack([fuse_two_way(prob[i], prob_b[i], pose[i], self.grid) for i in range(len(prob))])
+            prob = two_way_probs(self.model, b["anchor"], b["secondary"], out["pose"], prob, self.grid)
         return [Prediction(pose=pose[i], prob=prob[i]) for i in range(len(prob))]
 
 

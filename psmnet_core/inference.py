@@ -26,7 +26,7 @@ from .checkpoint import Checkpoint, build_model_from_checkpoint, load_checkpoint
 from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
 from .pose_align import BoundaryPoseRefiner
-from .two_way import fuse_two_way, reverse_pass_probs
+from .two_way import two_way_probs
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
 POLYGON_METHODS = ("mostly_manhattan", "douglas_peucker")
@@ -223,8 +223,7 @@ class PSMNetEstimator:
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
             if self.two_way:
-                prob_b = reverse_pass_probs(self.model, a, b, out["pose"])
-                prob = np.stack([fuse_two_way(prob[k], prob_b[k], pose[k], self.grid) for k in range(len(prob))])
+                prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)
         self._sync()
         align = refiner.results if isinstance(refiner, BoundaryPoseRefiner) else []
         model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs)

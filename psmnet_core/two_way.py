@@ -23,21 +23,30 @@ from .geometry import pose2d
 from .geometry.topdown import TopDownGrid
 
 
-def warp_topdown(prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
-    """B's top-down map (S, S) resampled into A's top-down grid through the pose of B in A (camera heights);
-    zero where A's cells fall outside B's grid."""
+def _b_pixels(pose: np.ndarray, grid: TopDownGrid):
+    """Fractional (row, column) in B's grid of every cell centre of A's grid, through the pose of B in A."""
     pts_a = grid.floor_points()  # (S, S, 2)
     pts_b = pose2d.apply_inverse(np.asarray(pose, np.float64), pts_a.reshape(-1, 2)).reshape(pts_a.shape)
     r, c = grid.floor_to_pixel(pts_b)
-    return cv2.remap(np.asarray(prob_b, np.float32), c.astype(np.float32), r.astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return r.astype(np.float32), c.astype(np.float32)
+
+
+def _remap(prob_b: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    return cv2.remap(np.asarray(prob_b, np.float32), c, r, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=0.0)
+
+
+def warp_topdown(prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+    """B's top-down map (S, S) resampled into A's top-down grid through the pose of B in A (camera heights);
+    zero where A's cells fall outside B's grid."""
+    return _remap(prob_b, *_b_pixels(pose, grid))
 
 
 def fuse_two_way(prob_a: np.ndarray, prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
     """Average A-anchored and B-anchored top-down probabilities in A's grid where B's grid covers a cell."""
-    warped = warp_topdown(prob_b, pose, grid)
-    covered = warp_topdown(np.ones_like(prob_b, dtype=np.float32), pose, grid) > 0.999
-    return np.where(covered, 0.5 * (prob_a + warped), prob_a).astype(np.float32)
+    r, c = _b_pixels(pose, grid)
+    covered = _remap(np.ones_like(prob_b, dtype=np.float32), r, c) > 0.999  # no border zeros in the bilinear mix
+    return np.where(covered, 0.5 * (prob_a + _remap(prob_b, r, c)), prob_a).astype(np.float32)
 
 
 def reverse_pass_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor,
@@ -48,3 +57,11 @@ def reverse_pass_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: 
     keep: Callable = lambda p, *_: inv.to(p.dtype)  # noqa: E731  (no refinement of a pose taken as right)
     out = model(secondary, anchor, inv, pose_refiner=keep)
     return torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
+
+
+def two_way_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose: torch.Tensor,
+                  prob_a: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+    """The first pass's maps ``prob_a`` (N, S, S) fused with a reverse pass through ``pose`` (N, 3)."""
+    prob_b = reverse_pass_probs(model, anchor, secondary, pose)
+    pose_np = pose.detach().double().cpu().numpy()
+    return np.stack([fuse_two_way(prob_a[k], prob_b[k], pose_np[k], grid) for k in range(len(prob_a))])

@@ -27,3 +27,16 @@ def _single_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tmp_path_factory) -> Path:
+    """A randomly initialised tiny PSMNet checkpoint (seed 0)."""
+    from psmnet_core.checkpoint import save_checkpoint
+    from psmnet_core.model import PSMNet, PSMNetConfig
+
+    torch.manual_seed(0)
+    cfg = PSMNetConfig.tiny()
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, cfg.to_dict(), PSMNet(cfg).state_dict(), {"steps": 0, "data": "random init"})
+    return path

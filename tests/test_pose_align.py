@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from psmnet_core.checkpoint import save_checkpoint
 from psmnet_core.geometry import pose2d
 from psmnet_core.inference import PSMNetEstimator
-from psmnet_core.model import PSMNet, PSMNetConfig
+from psmnet_core.model import PSMNet
 from psmnet_core.pose_align import AlignConfig, align_pose, extract_boundary
 from psmnet_core.synth import make_pair
 from psmnet_core.synth.visibility import ray_segment_distances
@@ -109,15 +108,6 @@ def test_bad_inputs_raise():
 
 
 # ---------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = PSMNetConfig.tiny()
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    save_checkpoint(path, cfg.to_dict(), PSMNet(cfg).state_dict(), {"steps": 0, "data": "random init"})
-    return path
-
-
 class _MaskModel(torch.nn.Module):
     """The tiny network with its equirect floor logits replaced by fixed (ground-truth) masks."""
 

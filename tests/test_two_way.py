@@ -5,11 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from psmnet_core.checkpoint import save_checkpoint
 from psmnet_core.geometry import pose2d
 from psmnet_core.geometry.topdown import TopDownGrid
 from psmnet_core.inference import PSMNetEstimator
-from psmnet_core.model import PSMNet, PSMNetConfig
 from psmnet_core.synth import make_pair
 from psmnet_core.two_way import fuse_two_way, reverse_pass_probs, warp_topdown
 
@@ -67,15 +65,6 @@ def test_reverse_pass_swaps_the_views_and_keeps_the_inverse_pose():
     assert probs.shape == (2, 8, 8) and np.allclose(probs, 0.5)
 
 
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = PSMNetConfig.tiny()
-    path = tmp_path_factory.mktemp("ckpt2") / "tiny.pt"
-    save_checkpoint(path, cfg.to_dict(), PSMNet(cfg).state_dict(), {"steps": 0, "data": "random init"})
-    return path
-
-
 def test_estimator_fuses_two_ways_for_a_pose_given_as_exact(tiny_ckpt):
     pair = make_pair(7, width=128)
     args = (pair.anchor_rgb, pair.secondary_rgb, (0.8, -0.4, 0.3), pair.camera_height)
@@ -86,11 +75,9 @@ def test_estimator_fuses_two_ways_for_a_pose_given_as_exact(tiny_ckpt):
     assert two.pose == pytest.approx(one.pose)
     assert not np.allclose(one.topdown_prob, two.topdown_prob, atol=1e-4)
     # by hand: the second pass with B as the anchor, warped into A's grid and averaged
-    est = auto
-    a = torch.stack([est.prepare(*args).anchor])
-    b = torch.stack([est.prepare(*args).secondary])
-    units = torch.as_tensor(est.prepare(*args).pose_units[None], dtype=torch.float32)
+    prep = auto.prepare(*args)
+    units = torch.as_tensor(prep.pose_units[None], dtype=torch.float32)
     with torch.inference_mode():
-        prob_b = reverse_pass_probs(est.model, a, b, units)
-    want = fuse_two_way(one.topdown_prob, prob_b[0], units[0].double().numpy(), est.grid)
+        prob_b = reverse_pass_probs(auto.model, prep.anchor[None], prep.secondary[None], units)
+    want = fuse_two_way(one.topdown_prob, prob_b[0], units[0].double().numpy(), auto.grid)
     assert np.allclose(two.topdown_prob, want, atol=1e-5)
