@@ -80,8 +80,17 @@ DEFAULTS: Dict[str, Any] = {
         # warm start: weights of this checkpoint (e.g. a shipped model) when there is no resume state;
         # the optimiser and the data order start afresh, so this is not an exact resume
         "init_from": None,
+        # the pose PSMNet's layout branch is trained through: "refined" (SP2's output, as in the paper) or
+        # "true" (the true pose, nudged by the small error of the refined pose at inference, so the layout
+        # learns to use B's features the way it gets them after sp2+align or with a known pose)
+        "layout_pose": "refined",
+        "layout_pose_noise_m": 0.1,  # "true" only: std of the nudge per axis, metres
+        "layout_pose_noise_deg": 2.0,  # ... and in yaw, degrees
+        "layout_pose_exact_probability": 0.25,  # ... share of samples with no nudge (a pose known exactly)
     },
 }
+
+LAYOUT_POSES = ("refined", "true")
 
 
 # ---- configuration ---------------------------------------------------------------------------------
@@ -119,6 +128,14 @@ def resolve_config(raw: Mapping[str, Any], where: str = "config") -> Dict[str, A
     if bad:
         raise ValueError(f"{where}: unknown train option(s) {bad}; known: {sorted(DEFAULTS['train'])}")
     cfg = _merge(DEFAULTS, raw)
+    t = cfg["train"]
+    if t["layout_pose"] not in LAYOUT_POSES:
+        raise ValueError(f"{where}: train.layout_pose must be one of {LAYOUT_POSES}, got {t['layout_pose']!r}")
+    for k in ("layout_pose_noise_m", "layout_pose_noise_deg", "layout_pose_exact_probability"):
+        v = t[k]
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or (
+                k.endswith("probability") and v > 1):
+            raise ValueError(f"{where}: train.{k} must be a number >= 0{' and <= 1' if k.endswith('probability') else ''}, got {v!r}")
     PSMNetConfig.from_dict(dict(cfg["model"]))  # validates early, with the model's own message
     AugmentConfig.from_dict(cfg["augment"])
     return cfg
@@ -197,10 +214,33 @@ def loss_batch(batch: Dict[str, Any], single_view: bool) -> Dict[str, Any]:
     return batch
 
 
-def forward(model: torch.nn.Module, batch: Dict[str, Any], single_view: bool) -> Dict[str, torch.Tensor]:
+def forward(model: torch.nn.Module, batch: Dict[str, Any], single_view: bool,
+            layout_pose: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
     if single_view:
         return model(batch["anchor"])
-    return model(batch["anchor"], batch["secondary"], batch["pose_guess"])
+    if layout_pose is None:
+        return model(batch["anchor"], batch["secondary"], batch["pose_guess"])
+    return model(batch["anchor"], batch["secondary"], batch["pose_guess"], layout_pose=layout_pose)
+
+
+def _units_per_metre(camera_heights: Any, device: torch.device) -> torch.Tensor:
+    """1 / camera height per sample (the default height where a sample has none)."""
+    hs = [float(c) for c in camera_heights]
+    return torch.tensor([1.0 / c if math.isfinite(c) and c > 0 else units_per_metre_default() for c in hs],
+                        dtype=torch.float32, device=device)
+
+
+def nudged_true_pose(batch: Dict[str, Any], t: Mapping[str, Any]) -> torch.Tensor:
+    """``train.layout_pose: true``: the true pose plus Gaussian noise of ``layout_pose_noise_m`` / ``_deg`` per
+    axis, none for a share ``layout_pose_exact_probability`` of the samples. Drawn from torch's global
+    generator, which the loop seeds per step and rank, so a resumed run draws the same."""
+    true = batch["pose_true"].float()
+    n, device = true.shape[0], true.device
+    sd = torch.tensor([float(t["layout_pose_noise_m"])] * 2 + [math.radians(float(t["layout_pose_noise_deg"]))])
+    noise = torch.randn(n, 3) * sd
+    noise[:, :2] *= _units_per_metre(batch["camera_height"], torch.device("cpu"))[:, None]
+    noise[torch.rand(n) < float(t["layout_pose_exact_probability"])] = 0.0
+    return pose2d.add_delta(true, noise.to(device))
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
@@ -251,8 +291,9 @@ def units_per_metre_default() -> float:
 
 @torch.no_grad()
 def validate(model: torch.nn.Module, loader: DataLoader, mcfg: PSMNetConfig, aug: AugmentConfig, seed: int,
-             device: torch.device) -> Dict[str, float]:
-    """Mean loss, mean top-down mask IoU (threshold 0.5) and median pose errors before/after refinement."""
+             device: torch.device, layout_pose: str = "refined") -> Dict[str, float]:
+    """Mean loss, mean top-down mask IoU (threshold 0.5) and median pose errors before/after refinement.
+    ``layout_pose`` "true": the layout goes through the exact true pose (training nudges it)."""
     was_training = model.training
     model.eval()
     ious, losses, tg, tr, rg, rr = [], [], [], [], [], []
@@ -263,7 +304,7 @@ def validate(model: torch.nn.Module, loader: DataLoader, mcfg: PSMNetConfig, aug
                    for i in range(n)]
         batch["pose_guess"] = torch.as_tensor(np.stack(guesses), dtype=torch.float32)
         b = batch_to_device(batch, device)
-        out = forward(model, b, mcfg.single_view)
+        out = forward(model, b, mcfg.single_view, b["pose_true"].float() if layout_pose == "true" else None)
         b = loss_batch(b, mcfg.single_view)
         losses.append(float(psmnet_loss(out, b, mcfg)["total"]))
         pred = out["topdown_logits"].float() > 0
@@ -435,7 +476,8 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
             sync_ctx = net.no_sync() if (dd.world > 1 and m < micro - 1) else contextlib.nullcontext()
             with sync_ctx:
                 with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
-                    out = forward(net, batch, mcfg.single_view)
+                    lp = nudged_true_pose(batch, t) if t["layout_pose"] == "true" and not mcfg.single_view else None
+                    out = forward(net, batch, mcfg.single_view, lp)
                     losses = psmnet_loss({k: v.float() for k, v in out.items()}, loss_batch(batch, mcfg.single_view), mcfg)
                 scaler.scale(losses["total"] / micro).backward()
             for k, v in losses.items():
@@ -460,7 +502,7 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
             with open(log_path, "a") as f:
                 f.write(json.dumps(rec) + "\n")
         if val_loader is not None and (done % int(t["val_every"]) == 0 or done == steps):
-            last_val = validate(model, val_loader, mcfg, aug, seed + 1, device)
+            last_val = validate(model, val_loader, mcfg, aug, seed + 1, device, t["layout_pose"])
             with open(log_path, "a") as f:
                 f.write(json.dumps({"kind": "val", "step": done, **last_val}) + "\n")
             if bar is not None:

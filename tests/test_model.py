@@ -287,3 +287,20 @@ def test_pose_refiner_sets_the_pose_the_layout_branch_uses():
     # the secondary is re-rendered through the refiner's pose, so the layout changes with it
     assert not torch.allclose(refined["topdown_logits"], plain["topdown_logits"])
     assert torch.equal(refined["equi_logits_anchor"], plain["equi_logits_anchor"])
+
+
+def test_layout_pose_steers_only_the_layout_and_keeps_sp2_pose_for_the_loss():
+    torch.manual_seed(0)
+    m = PSMNet(PSMNetConfig.tiny()).eval()
+    a, b, p = _inputs(2, 64)
+    fixed = torch.tensor([[0.9, 0.2, -0.4], [0.1, -0.6, 0.2]])
+    with torch.no_grad():
+        plain = m(a, b, p)
+        via_refiner = m(a, b, p, pose_refiner=lambda *_: fixed)
+        via_layout = m(a, b, p, layout_pose=fixed)
+    # the layout is the one the refiner's pose gives, the reported pose stays SP2's
+    assert torch.allclose(via_layout["topdown_logits"], via_refiner["topdown_logits"], atol=1e-6)
+    assert torch.equal(via_layout["pose"], plain["pose"])
+    assert not torch.allclose(via_layout["topdown_logits"], plain["topdown_logits"])
+    with pytest.raises(ValueError, match="layout_pose"):
+        m(a, b, p, layout_pose=fixed[:1])

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import math
 import os
 import socket
 from pathlib import Path
@@ -38,13 +39,14 @@ def _losses(out: Path) -> list:
     return [r["total"] for r in train.read_log(out / "log.jsonl") if r["kind"] == "train"]
 
 
-def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("layout_pose", ["refined", "true"])
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path, layout_pose):
     full = tmp_path / "full"
-    train.run(tiny_config(full, 4))
+    train.run(tiny_config(full, 4, layout_pose=layout_pose))
     part = tmp_path / "part"
-    train.run(tiny_config(part, 2))  # "interrupted" after the checkpoint at step 2
+    train.run(tiny_config(part, 2, layout_pose=layout_pose))  # "interrupted" after the checkpoint at step 2
     assert load_checkpoint(part / "last.pt").metadata["step"] == 2
-    summary = train.run(tiny_config(part, 4), resume=True)
+    summary = train.run(tiny_config(part, 4, layout_pose=layout_pose), resume=True)
     assert summary["start"] == 2
     a, b = _weights(full / "last.pt"), _weights(part / "last.pt")
     assert a.keys() == b.keys()
@@ -82,6 +84,10 @@ def test_checkpoints_logs_and_plot_are_written(tmp_path):
 def test_bad_config_is_refused_with_the_key(tmp_path):
     with pytest.raises(ValueError, match="batchsize"):
         train.resolve_config({"train": {"batchsize": 3}})
+    with pytest.raises(ValueError, match="layout_pose must be one of"):
+        train.resolve_config({"train": {"layout_pose": "guess"}})
+    with pytest.raises(ValueError, match="layout_pose_exact_probability"):
+        train.resolve_config({"train": {"layout_pose_exact_probability": 1.5}})
     cfg = tmp_path / "c.yaml"
     cfg.write_text("train: [1, 2\n")
     assert train.main(["--config", str(cfg)]) == 2
@@ -179,3 +185,30 @@ def test_cosine_can_start_after_a_constant_stretch():
     assert train.lr_at(4500, t) > train.lr_at(5000, t) > train.lr_at(8000, t)
     plain = dict(t, lr_decay_start=0)
     assert train.lr_at(5000, plain) < 0.5 * (1e-4 + 1e-6)  # past the middle of a decay from step 0
+
+
+def test_nudged_true_pose_has_the_configured_spread_in_metres_and_exact_share():
+    n = 4000
+    true = torch.tensor([[0.5, -0.2, 3.0]]).repeat(n, 1)  # yaw near +pi: the nudge must wrap
+    batch = {"pose_true": true, "camera_height": [2.0] * (n // 2) + [float("nan")] * (n // 2)}
+    t = dict(train.DEFAULTS["train"], layout_pose="true", layout_pose_noise_m=0.1, layout_pose_noise_deg=2.0,
+             layout_pose_exact_probability=0.25)
+    torch.manual_seed(3)
+    got = train.nudged_true_pose(batch, t)
+    torch.manual_seed(3)
+    assert torch.equal(got, train.nudged_true_pose(batch, t))  # the per-step seed fixes the draw (exact resume)
+    d = got - true
+    d[:, 2] = torch.remainder(d[:, 2] + math.pi, 2 * math.pi) - math.pi
+    assert bool((got[:, 2] <= math.pi).all())
+    exact = (d.abs().sum(1) == 0)
+    assert 0.2 < float(exact.float().mean()) < 0.3
+    moved = ~exact
+    first = moved.clone()
+    first[n // 2:] = False
+    # 0.1 m at a 2 m camera height is 0.05 camera heights; the second half uses the default height
+    assert float(d[first, 0].std()) == pytest.approx(0.05, rel=0.1)
+    second = moved.clone()
+    second[: n // 2] = False
+    from psmnet_core.train import units_per_metre_default
+    assert float(d[second, 1].std()) == pytest.approx(0.1 * units_per_metre_default(), rel=0.1)
+    assert math.degrees(float(d[moved, 2].std())) == pytest.approx(2.0, rel=0.1)

@@ -72,10 +72,13 @@ class PSMNet(nn.Module):
     def forward(
         self, anchor: torch.Tensor, secondary: Optional[torch.Tensor] = None, pose_guess: Optional[torch.Tensor] = None,
         pose_refiner: Optional[Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]] = None,
+        layout_pose: Optional[torch.Tensor] = None,
     ) -> Dict[str, torch.Tensor]:
         """``pose_refiner`` (inference only): called as ``pose_refiner(pose, equi_logits_anchor,
         equi_logits_secondary)`` after SP2, it returns the pose the layout branch uses and the output
-        reports (e.g. :class:`psmnet_core.pose_align.BoundaryPoseRefiner`)."""
+        reports (e.g. :class:`psmnet_core.pose_align.BoundaryPoseRefiner`).
+        ``layout_pose`` (N, 3) (training, ``train.layout_pose``): the pose the layout branch uses in place
+        of the refined one, always detached; the output's ``pose`` stays SP2's, so the pose loss is unchanged."""
         cfg = self.cfg
         self._check("anchor", anchor)
         if cfg.single_view:
@@ -110,7 +113,12 @@ class PSMNet(nn.Module):
             log_scale = self.log_scale[None].expand(n, 3)
         if pose_refiner is not None:
             pose = pose_refiner(pose.detach(), equi_logits[:n], equi_logits[n:])
-        layout_pose = pose.detach() if cfg.detach_refined_pose else pose
+        if layout_pose is not None:
+            if layout_pose.shape != (n, 3):
+                raise ValueError(f"layout_pose must have shape ({n}, 3), got {tuple(layout_pose.shape)}")
+            layout_pose = layout_pose.detach().to(anchor.dtype)
+        else:
+            layout_pose = pose.detach() if cfg.detach_refined_pose else pose
 
         td_b = td_b_guess
         if cfg.use_cp2 and self.pose_head is not None:
