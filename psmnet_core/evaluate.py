@@ -14,8 +14,8 @@ With the true pose, PSMNet's layout rows keep the pose as given: the paper remov
 pose refinement when the pose is known (``--true-pose-refinement`` changes this);
 the pose table's true-pose row still reports what refinement does to a true pose,
 and the sweep refines at every level, its first included. Where the pose is kept as
-given, PSMNet also runs with B as the anchor and averages the two maps
-(psmnet_core.two_way; ``--two-way`` on / off / auto).
+given, ``--two-way on`` also runs PSMNet with B as the anchor and averages the two maps
+(psmnet_core.two_way; auto, the default, follows the estimator: off).
 Columns: Overall, Overlap-High (> 0.9), Medium (0.5-0.9), Low (< 0.5); figures:
 2D IoU (%) and delta_1 (psmnet_core.metrics). The noisy pose draws per pair a
 translation of uniform length in [0, 1 m] in a uniform direction and a rotation
@@ -435,8 +435,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--true-pose-refinement", choices=POSE_REFINEMENTS, default="none",
                    help="PSMNet's pose in the true-pose rows (default none: the paper removes refinement when the pose is known)")
     p.add_argument("--two-way", choices=("auto", "on", "off"), default="auto",
-                   help="PSMNet also run with B as the anchor, maps averaged (psmnet_core.two_way); auto: only "
-                        "where the pose is kept as given (refinement none)")
+                   help="PSMNet also run with B as the anchor, maps averaged (psmnet_core.two_way); auto: the "
+                        "estimator's default (off)")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--title", help="heading of results.md")
     args = p.parse_args(argv)

@@ -49,8 +49,10 @@ def make_pose_refiner(pose_refinement: str, pose_guess: torch.Tensor, align_conf
 
 
 def two_way_default(pose_refinement: str) -> bool:
-    """Two-way fusion (psmnet_core.two_way) by default only for a pose given as exact."""
-    return pose_refinement == "none"
+    """Two-way fusion (psmnet_core.two_way) is off by default for every refinement mode: with the shipped
+    model (its layout trained through the true pose) it lost 0.5 points of IoU on validation pairs with the
+    true pose (docs/results.md); ``two_way=True`` turns it on."""
+    return False
 
 
 def resolve_device(device: Union[str, torch.device]) -> torch.device:
@@ -138,8 +140,8 @@ class PSMNetEstimator:
                   reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
                   "none" keeps the given pose (for a pose known exactly; the covariance is the network's).
     two_way:      also run the network with the secondary view as the anchor and average the two top-down
-                  maps (psmnet_core.two_way; twice the network time). None: on for pose_refinement "none",
-                  where it measured better, off otherwise.
+                  maps (psmnet_core.two_way; twice the network time). None: off (two_way_default; it did
+                  not help the shipped model on validation).
     """
 
     def __init__(

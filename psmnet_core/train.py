@@ -81,16 +81,16 @@ DEFAULTS: Dict[str, Any] = {
         # the optimiser and the data order start afresh, so this is not an exact resume
         "init_from": None,
         # the pose PSMNet's layout branch is trained through: "refined" (SP2's output, as in the paper) or
-        # "true" (the true pose, nudged by the small error of the refined pose at inference, so the layout
+        # "ground_truth" (the true pose, nudged by the small error of the refined pose at inference, so the layout
         # learns to use B's features the way it gets them after sp2+align or with a known pose)
         "layout_pose": "refined",
-        "layout_pose_noise_m": 0.1,  # "true" only: std of the nudge per axis, metres
+        "layout_pose_noise_m": 0.1,  # "ground_truth" only: std of the nudge per axis, metres
         "layout_pose_noise_deg": 2.0,  # ... and in yaw, degrees
         "layout_pose_exact_probability": 0.25,  # ... share of samples with no nudge (a pose known exactly)
     },
 }
 
-LAYOUT_POSES = ("refined", "true")
+LAYOUT_POSES = ("refined", "ground_truth")  # a plain `true` would read as a YAML boolean
 
 
 # ---- configuration ---------------------------------------------------------------------------------
@@ -231,7 +231,7 @@ def _units_per_metre(camera_heights: Any, device: torch.device) -> torch.Tensor:
 
 
 def nudged_true_pose(batch: Dict[str, Any], t: Mapping[str, Any]) -> torch.Tensor:
-    """``train.layout_pose: true``: the true pose plus Gaussian noise of ``layout_pose_noise_m`` / ``_deg`` per
+    """``train.layout_pose: ground_truth``: the true pose plus Gaussian noise of ``layout_pose_noise_m`` / ``_deg`` per
     axis, none for a share ``layout_pose_exact_probability`` of the samples. Drawn from torch's global
     generator, which the loop seeds per step and rank, so a resumed run draws the same."""
     true = batch["pose_true"].float()
@@ -293,7 +293,7 @@ def units_per_metre_default() -> float:
 def validate(model: torch.nn.Module, loader: DataLoader, mcfg: PSMNetConfig, aug: AugmentConfig, seed: int,
              device: torch.device, layout_pose: str = "refined") -> Dict[str, float]:
     """Mean loss, mean top-down mask IoU (threshold 0.5) and median pose errors before/after refinement.
-    ``layout_pose`` "true": the layout goes through the exact true pose (training nudges it)."""
+    ``layout_pose`` "ground_truth": the layout goes through the exact true pose (training nudges it)."""
     was_training = model.training
     model.eval()
     ious, losses, tg, tr, rg, rr = [], [], [], [], [], []
@@ -304,7 +304,7 @@ def validate(model: torch.nn.Module, loader: DataLoader, mcfg: PSMNetConfig, aug
                    for i in range(n)]
         batch["pose_guess"] = torch.as_tensor(np.stack(guesses), dtype=torch.float32)
         b = batch_to_device(batch, device)
-        out = forward(model, b, mcfg.single_view, b["pose_true"].float() if layout_pose == "true" else None)
+        out = forward(model, b, mcfg.single_view, b["pose_true"].float() if layout_pose == "ground_truth" else None)
         b = loss_batch(b, mcfg.single_view)
         losses.append(float(psmnet_loss(out, b, mcfg)["total"]))
         pred = out["topdown_logits"].float() > 0
@@ -476,7 +476,7 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
             sync_ctx = net.no_sync() if (dd.world > 1 and m < micro - 1) else contextlib.nullcontext()
             with sync_ctx:
                 with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
-                    lp = nudged_true_pose(batch, t) if t["layout_pose"] == "true" and not mcfg.single_view else None
+                    lp = nudged_true_pose(batch, t) if t["layout_pose"] == "ground_truth" and not mcfg.single_view else None
                     out = forward(net, batch, mcfg.single_view, lp)
                     losses = psmnet_loss({k: v.float() for k, v in out.items()}, loss_batch(batch, mcfg.single_view), mcfg)
                 scaler.scale(losses["total"] / micro).backward()

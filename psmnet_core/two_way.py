@@ -6,10 +6,12 @@
 Two-way fusion: PSMNet sees the room from the anchor; the part near B is predicted from
 B's features warped far across A's grid. A second pass with B as the anchor (and the
 inverse pose) predicts that part from B's own viewpoint; its map, warped into A's grid,
-is averaged with the first where it is defined. It needs a pose that is already right:
-measured on synthetic validation pairs it adds about 2 points of IoU with the true
-pose and loses a little after refining a noisy one, so the estimator uses it when the
-pose is given as exact (pose_refinement "none"); docs/results.md.
+is averaged with the first where it is defined. It needs a pose that is already right.
+It helped a model whose layout branch was trained through SP2's rough pose (about 2
+points of IoU with the true pose on synthetic validation pairs); the shipped model's
+layout is trained through the true pose and uses B's features well on its own, and
+there the fusion lost 0.5 points, so it is off by default (``two_way=True``);
+docs/results.md.
 """
 from __future__ import annotations
 

@@ -39,7 +39,7 @@ def _losses(out: Path) -> list:
     return [r["total"] for r in train.read_log(out / "log.jsonl") if r["kind"] == "train"]
 
 
-@pytest.mark.parametrize("layout_pose", ["refined", "true"])
+@pytest.mark.parametrize("layout_pose", ["refined", "ground_truth"])
 def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path, layout_pose):
     full = tmp_path / "full"
     train.run(tiny_config(full, 4, layout_pose=layout_pose))
@@ -191,7 +191,7 @@ def test_nudged_true_pose_has_the_configured_spread_in_metres_and_exact_share():
     n = 4000
     true = torch.tensor([[0.5, -0.2, 3.0]]).repeat(n, 1)  # yaw near +pi: the nudge must wrap
     batch = {"pose_true": true, "camera_height": [2.0] * (n // 2) + [float("nan")] * (n // 2)}
-    t = dict(train.DEFAULTS["train"], layout_pose="true", layout_pose_noise_m=0.1, layout_pose_noise_deg=2.0,
+    t = dict(train.DEFAULTS["train"], layout_pose="ground_truth", layout_pose_noise_m=0.1, layout_pose_noise_deg=2.0,
              layout_pose_exact_probability=0.25)
     torch.manual_seed(3)
     got = train.nudged_true_pose(batch, t)

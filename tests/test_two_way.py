@@ -65,12 +65,12 @@ def test_reverse_pass_swaps_the_views_and_keeps_the_inverse_pose():
     assert probs.shape == (2, 8, 8) and np.allclose(probs, 0.5)
 
 
-def test_estimator_fuses_two_ways_for_a_pose_given_as_exact(tiny_ckpt):
+def test_estimator_fuses_two_ways_when_asked(tiny_ckpt):
     pair = make_pair(7, width=128)
     args = (pair.anchor_rgb, pair.secondary_rgb, (0.8, -0.4, 0.3), pair.camera_height)
-    auto = PSMNetEstimator(tiny_ckpt, pose_refinement="none")
-    assert auto.two_way and not PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").two_way
-    one = PSMNetEstimator(tiny_ckpt, pose_refinement="none", two_way=False).estimate(*args)
+    auto = PSMNetEstimator(tiny_ckpt, pose_refinement="none", two_way=True)
+    assert not any(PSMNetEstimator(tiny_ckpt, pose_refinement=m).two_way for m in ("none", "sp2"))  # off by default
+    one = PSMNetEstimator(tiny_ckpt, pose_refinement="none").estimate(*args)
     two = auto.estimate(*args)
     assert two.pose == pytest.approx(one.pose)
     assert not np.allclose(one.topdown_prob, two.topdown_prob, atol=1e-4)
