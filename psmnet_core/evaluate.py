@@ -15,7 +15,7 @@ pose refinement when the pose is known (``--true-pose-refinement`` changes this)
 the pose table's true-pose row still reports what refinement does to a true pose,
 and the sweep refines at every level, its first included. Where the pose is kept as
 given, ``--two-way on`` also runs PSMNet with B as the anchor and averages the two maps
-(psmnet_core.two_way; auto, the default, follows the estimator: off).
+(psmnet_core.two_way; off by default, as in the estimator).
 Columns: Overall, Overlap-High (> 0.9), Medium (0.5-0.9), Low (< 0.5); figures:
 2D IoU (%) and delta_1 (psmnet_core.metrics). The noisy pose draws per pair a
 translation of uniform length in [0, 1 m] in a uniform direction and a rotation
@@ -48,10 +48,10 @@ from .curves import line_chart
 from .atomic_io import atomic_write_text
 from .viz import write_png
 from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
-from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_pose_noise
+from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_pose_noise, units_per_metre_at
 from .datasets.common import batch_to_device, polygon_union
 from .geometry import pose2d
-from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner, two_way_default
+from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner
 from .two_way import two_way_probs, warp_topdown
 from .geometry.topdown import TopDownGrid
 from .postprocess import mask_to_polygon
@@ -94,11 +94,11 @@ class PSMNetPredictor:
     """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference)."""
 
     def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT,
-                 two_way: Optional[bool] = None):
+                 two_way: bool = False):
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
         self.model, self.device, self.pose_refinement = model, device, pose_refinement
-        self.two_way = two_way_default(pose_refinement) if two_way is None else bool(two_way)
+        self.two_way = bool(two_way)
         self.grid = model.cfg.grid
 
     @torch.no_grad()
@@ -158,22 +158,18 @@ def oracle_union(batch: Dict[str, Any]) -> List[Prediction]:
 # ---- noise -----------------------------------------------------------------------------------------
 
 
-def _units(camera_height: float) -> float:
-    return 1.0 / (camera_height if math.isfinite(camera_height) and camera_height > 0 else DEFAULT_CAMERA_HEIGHT_M)
-
-
 def noisy_guess(pose_true: np.ndarray, camera_height: float, index: int, seed: int,
                 max_t_m: float = 1.0, max_r_deg: float = 40.0) -> np.ndarray:
     rng = np.random.default_rng([seed, index, 5])
     n = sample_pose_noise(rng, max_t_m, math.radians(max_r_deg))
-    s = _units(camera_height)
+    s = units_per_metre_at(camera_height)
     return pose2d.add_delta(pose_true, n * np.array([s, s, 1.0]))
 
 
 def sweep_guess(pose_true: np.ndarray, camera_height: float, index: int, seed: int, level: int) -> np.ndarray:
     rng = np.random.default_rng([seed, index, 11])
     n = fixed_pose_noise(rng, 0.1 * level, math.radians(4.0 * level))
-    s = _units(camera_height)
+    s = units_per_metre_at(camera_height)
     return pose2d.add_delta(pose_true, n * np.array([s, s, 1.0]))
 
 
@@ -434,9 +430,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                    help=f"PSMNet's pose with the noisy guess: sp2 (the network), sp2+align (then the boundary registration; default {DEFAULT_POSE_REFINEMENT}) or none")
     p.add_argument("--true-pose-refinement", choices=POSE_REFINEMENTS, default="none",
                    help="PSMNet's pose in the true-pose rows (default none: the paper removes refinement when the pose is known)")
-    p.add_argument("--two-way", choices=("auto", "on", "off"), default="auto",
-                   help="PSMNet also run with B as the anchor, maps averaged (psmnet_core.two_way); auto: the "
-                        "estimator's default (off)")
+    p.add_argument("--two-way", choices=("on", "off"), default="off",
+                   help="PSMNet also run with B as the anchor, maps averaged (psmnet_core.two_way; default off, "
+                        "as in the estimator)")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--title", help="heading of results.md")
     args = p.parse_args(argv)
@@ -457,7 +453,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             ck = args.checkpoint or str(weights / "psmnet_default.pt")
             model = load_model(ck, args.device, single_view=False)
             cfg = model.cfg
-            two_way = {"auto": None, "on": True, "off": False}[args.two_way]
+            two_way = args.two_way == "on"
             psm = PSMNetPredictor(model, args.device, args.pose_refinement, two_way)
             psm_true = PSMNetPredictor(model, args.device, args.true_pose_refinement, two_way)
             sv = args.single_view_checkpoint or str(weights / "single_view_default.pt")
@@ -483,11 +479,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     res = evaluate(ds, psm, uni, cfg.grid, seed=args.seed, sweep_levels=args.sweep_levels,
                    batch_size=args.batch_size, delta=not args.no_delta,
-                   psmnet_true=None if args.oracle or (args.true_pose_refinement, psm_true.two_way) == (args.pose_refinement, psm.two_way)
-                   else psm_true)
+                   psmnet_true=None if args.oracle or args.true_pose_refinement == args.pose_refinement else psm_true)
     meta = {"data": str(args.data), "kind": kind, "pairs": res["pairs"], "oracle": bool(args.oracle), "pose_refinement": None if args.oracle else args.pose_refinement,
             "true_pose_refinement": None if args.oracle else args.true_pose_refinement,
-            "two_way": None if args.oracle else {"noisy": psm.two_way, "true": psm_true.two_way},
+            "two_way": None if args.oracle else psm.two_way,
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "seed": args.seed, "seconds": round(time.time() - t0, 1)}

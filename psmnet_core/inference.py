@@ -48,13 +48,6 @@ def make_pose_refiner(pose_refinement: str, pose_guess: torch.Tensor, align_conf
     return None
 
 
-def two_way_default(pose_refinement: str) -> bool:
-    """Two-way fusion (psmnet_core.two_way) is off by default for every refinement mode: with the shipped
-    model (its layout trained through the true pose) it lost 0.5 points of IoU on validation pairs with the
-    true pose (docs/results.md); ``two_way=True`` turns it on."""
-    return False
-
-
 def resolve_device(device: Union[str, torch.device]) -> torch.device:
     """``cpu``, ``cuda`` or ``cuda:N``; CUDA falls back to the CPU with a warning when unavailable."""
     try:
@@ -140,8 +133,8 @@ class PSMNetEstimator:
                   reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
                   "none" keeps the given pose (for a pose known exactly; the covariance is the network's).
     two_way:      also run the network with the secondary view as the anchor and average the two top-down
-                  maps (psmnet_core.two_way; twice the network time). None: off (two_way_default; it did
-                  not help the shipped model on validation).
+                  maps (psmnet_core.two_way; twice the network time). Off by default: with the shipped
+                  model it lost 0.5 points of IoU on validation pairs with the true pose (docs/results.md).
     """
 
     def __init__(
@@ -155,7 +148,7 @@ class PSMNetEstimator:
         model: Optional[torch.nn.Module] = None,
         pose_refinement: str = DEFAULT_POSE_REFINEMENT,
         align_config: Optional[Any] = None,
-        two_way: Optional[bool] = None,
+        two_way: bool = False,
     ) -> None:
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
@@ -191,7 +184,7 @@ class PSMNetEstimator:
         self.polygon_method = polygon_method
         self.pose_refinement = pose_refinement
         self.align_config = align_config
-        self.two_way = two_way_default(pose_refinement) if two_way is None else bool(two_way)
+        self.two_way = bool(two_way)
 
     # ------------------------------------------------------------------------------------------
     def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:

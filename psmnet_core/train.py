@@ -38,7 +38,7 @@ from .curves import curves_from_log, line_chart
 from .atomic_io import atomic_open, atomic_write_text
 from .viz import write_png
 from .datasets import AugmentConfig, build_dataset, collate_pairs
-from .datasets.augment import sample_pose_noise
+from .datasets.augment import sample_pose_noise, units_per_metre_at
 from .datasets.common import batch_to_device
 from .datasets.sampling import StepBatchSampler
 from .geometry import pose2d
@@ -218,16 +218,7 @@ def forward(model: torch.nn.Module, batch: Dict[str, Any], single_view: bool,
             layout_pose: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
     if single_view:
         return model(batch["anchor"])
-    if layout_pose is None:
-        return model(batch["anchor"], batch["secondary"], batch["pose_guess"])
     return model(batch["anchor"], batch["secondary"], batch["pose_guess"], layout_pose=layout_pose)
-
-
-def _units_per_metre(camera_heights: Any, device: torch.device) -> torch.Tensor:
-    """1 / camera height per sample (the default height where a sample has none)."""
-    hs = [float(c) for c in camera_heights]
-    return torch.tensor([1.0 / c if math.isfinite(c) and c > 0 else units_per_metre_default() for c in hs],
-                        dtype=torch.float32, device=device)
 
 
 def nudged_true_pose(batch: Dict[str, Any], t: Mapping[str, Any]) -> torch.Tensor:
@@ -238,7 +229,7 @@ def nudged_true_pose(batch: Dict[str, Any], t: Mapping[str, Any]) -> torch.Tenso
     n, device = true.shape[0], true.device
     sd = torch.tensor([float(t["layout_pose_noise_m"])] * 2 + [math.radians(float(t["layout_pose_noise_deg"]))])
     noise = torch.randn(n, 3) * sd
-    noise[:, :2] *= _units_per_metre(batch["camera_height"], torch.device("cpu"))[:, None]
+    noise[:, :2] *= torch.tensor([units_per_metre_at(float(c)) for c in batch["camera_height"]])[:, None]
     noise[torch.rand(n) < float(t["layout_pose_exact_probability"])] = 0.0
     return pose2d.add_delta(true, noise.to(device))
 
@@ -279,7 +270,7 @@ def val_guess(pose_true: np.ndarray, camera_height: float, index: int, seed: int
     """A fixed noisy guess per validation pair (same noise model as training)."""
     rng = np.random.default_rng([seed, index, 31337])
     noise = sample_pose_noise(rng, aug.noise_translation_m, math.radians(aug.noise_rotation_deg))
-    s = 1.0 / camera_height if math.isfinite(camera_height) and camera_height > 0 else units_per_metre_default()
+    s = units_per_metre_at(camera_height)
     return pose2d.add_delta(pose_true, noise * np.array([s, s, 1.0]))
 
 

@@ -163,9 +163,14 @@ def fixed_pose_noise(rng: np.random.Generator, translation: float, rotation_rad:
     return np.array([translation * math.cos(a), translation * math.sin(a), sign * rotation_rad])
 
 
-def units_per_metre(rec: PairRecord) -> float:
-    h = rec.camera_height
+def units_per_metre_at(camera_height: Optional[float]) -> float:
+    """Camera-height units per metre; the default height where ``camera_height`` is unknown (None, NaN, <= 0)."""
+    h = camera_height
     return 1.0 / (h if (h is not None and math.isfinite(h) and h > 0) else DEFAULT_CAMERA_HEIGHT_M)
+
+
+def units_per_metre(rec: PairRecord) -> float:
+    return units_per_metre_at(rec.camera_height)
 
 
 def add_pose_noise(rec: PairRecord, noise_units: np.ndarray) -> PairRecord:
