@@ -23,6 +23,13 @@ uniform in [-40, 40] degrees (seeded by the pair's position, so every row and ru
 sees the same noise). The sweep (paper Fig. 5) uses fixed sizes k x (0.1 m, 4 deg),
 k = 0..10, in a random direction with a random sign.
 
+Every table thresholds the top-down maps at ``--mask-threshold`` (0.5, as the estimator), but one:
+the threshold table gives the true-pose overall IoU at several thresholds (``--threshold-table``) for
+PSMNet, the union baseline, two other ways to merge the single views (the paper's: per-view polygons,
+their union, then Mostly Manhattan; and plain per-view Mostly Manhattan polygons merged) and the
+single view alone against each panorama's own layout, so that a comparison at one threshold can be
+checked against each method at its best.
+
 ``--oracle`` replaces both models by the ground truth (the joint layout and the true
 pose; the union of the true single-view layouts through the given pose) to check
 the pipeline: its 2D IoU with the true pose is 1.
@@ -54,7 +61,7 @@ from .geometry import pose2d
 from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner
 from .two_way import two_way_probs, warp_topdown
 from .geometry.topdown import TopDownGrid
-from .postprocess import mask_to_polygon
+from .postprocess import mask_to_polygon, polygon_to_mostly_manhattan
 
 log = logging.getLogger("psmnet.eval")
 
@@ -62,16 +69,26 @@ GROUPS = ("overall", "high", "medium", "low")
 GROUP_TITLES = {"overall": "Overall", "high": "Overlap-High", "medium": "Overlap-Medium", "low": "Overlap-Low"}
 METHODS = ("mostly_manhattan", "douglas_peucker")
 SWEEP_LEVELS = 11  # 0 .. 10 x (0.1 m, 4 deg)
+THRESHOLDS = (0.5, 0.6, 0.7, 0.8)  # the threshold table's columns (the shipped estimator uses 0.5)
+THRESHOLD_VARIANTS = {
+    "psmnet": "PSMNet",
+    "union": "Single-view union (Table 1: maps merged, then Mostly Manhattan)",
+    "union_paper": "Single-view union, the paper's procedure (per view Douglas-Peucker, shapes merged, then Mostly Manhattan)",
+    "union_polygons": "Single-view union of per-view Mostly Manhattan polygons (nothing after)",
+    "single_view": "Single view alone, each panorama against its own layout",
+}
 
 
 @dataclass
 class Prediction:
     """One pair's prediction: the refined (or passed-through) pose in camera-height units, and either a
-    top-down floor probability (S, S) to post-process or a ready polygon (used for every method)."""
+    top-down floor probability (S, S) to post-process or a ready polygon (used for every method);
+    the union baseline also keeps its two per-view maps for the threshold table."""
 
     pose: np.ndarray
     prob: Optional[np.ndarray] = None
     polygon: Optional[np.ndarray] = None
+    views: Optional[tuple] = None  # the union's per-view maps (A, B), each in its own frame
 
 
 Predictor = Callable[[Dict[str, Any]], List[Prediction]]
@@ -138,7 +155,7 @@ class SingleViewUnionPredictor:
         guesses = batch["pose_guess"].double().numpy()
         out = []
         for (pa, pb), g in zip(self.view_probs(batch), guesses):
-            out.append(Prediction(pose=g, prob=np.maximum(pa, warp_topdown(pb, g, self.grid))))
+            out.append(Prediction(pose=g, prob=np.maximum(pa, warp_topdown(pb, g, self.grid)), views=(pa, pb)))
         return out
 
 
@@ -190,13 +207,53 @@ def score(pred_poly: np.ndarray, batch: Dict[str, Any], i: int, with_delta: bool
     return res
 
 
-def polygons_of(pred: Prediction, grid: TopDownGrid, methods: Sequence[str]) -> Dict[str, np.ndarray]:
+def polygons_of(pred: Prediction, grid: TopDownGrid, methods: Sequence[str], threshold: float = 0.5) -> Dict[str, np.ndarray]:
     out = {}
     for m in methods:
         if pred.polygon is not None:
             out[m] = np.asarray(pred.polygon)
         else:
-            out[m] = mask_to_polygon(pred.prob, grid, method=m).polygon
+            out[m] = mask_to_polygon(pred.prob, grid, method=m, threshold=threshold).polygon
+    return out
+
+
+def _iou(poly: np.ndarray, gt: Any) -> float:
+    return metrics.iou_2d(poly, np.asarray(gt)) if len(poly) >= 3 else 0.0
+
+
+def _shape_union(a: np.ndarray, b_in_a: np.ndarray) -> np.ndarray:
+    if len(a) >= 3 and len(b_in_a) >= 3:
+        return polygon_union(a, b_in_a)
+    return a if len(a) >= 3 else b_in_a
+
+
+def threshold_scores(pred: Prediction, row: str, batch: Dict[str, Any], i: int, grid: TopDownGrid,
+                     thresholds: Sequence[float]) -> Dict[str, float]:
+    """2D IoU at each mask threshold, for the threshold table (true pose; see ``THRESHOLD_VARIANTS``).
+
+    PSMNet's row gives ``psmnet``; the union row gives ``union`` (the baseline as in Table 1) and, from its
+    per-view maps, ``union_paper`` (each view post-processed without Manhattan snapping, Douglas-Peucker as
+    AtlantaNet's, the shapes merged, Mostly Manhattan on the merged shape: the paper's procedure),
+    ``union_polygons`` (each view Mostly Manhattan, the shapes merged, nothing after) and ``single_view``
+    (each view's polygon against its own true layout, mean of the two views)."""
+    out: Dict[str, float] = {}
+    if pred.prob is None:
+        return out
+    gt = batch["joint_layout"][i]
+    for t in thresholds:
+        key = f"thr/{t:g}"
+        out[f"{key}/{row}"] = _iou(mask_to_polygon(pred.prob, grid, threshold=t).polygon, gt)
+        if row != "union" or pred.views is None:
+            continue
+        pa, pb = pred.views
+        dp = [mask_to_polygon(v, grid, "douglas_peucker", threshold=t).polygon for v in (pa, pb)]
+        mm = [mask_to_polygon(v, grid, threshold=t).polygon for v in (pa, pb)]
+        moved = lambda poly: pose2d.apply(pred.pose, poly) if len(poly) >= 3 else poly  # noqa: E731
+        merged = _shape_union(dp[0], moved(dp[1]))
+        paper = polygon_to_mostly_manhattan(merged, grid).polygon if len(merged) >= 3 else merged
+        out[f"{key}/union_paper"] = _iou(paper, gt)
+        out[f"{key}/union_polygons"] = _iou(_shape_union(mm[0], moved(mm[1])), gt)
+        out[f"{key}/single_view"] = 0.5 * (_iou(mm[0], batch["layout_anchor"][i]) + _iou(mm[1], batch["layout_secondary"][i]))
     return out
 
 
@@ -228,11 +285,17 @@ def evaluate(
     delta: bool = True,
     progress: bool = True,
     psmnet_true: Optional[Predictor] = None,
+    mask_threshold: float = 0.5,
+    thresholds: Sequence[float] = THRESHOLDS,
 ) -> Dict[str, Any]:
     """All tables as a JSON-ready dict (see module doc).
 
     ``psmnet_true``: PSMNet for the layout rows with the true pose (the paper removes pose refinement
-    there); None uses ``psmnet``. The pose-error row of the true pose always comes from ``psmnet``."""
+    there); None uses ``psmnet``. The pose-error row of the true pose always comes from ``psmnet``.
+    ``mask_threshold``: the probability above which a top-down pixel is floor, for every table but the
+    threshold table, whose columns are ``thresholds`` (true pose; empty: no table)."""
+    if not 0.0 < mask_threshold < 1.0 or not all(0.0 < t < 1.0 for t in thresholds):
+        raise ValueError(f"mask thresholds must lie in (0, 1), got {mask_threshold} and {list(thresholds)}")
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0, collate_fn=collate_pairs)
     pairs: List[Dict[str, Any]] = []
     sweep: List[Dict[str, Any]] = []
@@ -260,7 +323,9 @@ def evaluate(
                 known = row_name == "psmnet" and cond == "gt" and psmnet_true is not None
                 preds = (psmnet_true if known else pred_fn)(batch)
                 for i, p in enumerate(preds):
-                    polys = polygons_of(p, grid, methods)
+                    if cond == "gt" and thresholds:
+                        rows[i].update(threshold_scores(p, row_name, batch, i, grid, thresholds))
+                    polys = polygons_of(p, grid, methods, mask_threshold)
                     for m, poly in polys.items():
                         s = score(poly, batch, i, with_delta=delta and m == "mostly_manhattan")
                         for k, v in s.items():
@@ -281,7 +346,7 @@ def evaluate(
                 if pred_fn is None:
                     continue
                 for i, p in enumerate(pred_fn(batch)):
-                    poly = polygons_of(p, grid, METHODS[:1])["mostly_manhattan"]
+                    poly = polygons_of(p, grid, METHODS[:1], mask_threshold)["mostly_manhattan"]
                     sweep.append({"level": level, "row": row_name, "overlap": rows[i]["overlap"],
                                   **score(poly, batch, i, with_delta=False)})
         pairs.extend(rows)
@@ -290,7 +355,12 @@ def evaluate(
             bar.update(n)
     if bar is not None:
         bar.close()
-    return summarise(pairs, sweep, sweep_levels)
+    res = summarise(pairs, sweep, sweep_levels)
+    res["mask_threshold"] = float(mask_threshold)
+    res["threshold_table"] = {v: {f"{t:g}": float(np.mean([r[f"thr/{t:g}/{v}"] for r in pairs]))
+                                  for t in thresholds} for v in THRESHOLD_VARIANTS
+                              if pairs and thresholds and all(f"thr/{t:g}/{v}" in r for r in pairs for t in thresholds)}
+    return res
 
 
 def summarise(pairs: List[Dict[str, Any]], sweep: List[Dict[str, Any]], sweep_levels: int) -> Dict[str, Any]:
@@ -375,6 +445,15 @@ def to_markdown(res: Mapping[str, Any], title: str = "Evaluation") -> str:
             cond, m = key.split("/")
             lines.append(f"| {COND_NAMES[cond]} | {m.replace('_', ' ')} | " + " | ".join(_pct(v[g]["mean"]) for g in GROUPS) + " |")
         lines.append("")
+    tt = res.get("threshold_table") or {}
+    if tt:
+        ts = list(next(iter(tt.values())))
+        lines += ["### Mask threshold (true pose, overall 2D IoU %)", "",
+                  f"The other tables threshold the top-down maps at {res.get('mask_threshold', 0.5):g}.", "",
+                  "| Method | " + " | ".join(f"threshold {t}" for t in ts) + " |", "|---|" + "---|" * len(ts)]
+        for v, by_t in tt.items():
+            lines.append(f"| {THRESHOLD_VARIANTS[v]} | " + " | ".join(_pct(by_t[t]) for t in ts) + " |")
+        lines.append("")
     sw = res["sweep"]
     if any(k in sw for k in ("psmnet", "union")):
         lines += ["### Pose-noise sweep (2D IoU %, Mostly Manhattan)", "",
@@ -433,6 +512,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--two-way", choices=("on", "off"), default="off",
                    help="PSMNet also run with B as the anchor, maps averaged (psmnet_core.two_way; default off, "
                         "as in the estimator)")
+    p.add_argument("--mask-threshold", type=float, default=0.5,
+                   help="probability above which a top-down pixel is floor, both rows (default 0.5, as the estimator)")
+    p.add_argument("--threshold-table", default=",".join(f"{t:g}" for t in THRESHOLDS),
+                   help="comma-separated thresholds of the true-pose threshold table (empty: skip it)")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--title", help="heading of results.md")
     args = p.parse_args(argv)
@@ -441,6 +524,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         torch.set_num_threads(args.threads)
     t0 = time.time()
     try:
+        try:
+            thresholds = [float(t) for t in args.threshold_table.split(",") if t.strip()]
+        except ValueError:
+            raise ValueError(f"--threshold-table: expected comma-separated numbers in (0, 1), got {args.threshold_table!r}")
+        if not 0.0 < args.mask_threshold < 1.0 or not all(0.0 < t < 1.0 for t in thresholds):
+            raise ValueError(f"--mask-threshold and --threshold-table need values in (0, 1), got {args.mask_threshold} "
+                             f"and {args.threshold_table!r}")
         weights = Path(__file__).resolve().parent / "weights"
         if args.oracle:
             from .model import PSMNetConfig
@@ -479,13 +569,14 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     res = evaluate(ds, psm, uni, cfg.grid, seed=args.seed, sweep_levels=args.sweep_levels,
                    batch_size=args.batch_size, delta=not args.no_delta,
-                   psmnet_true=None if args.oracle or args.true_pose_refinement == args.pose_refinement else psm_true)
+                   psmnet_true=None if args.oracle or args.true_pose_refinement == args.pose_refinement else psm_true,
+                   mask_threshold=args.mask_threshold, thresholds=thresholds)
     meta = {"data": str(args.data), "kind": kind, "pairs": res["pairs"], "oracle": bool(args.oracle), "pose_refinement": None if args.oracle else args.pose_refinement,
             "true_pose_refinement": None if args.oracle else args.true_pose_refinement,
             "two_way": None if args.oracle else psm.two_way,
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
-            "seed": args.seed, "seconds": round(time.time() - t0, 1)}
+            "mask_threshold": args.mask_threshold, "seed": args.seed, "seconds": round(time.time() - t0, 1)}
     write_results(res, Path(args.out), args.title or f"Evaluation on {Path(args.data).name}", meta)
     print(to_markdown(res, args.title or f"Evaluation on {Path(args.data).name}"))
     return 0

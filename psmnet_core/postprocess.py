@@ -633,3 +633,24 @@ def mask_to_polygon(
     if len(poly) < 3:
         return _empty("floor contour degenerates to a polygon without area", n_comp)
     return PolygonResult(poly, None, touches, n_comp)
+
+
+def polygon_to_mostly_manhattan(
+    polygon: np.ndarray, grid: TopDownGrid, supersample: int = 4, gamma_deg: float = 10.0
+) -> PolygonResult:
+    """Mostly Manhattan post-processing of a ready polygon (e.g. a union of per-view layouts).
+
+    The polygon is rasterised on a top-down view ``supersample`` times finer than ``grid``
+    (so the raster costs little accuracy) and post-processed there; the pixel-sized options
+    keep their size in ``grid``'s pixels, so the result matches what a mask on ``grid`` gets.
+    """
+    if supersample < 1:
+        raise ValueError(f"polygon_to_mostly_manhattan: supersample must be >= 1, got {supersample}")
+    poly = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
+    if len(poly) < 3:
+        return _empty("input polygon has fewer than 3 vertices")
+    f = int(supersample)
+    fine = TopDownGrid(grid.size * f, grid.fov_deg)
+    return mask_to_polygon(fine.rasterize(poly), fine, "mostly_manhattan", gamma_deg=gamma_deg,
+                           min_area_px=20.0 * f * f, min_wall_px=5.0 * f, merge_px=2.0 * f, snap_px=1.5 * f,
+                           min_cut_px2=20.0 * f * f)

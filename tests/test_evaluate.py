@@ -133,3 +133,46 @@ def test_true_pose_layout_rows_come_from_the_known_pose_predictor(toy_set):
     assert sum(len(s) for s in seen) == 5
     assert all(torch.equal(s, b["pose_true"].float()) for s, b in zip(seen, evaluate.DataLoader(
         ds, batch_size=4, collate_fn=evaluate.collate_pairs)))
+
+
+def test_threshold_table_thresholds_each_map_at_each_column(toy_set):
+    """Maps that are 0.65 (PSMNet) and 0.75 (single views) inside the true layouts and 0 outside:
+    each method scores about 1 up to its level and 0 above it, so every column uses its own threshold."""
+    grid = TopDownGrid(128, 160.0)
+
+    def psmnet(batch):
+        return [evaluate.Prediction(pose=p.double().numpy(), prob=0.65 * grid.rasterize(np.asarray(j)).astype(np.float32))
+                for p, j in zip(batch["pose_true"], batch["joint_layout"])]
+
+    def union(batch):
+        out = []
+        for g, la, lb in zip(batch["pose_guess"].double().numpy(), batch["layout_anchor"], batch["layout_secondary"]):
+            pa = 0.75 * grid.rasterize(np.asarray(la)).astype(np.float32)
+            pb = 0.75 * grid.rasterize(np.asarray(lb)).astype(np.float32)
+            out.append(evaluate.Prediction(pose=g, prob=np.maximum(pa, evaluate.warp_topdown(pb, g, grid)), views=(pa, pb)))
+        return out
+
+    ds = evaluate.build_dataset({"kind": "cache", "path": str(toy_set)}, 128, grid, augment=None)
+    res = evaluate.evaluate(ds, psmnet, union, grid, sweep_levels=0, delta=False, progress=False,
+                            thresholds=(0.6, 0.7, 0.8))
+    tt = res["threshold_table"]
+    assert set(tt) == set(evaluate.THRESHOLD_VARIANTS)
+    assert tt["psmnet"]["0.6"] > 0.95 and tt["psmnet"]["0.7"] == 0.0 and tt["psmnet"]["0.8"] == 0.0
+    for v in ("union", "union_paper", "union_polygons", "single_view"):
+        assert tt[v]["0.6"] > 0.95 and tt[v]["0.7"] > 0.95 and tt[v]["0.8"] == 0.0, v
+    # the other tables keep the main threshold (0.5 by default): both rows see floor there
+    assert res["mask_threshold"] == 0.5 and res["table1"]["psmnet/gt"]["iou"]["overall"]["mean"] > 0.95
+    high = evaluate.evaluate(ds, psmnet, union, grid, sweep_levels=0, delta=False, progress=False, mask_threshold=0.7,
+                             thresholds=())
+    assert high["table1"]["psmnet/gt"]["iou"]["overall"]["mean"] == 0.0
+    assert high["table1"]["union/gt"]["iou"]["overall"]["mean"] > 0.95 and high["threshold_table"] == {}
+    md = evaluate.to_markdown(res)
+    assert "### Mask threshold" in md and "| PSMNet | 9" in md
+    with pytest.raises(ValueError, match="mask thresholds"):
+        evaluate.evaluate(ds, psmnet, union, grid, sweep_levels=0, progress=False, thresholds=(0.5, 1.2))
+
+
+@pytest.mark.parametrize("flag", [["--mask-threshold", "1.5"], ["--threshold-table", "0.5,high"], ["--threshold-table", "0"]])
+def test_bad_thresholds_are_refused_with_the_option_named(toy_set, tmp_path, capsys, flag):
+    assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(tmp_path / "e"), *flag]) == 2
+    assert flag[0] in capsys.readouterr().err

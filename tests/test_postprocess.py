@@ -254,3 +254,25 @@ def test_random_blobs_never_raise() -> None:
                 _check_ring(res.polygon)
             else:
                 assert res.reason
+
+
+def test_polygon_to_mostly_manhattan_keeps_a_clean_shape_and_squares_a_ragged_one():
+    from psmnet_core import metrics
+    from psmnet_core.postprocess import polygon_to_mostly_manhattan
+
+    grid = TopDownGrid(128, 160.0)
+    ell = np.array([[-2.0, -1.5], [2.0, -1.5], [2.0, 0.5], [0.3, 0.5], [0.3, 1.6], [-2.0, 1.6]])
+    res = polygon_to_mostly_manhattan(ell, grid)
+    assert res.ok and len(res.polygon) == 6
+    assert metrics.iou_2d(res.polygon, ell) > 0.99
+    # a wall turned 3 degrees off the others is snapped: every wall ends parallel or perpendicular to the rest
+    ragged = ell.copy()
+    ragged[1, 1] += 4.0 * math.tan(math.radians(3.0))
+    out = polygon_to_mostly_manhattan(ragged, grid).polygon
+    edges = np.diff(np.vstack([out, out[:1]]), axis=0)
+    quarter_turns = np.exp(4j * np.arctan2(edges[:, 1], edges[:, 0]))  # equal for walls on one pair of axes
+    assert len(out) == 6 and np.abs(quarter_turns - quarter_turns[0]).max() < 1e-6
+    assert metrics.iou_2d(out, ragged) > 0.97
+    assert not polygon_to_mostly_manhattan(ell[:2], grid).ok
+    with pytest.raises(ValueError, match="supersample"):
+        polygon_to_mostly_manhattan(ell, grid, supersample=0)
