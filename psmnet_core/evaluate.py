@@ -24,11 +24,11 @@ sees the same noise). The sweep (paper Fig. 5) uses fixed sizes k x (0.1 m, 4 de
 k = 0..10, in a random direction with a random sign.
 
 Every table thresholds the top-down maps at ``--mask-threshold`` (0.5, as the estimator), but one:
-the threshold table gives the true-pose overall IoU at several thresholds (``--threshold-table``) for
-PSMNet, the union baseline, two other ways to merge the single views (the paper's: per-view polygons,
-their union, then Mostly Manhattan; and plain per-view Mostly Manhattan polygons merged) and the
-single view alone against each panorama's own layout, so that a comparison at one threshold can be
-checked against each method at its best.
+the threshold table gives the overall IoU at several thresholds (``--threshold-table``), with the true
+and the noisy pose, for PSMNet, the union baseline, two other ways to merge the single views (the
+paper's: per-view polygons, their union, then Mostly Manhattan; and plain per-view Mostly Manhattan
+polygons merged) and the single view alone against each panorama's own layout, so that a comparison
+at one threshold can be checked against each method at its best.
 
 ``--oracle`` replaces both models by the ground truth (the joint layout and the true
 pose; the union of the true single-view layouts through the given pose) to check
@@ -228,20 +228,20 @@ def _shape_union(a: np.ndarray, b_in_a: np.ndarray) -> np.ndarray:
 
 
 def threshold_scores(pred: Prediction, row: str, batch: Dict[str, Any], i: int, grid: TopDownGrid,
-                     thresholds: Sequence[float]) -> Dict[str, float]:
-    """2D IoU at each mask threshold, for the threshold table (true pose; see ``THRESHOLD_VARIANTS``).
+                     thresholds: Sequence[float], cond: str = "gt") -> Dict[str, float]:
+    """2D IoU at each mask threshold, for the threshold table of pose condition ``cond`` (see ``THRESHOLD_VARIANTS``).
 
     PSMNet's row gives ``psmnet``; the union row gives ``union`` (the baseline as in Table 1) and, from its
     per-view maps, ``union_paper`` (each view post-processed without Manhattan snapping, Douglas-Peucker as
     AtlantaNet's, the shapes merged, Mostly Manhattan on the merged shape: the paper's procedure),
     ``union_polygons`` (each view Mostly Manhattan, the shapes merged, nothing after) and ``single_view``
-    (each view's polygon against its own true layout, mean of the two views)."""
+    (each view's polygon against its own true layout, mean of the two views; true-pose condition only)."""
     out: Dict[str, float] = {}
     if pred.prob is None:
         return out
     gt = batch["joint_layout"][i]
     for t in thresholds:
-        key = f"thr/{t:g}"
+        key = f"thr/{cond}/{t:g}"
         out[f"{key}/{row}"] = _iou(mask_to_polygon(pred.prob, grid, threshold=t).polygon, gt)
         if row != "union" or pred.views is None:
             continue
@@ -253,7 +253,8 @@ def threshold_scores(pred: Prediction, row: str, batch: Dict[str, Any], i: int, 
         paper = polygon_to_mostly_manhattan(merged, grid).polygon if len(merged) >= 3 else merged
         out[f"{key}/union_paper"] = _iou(paper, gt)
         out[f"{key}/union_polygons"] = _iou(_shape_union(mm[0], moved(mm[1])), gt)
-        out[f"{key}/single_view"] = 0.5 * (_iou(mm[0], batch["layout_anchor"][i]) + _iou(mm[1], batch["layout_secondary"][i]))
+        if cond == "gt":  # the single view alone does not depend on the pose: one row is enough
+            out[f"{key}/single_view"] = 0.5 * (_iou(mm[0], batch["layout_anchor"][i]) + _iou(mm[1], batch["layout_secondary"][i]))
     return out
 
 
@@ -323,8 +324,8 @@ def evaluate(
                 known = row_name == "psmnet" and cond == "gt" and psmnet_true is not None
                 preds = (psmnet_true if known else pred_fn)(batch)
                 for i, p in enumerate(preds):
-                    if cond == "gt" and thresholds:
-                        rows[i].update(threshold_scores(p, row_name, batch, i, grid, thresholds))
+                    if thresholds:
+                        rows[i].update(threshold_scores(p, row_name, batch, i, grid, thresholds, cond))
                     polys = polygons_of(p, grid, methods, mask_threshold)
                     for m, poly in polys.items():
                         s = score(poly, batch, i, with_delta=delta and m == "mostly_manhattan")
@@ -357,9 +358,10 @@ def evaluate(
         bar.close()
     res = summarise(pairs, sweep, sweep_levels)
     res["mask_threshold"] = float(mask_threshold)
-    res["threshold_table"] = {v: {f"{t:g}": float(np.mean([r[f"thr/{t:g}/{v}"] for r in pairs]))
-                                  for t in thresholds} for v in THRESHOLD_VARIANTS
-                              if pairs and thresholds and all(f"thr/{t:g}/{v}" in r for r in pairs for t in thresholds)}
+    res["threshold_table"] = {
+        f"{cond}/{v}": {f"{t:g}": float(np.mean([r[f"thr/{cond}/{t:g}/{v}"] for r in pairs])) for t in thresholds}
+        for cond in ("gt", "noisy") for v in THRESHOLD_VARIANTS
+        if pairs and thresholds and all(f"thr/{cond}/{t:g}/{v}" in r for r in pairs for t in thresholds)}
     return res
 
 
@@ -448,11 +450,12 @@ def to_markdown(res: Mapping[str, Any], title: str = "Evaluation") -> str:
     tt = res.get("threshold_table") or {}
     if tt:
         ts = list(next(iter(tt.values())))
-        lines += ["### Mask threshold (true pose, overall 2D IoU %)", "",
+        lines += ["### Mask threshold (overall 2D IoU %)", "",
                   f"The other tables threshold the top-down maps at {res.get('mask_threshold', 0.5):g}.", "",
-                  "| Method | " + " | ".join(f"threshold {t}" for t in ts) + " |", "|---|" + "---|" * len(ts)]
-        for v, by_t in tt.items():
-            lines.append(f"| {THRESHOLD_VARIANTS[v]} | " + " | ".join(_pct(by_t[t]) for t in ts) + " |")
+                  "| Pose | Method | " + " | ".join(f"threshold {t}" for t in ts) + " |", "|---|---|" + "---|" * len(ts)]
+        for key, by_t in tt.items():
+            cond, v = key.split("/")
+            lines.append(f"| {COND_NAMES[cond]} | {THRESHOLD_VARIANTS[v]} | " + " | ".join(_pct(by_t[t]) for t in ts) + " |")
         lines.append("")
     sw = res["sweep"]
     if any(k in sw for k in ("psmnet", "union")):
@@ -515,7 +518,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--mask-threshold", type=float, default=0.5,
                    help="probability above which a top-down pixel is floor, both rows (default 0.5, as the estimator)")
     p.add_argument("--threshold-table", default=",".join(f"{t:g}" for t in THRESHOLDS),
-                   help="comma-separated thresholds of the true-pose threshold table (empty: skip it)")
+                   help="comma-separated thresholds of the threshold table (empty: skip it)")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--title", help="heading of results.md")
     args = p.parse_args(argv)

@@ -156,10 +156,13 @@ def test_threshold_table_thresholds_each_map_at_each_column(toy_set):
     res = evaluate.evaluate(ds, psmnet, union, grid, sweep_levels=0, delta=False, progress=False,
                             thresholds=(0.6, 0.7, 0.8))
     tt = res["threshold_table"]
-    assert set(tt) == set(evaluate.THRESHOLD_VARIANTS)
-    assert tt["psmnet"]["0.6"] > 0.95 and tt["psmnet"]["0.7"] == 0.0 and tt["psmnet"]["0.8"] == 0.0
+    assert set(tt) == {f"gt/{v}" for v in evaluate.THRESHOLD_VARIANTS} | {
+        f"noisy/{v}" for v in evaluate.THRESHOLD_VARIANTS if v != "single_view"}
+    assert tt["gt/psmnet"]["0.6"] > 0.95 and tt["gt/psmnet"]["0.7"] == 0.0 and tt["gt/psmnet"]["0.8"] == 0.0
     for v in ("union", "union_paper", "union_polygons", "single_view"):
-        assert tt[v]["0.6"] > 0.95 and tt[v]["0.7"] > 0.95 and tt[v]["0.8"] == 0.0, v
+        assert tt[f"gt/{v}"]["0.6"] > 0.95 and tt[f"gt/{v}"]["0.7"] > 0.95 and tt[f"gt/{v}"]["0.8"] == 0.0, v
+    # with the noisy pose the union's B part lands in the wrong place; PSMNet's fake map ignores the pose
+    assert tt["noisy/union_polygons"]["0.6"] < 0.97 and tt["noisy/psmnet"]["0.6"] == tt["gt/psmnet"]["0.6"]
     # the other tables keep the main threshold (0.5 by default): both rows see floor there
     assert res["mask_threshold"] == 0.5 and res["table1"]["psmnet/gt"]["iou"]["overall"]["mean"] > 0.95
     high = evaluate.evaluate(ds, psmnet, union, grid, sweep_levels=0, delta=False, progress=False, mask_threshold=0.7,
