@@ -44,7 +44,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -88,7 +88,7 @@ class Prediction:
     pose: np.ndarray
     prob: Optional[np.ndarray] = None
     polygon: Optional[np.ndarray] = None
-    views: Optional[tuple] = None  # the union's per-view maps (A, B), each in its own frame
+    views: Optional[Tuple[np.ndarray, np.ndarray]] = None  # the union's per-view maps (A, B), each in its own frame
 
 
 Predictor = Callable[[Dict[str, Any]], List[Prediction]]
@@ -193,9 +193,13 @@ def sweep_guess(pose_true: np.ndarray, camera_height: float, index: int, seed: i
 # ---- scoring ---------------------------------------------------------------------------------------
 
 
+def _iou(poly: np.ndarray, gt: Any) -> float:
+    return metrics.iou_2d(poly, np.asarray(gt)) if len(poly) >= 3 else 0.0
+
+
 def score(pred_poly: np.ndarray, batch: Dict[str, Any], i: int, with_delta: bool = True) -> Dict[str, float]:
     gt = np.asarray(batch["joint_layout"][i])
-    res = {"iou": metrics.iou_2d(pred_poly, gt) if len(pred_poly) >= 3 else 0.0}
+    res = {"iou": _iou(pred_poly, gt)}
     ceiling = float(batch["ceiling_height"][i])
     if with_delta:
         if math.isfinite(ceiling) and ceiling > 1.0 and len(pred_poly) >= 3:
@@ -215,10 +219,6 @@ def polygons_of(pred: Prediction, grid: TopDownGrid, methods: Sequence[str], thr
         else:
             out[m] = mask_to_polygon(pred.prob, grid, method=m, threshold=threshold).polygon
     return out
-
-
-def _iou(poly: np.ndarray, gt: Any) -> float:
-    return metrics.iou_2d(poly, np.asarray(gt)) if len(poly) >= 3 else 0.0
 
 
 def _shape_union(a: np.ndarray, b_in_a: np.ndarray) -> np.ndarray:
@@ -248,11 +248,9 @@ def threshold_scores(pred: Prediction, row: str, batch: Dict[str, Any], i: int, 
         pa, pb = pred.views
         dp = [mask_to_polygon(v, grid, "douglas_peucker", threshold=t).polygon for v in (pa, pb)]
         mm = [mask_to_polygon(v, grid, threshold=t).polygon for v in (pa, pb)]
-        moved = lambda poly: pose2d.apply(pred.pose, poly) if len(poly) >= 3 else poly  # noqa: E731
-        merged = _shape_union(dp[0], moved(dp[1]))
-        paper = polygon_to_mostly_manhattan(merged, grid).polygon if len(merged) >= 3 else merged
-        out[f"{key}/union_paper"] = _iou(paper, gt)
-        out[f"{key}/union_polygons"] = _iou(_shape_union(mm[0], moved(mm[1])), gt)
+        merged = _shape_union(dp[0], pose2d.apply(pred.pose, dp[1]))
+        out[f"{key}/union_paper"] = _iou(polygon_to_mostly_manhattan(merged, grid).polygon, gt)
+        out[f"{key}/union_polygons"] = _iou(_shape_union(mm[0], pose2d.apply(pred.pose, mm[1])), gt)
         if cond == "gt":  # the single view alone does not depend on the pose: one row is enough
             out[f"{key}/single_view"] = 0.5 * (_iou(mm[0], batch["layout_anchor"][i]) + _iou(mm[1], batch["layout_secondary"][i]))
     return out
@@ -294,7 +292,7 @@ def evaluate(
     ``psmnet_true``: PSMNet for the layout rows with the true pose (the paper removes pose refinement
     there); None uses ``psmnet``. The pose-error row of the true pose always comes from ``psmnet``.
     ``mask_threshold``: the probability above which a top-down pixel is floor, for every table but the
-    threshold table, whose columns are ``thresholds`` (true pose; empty: no table)."""
+    threshold table, whose columns are ``thresholds`` (both poses; empty: no table)."""
     if not 0.0 < mask_threshold < 1.0 or not all(0.0 < t < 1.0 for t in thresholds):
         raise ValueError(f"mask thresholds must lie in (0, 1), got {mask_threshold} and {list(thresholds)}")
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0, collate_fn=collate_pairs)
@@ -531,9 +529,10 @@ def main(argv: Optional[List[str]] = None) -> int:
             thresholds = [float(t) for t in args.threshold_table.split(",") if t.strip()]
         except ValueError:
             raise ValueError(f"--threshold-table: expected comma-separated numbers in (0, 1), got {args.threshold_table!r}")
-        if not 0.0 < args.mask_threshold < 1.0 or not all(0.0 < t < 1.0 for t in thresholds):
-            raise ValueError(f"--mask-threshold and --threshold-table need values in (0, 1), got {args.mask_threshold} "
-                             f"and {args.threshold_table!r}")
+        if not 0.0 < args.mask_threshold < 1.0:
+            raise ValueError(f"--mask-threshold: expected a number in (0, 1), got {args.mask_threshold}")
+        if not all(0.0 < t < 1.0 for t in thresholds):
+            raise ValueError(f"--threshold-table: expected comma-separated numbers in (0, 1), got {args.threshold_table!r}")
         weights = Path(__file__).resolve().parent / "weights"
         if args.oracle:
             from .model import PSMNetConfig

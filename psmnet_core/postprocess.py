@@ -641,8 +641,11 @@ def polygon_to_mostly_manhattan(
     """Mostly Manhattan post-processing of a ready polygon (e.g. a union of per-view layouts).
 
     The polygon is rasterised on a top-down view ``supersample`` times finer than ``grid``
-    (so the raster costs little accuracy) and post-processed there; the pixel-sized options
-    keep their size in ``grid``'s pixels, so the result matches what a mask on ``grid`` gets.
+    (so the raster costs little accuracy) and post-processed there, through the same steps as a
+    predicted mask (boundary offset, clipping to the view), rather than by ``mostly_manhattan`` on
+    its vertices, which needs a dense contour to refit walls to. The minimum area, wall length,
+    merge, snap and corner-cut sizes keep their size in ``grid``'s pixels; the Douglas-Peucker
+    floor (4 px) and the wall-end trim (1.5 px) count fine pixels, so they are finer here.
     """
     if supersample < 1:
         raise ValueError(f"polygon_to_mostly_manhattan: supersample must be >= 1, got {supersample}")

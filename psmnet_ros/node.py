@@ -386,6 +386,23 @@ class PsmnetNode(LifecycleNode):
         pub.publish(msg)
 
 
+def _spin_until_shutdown(executor: SingleThreadedExecutor) -> None:
+    """Spin until the context is shut down (Ctrl-C, SIGTERM, ``rclpy.shutdown``).
+
+    A signal can shut the context down while the executor is building its next wait set; rclpy
+    then raises a plain RCLError ("the given context is not valid") instead of
+    ExternalShutdownException. That is the same normal stop; any error while the context is
+    still valid is a real one and propagates.
+    """
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        raise
+    except Exception:
+        if executor.context.ok():
+            raise
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Console entry point ``psmnet_node`` (ROS arguments: ``--ros-args -p name:=value -r from:=to``)."""
     rclpy.init(args=sys.argv if argv is None else ["psmnet_node", *argv])
@@ -399,7 +416,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             code = 1
         else:
             executor.add_node(node)
-            executor.spin()
+            _spin_until_shutdown(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -15,6 +15,7 @@ from psmnet_core.datasets.toy import toy_pair
 from psmnet_core.geometry import pose2d
 from psmnet_core.geometry.topdown import TopDownGrid
 from psmnet_core.model import PSMNet, PSMNetConfig
+from psmnet_core.postprocess import PolygonResult
 
 
 @pytest.fixture(scope="module")
@@ -144,6 +145,9 @@ def test_threshold_table_thresholds_each_map_at_each_column(toy_set):
         return [evaluate.Prediction(pose=p.double().numpy(), prob=0.65 * grid.rasterize(np.asarray(j)).astype(np.float32))
                 for p, j in zip(batch["pose_true"], batch["joint_layout"])]
 
+    def refining(batch):  # loses the layout: the true-pose rows must come from the known-pose predictor
+        return [evaluate.Prediction(pose=g.double().numpy(), prob=np.zeros((128, 128), np.float32)) for g in batch["pose_guess"]]
+
     def union(batch):
         out = []
         for g, la, lb in zip(batch["pose_guess"].double().numpy(), batch["layout_anchor"], batch["layout_secondary"]):
@@ -153,16 +157,17 @@ def test_threshold_table_thresholds_each_map_at_each_column(toy_set):
         return out
 
     ds = evaluate.build_dataset({"kind": "cache", "path": str(toy_set)}, 128, grid, augment=None)
-    res = evaluate.evaluate(ds, psmnet, union, grid, sweep_levels=0, delta=False, progress=False,
-                            thresholds=(0.6, 0.7, 0.8))
+    res = evaluate.evaluate(ds, refining, union, grid, sweep_levels=0, delta=False, progress=False,
+                            thresholds=(0.6, 0.7, 0.8), psmnet_true=psmnet)
     tt = res["threshold_table"]
     assert set(tt) == {f"gt/{v}" for v in evaluate.THRESHOLD_VARIANTS} | {
         f"noisy/{v}" for v in evaluate.THRESHOLD_VARIANTS if v != "single_view"}
     assert tt["gt/psmnet"]["0.6"] > 0.95 and tt["gt/psmnet"]["0.7"] == 0.0 and tt["gt/psmnet"]["0.8"] == 0.0
     for v in ("union", "union_paper", "union_polygons", "single_view"):
         assert tt[f"gt/{v}"]["0.6"] > 0.95 and tt[f"gt/{v}"]["0.7"] > 0.95 and tt[f"gt/{v}"]["0.8"] == 0.0, v
-    # with the noisy pose the union's B part lands in the wrong place; PSMNet's fake map ignores the pose
-    assert tt["noisy/union_polygons"]["0.6"] < 0.97 and tt["noisy/psmnet"]["0.6"] == tt["gt/psmnet"]["0.6"]
+    # with the noisy pose the union's B part lands in the wrong place, and PSMNet's rows come from the refining run
+    assert tt["noisy/union_polygons"]["0.6"] < 0.97 and tt["noisy/union_paper"]["0.6"] < 0.97
+    assert tt["noisy/psmnet"] == {"0.6": 0.0, "0.7": 0.0, "0.8": 0.0}
     # the other tables keep the main threshold (0.5 by default): both rows see floor there
     assert res["mask_threshold"] == 0.5 and res["table1"]["psmnet/gt"]["iou"]["overall"]["mean"] > 0.95
     high = evaluate.evaluate(ds, psmnet, union, grid, sweep_levels=0, delta=False, progress=False, mask_threshold=0.7,
@@ -178,4 +183,33 @@ def test_threshold_table_thresholds_each_map_at_each_column(toy_set):
 @pytest.mark.parametrize("flag", [["--mask-threshold", "1.5"], ["--threshold-table", "0.5,high"], ["--threshold-table", "0"]])
 def test_bad_thresholds_are_refused_with_the_option_named(toy_set, tmp_path, capsys, flag):
     assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(tmp_path / "e"), *flag]) == 2
-    assert flag[0] in capsys.readouterr().err
+    err = capsys.readouterr().err
+    other = {"--mask-threshold": "--threshold-table", "--threshold-table": "--mask-threshold"}[flag[0]]
+    assert flag[0] in err and other not in err  # only the wrong option is blamed
+
+
+def test_threshold_scores_merge_what_only_b_sees_through_the_pose(monkeypatch):
+    """An L-shaped joint layout: A sees one arm, B (turned and moved) the other. Every union variant must
+    carry B's arm into A's frame through the pose; the paper's variant post-processes the merged shape."""
+    grid = TopDownGrid(128, 160.0)
+    pose = np.array([3.0, 0.2, 0.3])
+    la = np.array([[-2.0, -1.5], [2.0, -1.5], [2.0, 1.5], [-2.0, 1.5]])
+    lb_in_a = np.array([[1.0, -0.5], [4.5, -0.5], [4.5, 3.5], [1.0, 3.5]])
+    lb = pose2d.apply_inverse(pose, lb_in_a)
+    joint = evaluate.polygon_union(la, lb_in_a)
+    pa = 0.75 * grid.rasterize(la).astype(np.float32)
+    pb = 0.75 * grid.rasterize(lb).astype(np.float32)
+    pred = evaluate.Prediction(pose=pose, prob=np.maximum(pa, evaluate.warp_topdown(pb, pose, grid)), views=(pa, pb))
+    batch = {"joint_layout": [joint], "layout_anchor": [la], "layout_secondary": [lb]}
+    s = evaluate.threshold_scores(pred, "union", batch, 0, grid, (0.6, 0.8))
+    a_alone = metrics.iou_2d(la, joint)
+    assert a_alone < 0.7  # leaving B's arm out would be seen
+    for v in ("union", "union_paper", "union_polygons", "single_view"):
+        assert s[f"thr/gt/0.6/{v}"] > 0.95 and s[f"thr/gt/0.8/{v}"] == 0.0, v
+    wrong = evaluate.threshold_scores(evaluate.Prediction(pose=pose2d.invert(pose), prob=pred.prob, views=(pa, pb)),
+                                      "union", batch, 0, grid, (0.6,))
+    assert wrong["thr/gt/0.6/union_polygons"] < 0.9 and wrong["thr/gt/0.6/union_paper"] < 0.9
+    monkeypatch.setattr(evaluate, "polygon_to_mostly_manhattan",
+                        lambda poly, g: PolygonResult(np.zeros((0, 2)), "stub"))
+    s2 = evaluate.threshold_scores(pred, "union", batch, 0, grid, (0.6,))
+    assert s2["thr/gt/0.6/union_paper"] == 0.0 and s2["thr/gt/0.6/union_polygons"] > 0.95

@@ -600,3 +600,29 @@ def test_sim_time_jump_backwards_resets_the_synchroniser(ros_context):
         assert rig.send_pair(_pano(), _pano(), np.array([1.0, 0.0, 0.0]), 51 * NS_PER_S)
     finally:
         rig.close()
+
+
+class _FakeContext:
+    def __init__(self, ok: bool):
+        self._ok = ok
+
+    def ok(self) -> bool:
+        return self._ok
+
+
+class _FailingExecutor:
+    """spin() fails as rclpy does when a signal shut the context down while it built a wait set."""
+
+    def __init__(self, context_ok: bool):
+        self.context = _FakeContext(context_ok)
+
+    def spin(self) -> None:
+        raise RuntimeError("failed to initialize wait set: the given context is not valid")
+
+
+def test_a_shutdown_racing_the_wait_set_is_a_normal_stop_and_other_errors_propagate():
+    from psmnet_ros.node import _spin_until_shutdown
+
+    _spin_until_shutdown(_FailingExecutor(context_ok=False))  # Ctrl-C during spin: no error
+    with pytest.raises(RuntimeError, match="wait set"):
+        _spin_until_shutdown(_FailingExecutor(context_ok=True))  # the context is fine: a real error
