@@ -386,39 +386,29 @@ class PsmnetNode(LifecycleNode):
         pub.publish(msg)
 
 
-def _spin_until_shutdown(executor: SingleThreadedExecutor) -> None:
-    """Spin until the context is shut down (Ctrl-C, SIGTERM, ``rclpy.shutdown``).
-
-    A signal can shut the context down while the executor is building its next wait set; rclpy
-    then raises a plain RCLError ("the given context is not valid") instead of
-    ExternalShutdownException. That is the same normal stop; any error while the context is
-    still valid is a real one and propagates.
-    """
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        raise
-    except Exception:
-        if executor.context.ok():
-            raise
-
-
 def main(argv: Optional[List[str]] = None) -> int:
     """Console entry point ``psmnet_node`` (ROS arguments: ``--ros-args -p name:=value -r from:=to``)."""
     rclpy.init(args=sys.argv if argv is None else ["psmnet_node", *argv])
+    context = rclpy.get_default_context()
     node = None
     code = 0
     try:
-        # built before the node announces it is active, so a Ctrl-C from then on never lands in its constructor
         executor = SingleThreadedExecutor()
         node = PsmnetNode()
         if node.configure_error:
             code = 1
         else:
             executor.add_node(node)
-            _spin_until_shutdown(executor)
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # A Ctrl-C or SIGTERM shuts the context down wherever the node is: finishing its activation
+        # transition, or the executor building its next wait set. rclpy then raises a plain RCLError
+        # ("context is invalid") instead of ExternalShutdownException; that is the same normal stop.
+        # Any error while the context is still valid is a real one.
+        if context.ok():
+            raise
     finally:
         if node is not None:
             node._release_all()

@@ -602,27 +602,30 @@ def test_sim_time_jump_backwards_resets_the_synchroniser(ros_context):
         rig.close()
 
 
-class _FakeContext:
-    def __init__(self, ok: bool):
-        self._ok = ok
 
-    def ok(self) -> bool:
-        return self._ok
+_MAIN_WITH_FAKE_NODE = """
+import sys, rclpy
+import psmnet_ros.node as n
 
+def fake_node():
+    if sys.argv[1] == "shutdown-first":
+        rclpy.shutdown()  # what a SIGINT does while the node is still activating
+    raise RuntimeError("Could not publish transition: publisher's context is invalid")
 
-class _FailingExecutor:
-    """spin() fails as rclpy does when a signal shut the context down while it built a wait set."""
-
-    def __init__(self, context_ok: bool):
-        self.context = _FakeContext(context_ok)
-
-    def spin(self) -> None:
-        raise RuntimeError("failed to initialize wait set: the given context is not valid")
+n.PsmnetNode = fake_node
+print("rc", n.main([]))
+"""
 
 
-def test_a_shutdown_racing_the_wait_set_is_a_normal_stop_and_other_errors_propagate():
-    from psmnet_ros.node import _spin_until_shutdown
+@pytest.mark.parametrize("case", ["shutdown-first", "context-valid"])
+def test_an_error_after_shutdown_is_a_normal_stop_and_other_errors_propagate(case):
+    """A signal racing the node's activation (or the executor's wait set) makes rclpy raise a plain error
+    on an invalid context: main must stop cleanly (rc 0) then, and propagate the same error otherwise."""
+    import subprocess
+    import sys
 
-    _spin_until_shutdown(_FailingExecutor(context_ok=False))  # Ctrl-C during spin: no error
-    with pytest.raises(RuntimeError, match="wait set"):
-        _spin_until_shutdown(_FailingExecutor(context_ok=True))  # the context is fine: a real error
+    proc = subprocess.run([sys.executable, "-c", _MAIN_WITH_FAKE_NODE, case], capture_output=True, text=True, timeout=60)
+    if case == "shutdown-first":
+        assert proc.returncode == 0 and "rc 0" in proc.stdout, proc.stderr
+    else:
+        assert proc.returncode != 0 and "context is invalid" in proc.stderr
