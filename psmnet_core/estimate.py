@@ -15,7 +15,8 @@ class PairEstimate:
     covariance:  (3, 3) over (x, y, yaw), metres^2 / rad^2.
     layout:      (N, 2) joint visible layout in A's frame, metres, CCW, no repeated vertex;
                  shape (0, 2) when none could be extracted, with ``layout_error`` saying why.
-    topdown_prob:(S, S) probability of floor in the anchor top-down view (CONVENTIONS 5).
+    topdown_prob:(S, S) probability of floor in the anchor top-down view (CONVENTIONS 5); with two-way
+                 fusion the layout comes from a wider canvas and can reach past this view.
     timing_ms:   per-stage wall-clock times in milliseconds.
     refinement:  when the geometric alignment ran: method used ("align" or "sp2"), reliable, score, reason.
     """

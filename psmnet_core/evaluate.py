@@ -13,9 +13,10 @@ thresholded masks) and the union is post-processed once (Mostly Manhattan).
 With the true pose, PSMNet's layout rows keep the pose as given: the paper removes
 pose refinement when the pose is known (``--true-pose-refinement`` changes this);
 the pose table's true-pose row still reports what refinement does to a true pose,
-and the sweep refines at every level, its first included. Where the pose is kept as
-given, ``--two-way on`` also runs PSMNet with B as the anchor and averages the two maps
-(psmnet_core.two_way; off by default, as in the estimator).
+and the sweep refines at every level, its first included. ``--two-way on`` also runs
+PSMNet with B as the anchor, through the pose its layout uses, and takes its layouts from a
+top-down canvas twice as wide as A's view (psmnet_core.two_way; off by default, as in the
+estimator); the union is then merged on the same canvas, so that both rows see as far.
 Columns: Overall, Overlap-High (> 0.9), Medium (0.5-0.9), Low (< 0.5); figures:
 2D IoU (%) and delta_1 (psmnet_core.metrics). The noisy pose draws per pair a
 translation of uniform length in [0, 1 m] in a uniform direction and a rotation
@@ -59,7 +60,7 @@ from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_
 from .datasets.common import batch_to_device, polygon_union
 from .geometry import pose2d
 from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner
-from .two_way import two_way_probs, warp_topdown
+from .two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
 from .geometry.topdown import TopDownGrid
 from .postprocess import mask_to_polygon, polygon_to_mostly_manhattan
 
@@ -89,6 +90,7 @@ class Prediction:
     prob: Optional[np.ndarray] = None
     polygon: Optional[np.ndarray] = None
     views: Optional[Tuple[np.ndarray, np.ndarray]] = None  # the union's per-view maps (A, B), each in its own frame
+    grid: Optional[TopDownGrid] = None  # the grid ``prob`` lives on, when not the model's (the two-way canvas)
 
 
 Predictor = Callable[[Dict[str, Any]], List[Prediction]]
@@ -125,17 +127,23 @@ class PSMNetPredictor:
         out = self.model(b["anchor"], b["secondary"], b["pose_guess"], pose_refiner=refiner)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
+        grid = None
         if self.two_way:
             prob = two_way_probs(self.model, b["anchor"], b["secondary"], out["pose"], prob, self.grid)
-        return [Prediction(pose=pose[i], prob=prob[i]) for i in range(len(prob))]
+            grid = canvas_grid(self.grid)
+        return [Prediction(pose=pose[i], prob=prob[i], grid=grid) for i in range(len(prob))]
 
 
 class SingleViewUnionPredictor:
-    """The single-view baseline of the paper: per-view layouts merged through the given pose."""
+    """The single-view baseline of the paper: per-view layouts merged through the given pose.
 
-    def __init__(self, model: torch.nn.Module, device: str = "cpu"):
+    ``extend``: merge on the two-way canvas (twice as wide as A's view, B's map reaching past A's grid),
+    for comparison with two-way PSMNet, which sees as far."""
+
+    def __init__(self, model: torch.nn.Module, device: str = "cpu", extend: bool = False):
         self.model, self.device = model, device
         self.grid = model.cfg.grid
+        self.extend = bool(extend)
         self._cache: Dict[str, tuple] = {}
 
     @torch.no_grad()
@@ -154,8 +162,13 @@ class SingleViewUnionPredictor:
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
         guesses = batch["pose_guess"].double().numpy()
         out = []
+        canvas = canvas_grid(self.grid) if self.extend else None
         for (pa, pb), g in zip(self.view_probs(batch), guesses):
-            out.append(Prediction(pose=g, prob=np.maximum(pa, warp_topdown(pb, g, self.grid)), views=(pa, pb)))
+            if canvas is None:
+                merged = np.maximum(pa, warp_topdown(pb, g, self.grid))
+            else:
+                merged = np.maximum(embed_in_canvas(pa, self.grid), warp_topdown(pb, g, self.grid, canvas))
+            out.append(Prediction(pose=g, prob=merged, views=(pa, pb), grid=canvas))
         return out
 
 
@@ -217,7 +230,7 @@ def polygons_of(pred: Prediction, grid: TopDownGrid, methods: Sequence[str], thr
         if pred.polygon is not None:
             out[m] = np.asarray(pred.polygon)
         else:
-            out[m] = mask_to_polygon(pred.prob, grid, method=m, threshold=threshold).polygon
+            out[m] = mask_to_polygon(pred.prob, pred.grid or grid, method=m, threshold=threshold).polygon
     return out
 
 
@@ -242,14 +255,14 @@ def threshold_scores(pred: Prediction, row: str, batch: Dict[str, Any], i: int, 
     gt = batch["joint_layout"][i]
     for t in thresholds:
         key = f"thr/{cond}/{t:g}"
-        out[f"{key}/{row}"] = _iou(mask_to_polygon(pred.prob, grid, threshold=t).polygon, gt)
+        out[f"{key}/{row}"] = _iou(mask_to_polygon(pred.prob, pred.grid or grid, threshold=t).polygon, gt)
         if row != "union" or pred.views is None:
             continue
         pa, pb = pred.views
         dp = [mask_to_polygon(v, grid, "douglas_peucker", threshold=t).polygon for v in (pa, pb)]
         mm = [mask_to_polygon(v, grid, threshold=t).polygon for v in (pa, pb)]
         merged = _shape_union(dp[0], pose2d.apply(pred.pose, dp[1]))
-        out[f"{key}/union_paper"] = _iou(polygon_to_mostly_manhattan(merged, grid).polygon, gt)
+        out[f"{key}/union_paper"] = _iou(polygon_to_mostly_manhattan(merged, pred.grid or grid).polygon, gt)
         out[f"{key}/union_polygons"] = _iou(_shape_union(mm[0], pose2d.apply(pred.pose, mm[1])), gt)
         if cond == "gt":  # the single view alone does not depend on the pose: one row is enough
             out[f"{key}/single_view"] = 0.5 * (_iou(mm[0], batch["layout_anchor"][i]) + _iou(mm[1], batch["layout_secondary"][i]))
@@ -511,8 +524,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--true-pose-refinement", choices=POSE_REFINEMENTS, default="none",
                    help="PSMNet's pose in the true-pose rows (default none: the paper removes refinement when the pose is known)")
     p.add_argument("--two-way", choices=("on", "off"), default="off",
-                   help="PSMNet also run with B as the anchor, maps averaged (psmnet_core.two_way; default off, "
-                        "as in the estimator)")
+                   help="PSMNet also run with B as the anchor, layouts from a canvas twice as wide as A's view, the "
+                        "union merged on it too (psmnet_core.two_way; default off, as in the estimator)")
     p.add_argument("--mask-threshold", type=float, default=0.5,
                    help="probability above which a top-down pixel is floor, both rows (default 0.5, as the estimator)")
     p.add_argument("--threshold-table", default=",".join(f"{t:g}" for t in THRESHOLDS),
@@ -554,7 +567,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                 sv_model = load_model(sv, args.device, single_view=True)
                 if (sv_model.cfg.topdown_size, sv_model.cfg.topdown_fov_deg) != (cfg.topdown_size, cfg.topdown_fov_deg):
                     raise ValueError("the single-view and PSMNet checkpoints use different top-down grids")
-                uni = SingleViewUnionPredictor(sv_model, args.device)
+                uni = SingleViewUnionPredictor(sv_model, args.device, extend=two_way)
             else:
                 log.warning("no single-view checkpoint (%s): the union baseline row is left out", sv)
         kind = detect_kind(args.data)

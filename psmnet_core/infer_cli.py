@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default=DEFAULT_POSE_REFINEMENT,
                     help="sp2: the network's pose; sp2+align: then register the predicted floor boundaries "
                          f"(default {DEFAULT_POSE_REFINEMENT}; docs/pose_align.md); none: the pose guess is exact")
+    ap.add_argument("--two-way", action="store_true",
+                    help="a second network pass with B as the anchor; the layout comes from a top-down view twice "
+                         "as wide, so big rooms are not cut at its edge (twice the network time)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 
@@ -112,7 +115,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         est = PSMNetEstimator(
             args.checkpoint, device=args.device, manhattan_threshold_deg=args.manhattan_threshold_deg,
             mask_threshold=args.mask_threshold, polygon_method=args.method, num_threads=args.num_threads,
-            pose_refinement=args.pose_refinement,
+            pose_refinement=args.pose_refinement, two_way=args.two_way,
         )
     except (CheckpointError, FileNotFoundError, ValueError) as exc:
         print(f"psmnet-infer: {exc}", file=sys.stderr)

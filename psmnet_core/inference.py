@@ -26,7 +26,7 @@ from .checkpoint import Checkpoint, build_model_from_checkpoint, load_checkpoint
 from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
 from .pose_align import BoundaryPoseRefiner
-from .two_way import two_way_probs
+from .two_way import canvas_grid, two_way_probs
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
 POLYGON_METHODS = ("mostly_manhattan", "douglas_peucker")
@@ -132,9 +132,10 @@ class PSMNetEstimator:
                   predicted floor boundaries, psmnet_core.pose_align; its covariance is reported when it is
                   reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
                   "none" keeps the given pose (for a pose known exactly; the covariance is the network's).
-    two_way:      also run the network with the secondary view as the anchor and average the two top-down
-                  maps (psmnet_core.two_way; twice the network time). Off by default: with the shipped
-                  model it lost 0.5 points of IoU on validation pairs with the true pose (docs/results.md).
+    two_way:      also run the network with the secondary view as the anchor and take the layout from a
+                  top-down canvas twice as wide as A's view, B's pass filling it beyond A's grid
+                  (psmnet_core.two_way), so that big rooms are not cut at the view's edge; twice the
+                  network time, off by default. ``topdown_prob`` stays A's own (S, S) map.
     """
 
     def __init__(
@@ -217,8 +218,10 @@ class PSMNetEstimator:
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
+            layout_prob, layout_grid = prob, self.grid
             if self.two_way:
-                prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)
+                layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)
+                layout_grid = canvas_grid(self.grid)
         self._sync()
         align = refiner.results if isinstance(refiner, BoundaryPoseRefiner) else []
         model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs)
@@ -227,7 +230,8 @@ class PSMNetEstimator:
             t1 = time.perf_counter()
             h = p.camera_height
             poly = mask_to_polygon(
-                prob[k], self.grid, self.polygon_method, threshold=self.mask_threshold, gamma_deg=self.manhattan_threshold_deg
+                layout_prob[k], layout_grid, self.polygon_method, threshold=self.mask_threshold,
+                gamma_deg=self.manhattan_threshold_deg,
             )
             layout = np.asarray(poly.polygon, dtype=np.float64).reshape(-1, 2) * h
             # Laplace(b) has variance 2 b^2; x and y scales are in camera heights

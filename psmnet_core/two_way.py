@@ -1,21 +1,22 @@
 """Top-down maps between the two cameras' grids, and the two-way fusion of PSMNet's output.
 
-``warp_topdown`` resamples B's top-down map into A's grid through the pose of B in A
-(zero outside B's grid); the single-view union baseline and the two-way fusion use it.
+``warp_topdown`` resamples B's top-down map into A's grid (or any grid in A's frame) through the
+pose of B in A (zero outside B's grid); the single-view union baseline and the two-way fusion use it.
 
-Two-way fusion: PSMNet sees the room from the anchor; the part near B is predicted from
-B's features warped far across A's grid. A second pass with B as the anchor (and the
-inverse pose) predicts that part from B's own viewpoint; its map, warped into A's grid,
-is averaged with the first where it is defined. It needs a pose that is already right.
-It helped a model whose layout branch was trained through SP2's rough pose (about 2
-points of IoU with the true pose on synthetic validation pairs); the shipped model's
-layout is trained through the true pose and uses B's features well on its own, and
-there the fusion lost 0.5 points, so it is off by default (``two_way=True``);
-docs/results.md.
+Two-way fusion: A's top-down view spans tan(80 deg) = 5.7 camera heights each way (about 9 m
+at 1.6 m), and a joint layout that reaches past it is cut at its edge; that costs big rooms
+most of what they lose (on the ZInD sample tour, 12 of 83 pairs reach past it and score 54 %
+against 72 % for the rest). A second pass with B as the anchor (and the inverse pose) predicts
+the joint layout in B's view. The fused map lives on a canvas twice as wide as A's grid, with
+the same pixels: A's own map inside A's grid, B's pass warped in beyond it, where B's grid
+reaches. The layout polygon is taken from the canvas, so it can reach past A's view. It needs a
+pose that is already right and doubles the network time, so it is off by default
+(``two_way=True``); docs/results.md has its figures.
 """
 from __future__ import annotations
 
-from typing import Callable
+import math
+from typing import Callable, Optional
 
 import cv2
 import numpy as np
@@ -25,9 +26,29 @@ from .geometry import pose2d
 from .geometry.topdown import TopDownGrid
 
 
-def _b_pixels(pose: np.ndarray, grid: TopDownGrid):
-    """Fractional (row, column) in B's grid of every cell centre of A's grid, through the pose of B in A."""
-    pts_a = grid.floor_points()  # (S, S, 2)
+CANVAS_FACTOR = 2  # the two-way canvas is this many times as wide as A's grid
+
+
+def canvas_grid(grid: TopDownGrid) -> TopDownGrid:
+    """A grid in A's frame ``CANVAS_FACTOR`` times as wide as ``grid``, with the same pixels and A's grid at its centre."""
+    if grid.size % 2:
+        raise ValueError(f"the two-way canvas needs an even top-down size, got {grid.size}")
+    return TopDownGrid(grid.size * CANVAS_FACTOR, 2.0 * math.degrees(math.atan(CANVAS_FACTOR * grid.half_extent)))
+
+
+def embed_in_canvas(prob_a: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+    """A's (S, S) map placed at the centre of its canvas (zero around it)."""
+    s = grid.size
+    off = (CANVAS_FACTOR - 1) * s // 2
+    out = np.zeros((CANVAS_FACTOR * s, CANVAS_FACTOR * s), np.float32)
+    out[off:off + s, off:off + s] = prob_a
+    return out
+
+
+def _b_pixels(pose: np.ndarray, grid: TopDownGrid, target: Optional[TopDownGrid] = None):
+    """Fractional (row, column) in B's grid (``grid``) of every cell centre of ``target`` (default: A's grid,
+    ``grid`` again), through the pose of B in A."""
+    pts_a = (target or grid).floor_points()  # (S', S', 2)
     pts_b = pose2d.apply_inverse(np.asarray(pose, np.float64), pts_a.reshape(-1, 2)).reshape(pts_a.shape)
     r, c = grid.floor_to_pixel(pts_b)
     return r.astype(np.float32), c.astype(np.float32)
@@ -38,17 +59,21 @@ def _remap(prob_b: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
                      borderValue=0.0)
 
 
-def warp_topdown(prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
-    """B's top-down map (S, S) resampled into A's top-down grid through the pose of B in A (camera heights);
-    zero where A's cells fall outside B's grid."""
-    return _remap(prob_b, *_b_pixels(pose, grid))
+def warp_topdown(prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid,
+                 target: Optional[TopDownGrid] = None) -> np.ndarray:
+    """B's top-down map (S, S) on ``grid`` resampled into A's top-down grid (or ``target``, another grid in
+    A's frame) through the pose of B in A (camera heights); zero where the cells fall outside B's grid."""
+    return _remap(prob_b, *_b_pixels(pose, grid, target))
 
 
 def fuse_two_way(prob_a: np.ndarray, prob_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
-    """Average A-anchored and B-anchored top-down probabilities in A's grid where B's grid covers a cell."""
-    r, c = _b_pixels(pose, grid)
+    """A-anchored and B-anchored (S, S) maps fused on the canvas (``canvas_grid(grid)``): A's map inside
+    A's grid, B's warped in beyond it where B's grid reaches, zero elsewhere."""
+    canvas = canvas_grid(grid)
+    r, c = _b_pixels(pose, grid, canvas)
     covered = _remap(np.ones_like(prob_b, dtype=np.float32), r, c) > 0.999  # no border zeros in the bilinear mix
-    return np.where(covered, 0.5 * (prob_a + _remap(prob_b, r, c)), prob_a).astype(np.float32)
+    in_a = embed_in_canvas(np.ones_like(prob_a, dtype=np.float32), grid) > 0.5
+    return np.where(in_a, embed_in_canvas(prob_a, grid), np.where(covered, _remap(prob_b, r, c), 0.0)).astype(np.float32)
 
 
 def reverse_pass_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor,
@@ -63,7 +88,8 @@ def reverse_pass_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: 
 
 def two_way_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose: torch.Tensor,
                   prob_a: np.ndarray, grid: TopDownGrid) -> np.ndarray:
-    """The first pass's maps ``prob_a`` (N, S, S) fused with a reverse pass through ``pose`` (N, 3)."""
+    """The first pass's maps ``prob_a`` (N, S, S) fused with a reverse pass through ``pose`` (N, 3):
+    (N, 2S, 2S) maps on ``canvas_grid(grid)``."""
     prob_b = reverse_pass_probs(model, anchor, secondary, pose)
     pose_np = pose.detach().double().cpu().numpy()
     return np.stack([fuse_two_way(prob_a[k], prob_b[k], pose_np[k], grid) for k in range(len(prob_a))])

@@ -85,6 +85,9 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
                                         "geometric alignment of the floor boundaries) or none (the guess is exact); "
                                         "empty = the estimator's default", read_only=True,
                                         constraints="'' | none | sp2 | sp2+align")),
+    "two_way": (False, _descriptor("Also run the network with the secondary view as the anchor and take the layout "
+                                   "from a top-down view twice as wide (big rooms are not cut at ~9 m); twice the "
+                                   "network time", read_only=True)),
     "max_tilt_deg": (5.0, _descriptor("Largest roll/pitch (deg) of a pose guess still treated as planar",
                                       float_range=(0.0, 90.0))),
     "publish_marker": (True, _descriptor("Also publish the layout as a LINE_STRIP marker")),
@@ -201,6 +204,8 @@ class PsmnetNode(LifecycleNode):
             options = {"manhattan_threshold_deg": float(self._p("manhattan_threshold_deg"))}
             if self._p("pose_refinement"):
                 options["pose_refinement"] = str(self._p("pose_refinement"))
+            if self._p("two_way"):
+                options["two_way"] = True
             self._estimator = self._estimator_factory(checkpoint, device, options)
         except Exception as exc:  # noqa: BLE001 - a failed load is reported, the node stays unconfigured
             self.configure_error = f"could not load the model ({checkpoint or 'shipped default'}): {exc}"

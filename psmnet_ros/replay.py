@@ -321,6 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped model)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:N)")
     p.add_argument("--pose-refinement", help="sp2, sp2+align or none (default: the estimator's default)")
+    p.add_argument("--two-way", action="store_true",
+                   help="a second network pass with B as the anchor; layouts may reach past A's top-down view")
     p.add_argument("--camera-height", type=float, help="metres (default: from ground_truth.json, else 1.6)")
     p.add_argument("--slop", type=float, default=0.05, help="synchroniser slop in seconds (default 0.05)")
     p.add_argument("--queue-size", type=int, default=10, help="synchroniser queue size (default 10)")
@@ -340,7 +342,12 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
 
 def estimator_options(args: argparse.Namespace) -> Dict[str, Any]:
     """Estimator keyword options given on the command line."""
-    return {"pose_refinement": args.pose_refinement} if getattr(args, "pose_refinement", None) else {}
+    out: Dict[str, Any] = {}
+    if getattr(args, "pose_refinement", None):
+        out["pose_refinement"] = args.pose_refinement
+    if getattr(args, "two_way", False):
+        out["two_way"] = True
+    return out
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -88,3 +88,21 @@ def test_fatal_errors_exit_nonzero(workdir, capsys):
     assert main([str(workdir / "p.jsonl"), "--out", str(out), "--checkpoint", str(workdir / "nope.pt")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_two_way_runs_the_second_pass_and_keeps_the_pose(workdir, monkeypatch):
+    import psmnet_core.inference as inference
+
+    calls = []
+    real = inference.two_way_probs
+    monkeypatch.setattr(inference, "two_way_probs", lambda *a, **k: calls.append(1) or real(*a, **k))
+    pairs = workdir / "pairs.jsonl"
+    pairs.write_text(_line("p1") + "\n")
+    res = {}
+    for flag in ([], ["--two-way"]):
+        out = workdir / f"out{len(flag)}.jsonl"
+        assert main([str(pairs), "--out", str(out), "--checkpoint", str(workdir / "tiny.pt"), "--no-progress",
+                     "--pose-refinement", "none", *flag]) == 0
+        res[len(flag)] = json.loads(out.read_text().splitlines()[0])
+    assert calls == [1]  # only the --two-way run made the second pass
+    assert res[1]["pose"] == res[0]["pose"]

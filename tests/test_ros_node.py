@@ -385,6 +385,19 @@ def test_parameters_are_validated(ros_context):
         rig.close()
 
 
+def test_two_way_parameter_reaches_the_estimator(ros_context):
+    made = []
+    node = PsmnetNode(namespace="/tw", context=ros_context[0],
+                      parameter_overrides=[Parameter("autostart", value=False), Parameter("two_way", value=True)],
+                      estimator_factory=lambda c, d, o: made.append(o) or GuessPlusDelta())
+    try:
+        node.trigger_configure()
+        assert made == [{"manhattan_threshold_deg": 10.0, "two_way": True}]
+        assert node.describe_parameter("two_way").read_only
+    finally:
+        node.destroy_node()
+
+
 def test_lifecycle_transitions(ros_context):
     ctx = ros_context[0]
     made = []

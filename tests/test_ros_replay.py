@@ -223,3 +223,10 @@ def test_only_the_node_imports_rclpy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_replay_estimator_options_from_the_command_line():
+    parse = replay.build_parser().parse_args
+    assert replay.estimator_options(parse(["bag", "--out", "o"])) == {}
+    assert replay.estimator_options(parse(["bag", "--out", "o", "--two-way", "--pose-refinement", "sp2"])) == {
+        "pose_refinement": "sp2", "two_way": True}
