@@ -186,6 +186,8 @@ class PSMNetEstimator:
         self.pose_refinement = pose_refinement
         self.align_config = align_config
         self.two_way = bool(two_way)
+        if self.two_way:
+            canvas_grid(self.grid)  # refuses a top-down size the canvas cannot centre, here rather than per pair
 
     # ------------------------------------------------------------------------------------------
     def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:

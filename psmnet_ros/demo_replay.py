@@ -125,6 +125,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped model)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--pose-refinement", help="sp2 or sp2+align (default: the estimator's default)")
+    p.add_argument("--two-way", action="store_true",
+                   help="a second network pass with B as the anchor; layouts may reach past A's top-down view")
     p.add_argument("--no-pictures", action="store_true")
     args = p.parse_args(argv)
 

@@ -213,3 +213,40 @@ def test_threshold_scores_merge_what_only_b_sees_through_the_pose(monkeypatch):
                         lambda poly, g: PolygonResult(np.zeros((0, 2)), "stub"))
     s2 = evaluate.threshold_scores(pred, "union", batch, 0, grid, (0.6,))
     assert s2["thr/gt/0.6/union_paper"] == 0.0 and s2["thr/gt/0.6/union_polygons"] > 0.95
+
+
+class _MapsAsLogits(torch.nn.Module):
+    """A stand-in single-view model whose top-down output is a given floor mask per image (by image index)."""
+
+    def __init__(self, grid, masks):
+        super().__init__()
+        self.cfg = type("Cfg", (), {"grid": grid})()
+        self.masks = masks
+
+    def forward(self, imgs):
+        m = torch.as_tensor(np.stack(self.masks[: len(imgs)]), dtype=torch.float32)[:, None]
+        return {"topdown_logits": 20.0 * (m - 0.5)}
+
+
+def test_union_on_the_canvas_reaches_past_a_s_view():
+    """A room longer than A's view: the union merged in A's grid is cut at its edge, on the canvas it is whole,
+    and every table reads the map on the grid it lives on."""
+    from psmnet_core.two_way import canvas_grid
+
+    grid = TopDownGrid(128, 160.0)
+    room = np.array([[-2.0, -1.5], [8.0, -1.5], [8.0, 1.5], [-2.0, 1.5]])  # A's view ends at x = 5.67
+    pose = np.array([4.0, 0.5, 0.4])
+    masks = [grid.rasterize(room), grid.rasterize(pose2d.apply_inverse(pose, room))]  # A's image, then B's
+    batch = {"id": ["p0"], "anchor": torch.zeros(1, 3, 8, 16), "secondary": torch.zeros(1, 3, 8, 16),
+             "pose_guess": torch.as_tensor(pose[None]), "joint_layout": [room]}
+    ious = {}
+    for extend in (False, True):
+        pred = evaluate.SingleViewUnionPredictor(_MapsAsLogits(grid, masks), extend=extend)(batch)[0]
+        assert (pred.grid is not None) == extend and pred.prob.shape == ((256, 256) if extend else (128, 128))
+        poly = evaluate.polygons_of(pred, grid, ["mostly_manhattan"])["mostly_manhattan"]
+        ious[extend] = metrics.iou_2d(poly, room)
+        batch.update(layout_anchor=[room], layout_secondary=[pose2d.apply_inverse(pose, room)])
+        t = evaluate.threshold_scores(pred, "union", batch, 0, grid, (0.5,))
+        assert t["thr/gt/0.5/union"] == pytest.approx(ious[extend])
+    assert ious[False] < 0.8 and ious[True] > 0.95
+    assert canvas_grid(grid).half_extent == pytest.approx(2 * grid.half_extent)
