@@ -119,6 +119,7 @@ class PSMNetPredictor:
         self.model, self.device, self.pose_refinement = model, device, pose_refinement
         self.two_way = bool(two_way)
         self.grid = model.cfg.grid
+        self.canvas = canvas_grid(self.grid) if self.two_way else None  # the grid two-way maps live on
 
     @torch.no_grad()
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
@@ -127,11 +128,9 @@ class PSMNetPredictor:
         out = self.model(b["anchor"], b["secondary"], b["pose_guess"], pose_refiner=refiner)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
-        grid = None
         if self.two_way:
             prob = two_way_probs(self.model, b["anchor"], b["secondary"], out["pose"], prob, self.grid)
-            grid = canvas_grid(self.grid)
-        return [Prediction(pose=pose[i], prob=prob[i], grid=grid) for i in range(len(prob))]
+        return [Prediction(pose=pose[i], prob=prob[i], grid=self.canvas) for i in range(len(prob))]
 
 
 class SingleViewUnionPredictor:
@@ -143,7 +142,7 @@ class SingleViewUnionPredictor:
     def __init__(self, model: torch.nn.Module, device: str = "cpu", extend: bool = False):
         self.model, self.device = model, device
         self.grid = model.cfg.grid
-        self.extend = bool(extend)
+        self.canvas = canvas_grid(self.grid) if extend else None  # the grid the merged maps live on when extended
         self._cache: Dict[str, tuple] = {}
 
     @torch.no_grad()
@@ -162,13 +161,12 @@ class SingleViewUnionPredictor:
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
         guesses = batch["pose_guess"].double().numpy()
         out = []
-        canvas = canvas_grid(self.grid) if self.extend else None
         for (pa, pb), g in zip(self.view_probs(batch), guesses):
-            if canvas is None:
+            if self.canvas is None:
                 merged = np.maximum(pa, warp_topdown(pb, g, self.grid))
             else:
-                merged = np.maximum(embed_in_canvas(pa, self.grid), warp_topdown(pb, g, self.grid, canvas))
-            out.append(Prediction(pose=g, prob=merged, views=(pa, pb), grid=canvas))
+                merged = np.maximum(embed_in_canvas(pa, self.grid), warp_topdown(pb, g, self.grid, self.canvas))
+            out.append(Prediction(pose=g, prob=merged, views=(pa, pb), grid=self.canvas))
         return out
 
 
@@ -206,13 +204,9 @@ def sweep_guess(pose_true: np.ndarray, camera_height: float, index: int, seed: i
 # ---- scoring ---------------------------------------------------------------------------------------
 
 
-def _iou(poly: np.ndarray, gt: Any) -> float:
-    return metrics.iou_2d(poly, np.asarray(gt)) if len(poly) >= 3 else 0.0
-
-
 def score(pred_poly: np.ndarray, batch: Dict[str, Any], i: int, with_delta: bool = True) -> Dict[str, float]:
     gt = np.asarray(batch["joint_layout"][i])
-    res = {"iou": _iou(pred_poly, gt)}
+    res = {"iou": metrics.iou_2d(pred_poly, gt)}
     ceiling = float(batch["ceiling_height"][i])
     if with_delta:
         if math.isfinite(ceiling) and ceiling > 1.0 and len(pred_poly) >= 3:
@@ -255,17 +249,18 @@ def threshold_scores(pred: Prediction, row: str, batch: Dict[str, Any], i: int, 
     gt = batch["joint_layout"][i]
     for t in thresholds:
         key = f"thr/{cond}/{t:g}"
-        out[f"{key}/{row}"] = _iou(mask_to_polygon(pred.prob, pred.grid or grid, threshold=t).polygon, gt)
+        out[f"{key}/{row}"] = metrics.iou_2d(mask_to_polygon(pred.prob, pred.grid or grid, threshold=t).polygon, gt)
         if row != "union" or pred.views is None:
             continue
         pa, pb = pred.views
         dp = [mask_to_polygon(v, grid, "douglas_peucker", threshold=t).polygon for v in (pa, pb)]
         mm = [mask_to_polygon(v, grid, threshold=t).polygon for v in (pa, pb)]
         merged = _shape_union(dp[0], pose2d.apply(pred.pose, dp[1]))
-        out[f"{key}/union_paper"] = _iou(polygon_to_mostly_manhattan(merged, pred.grid or grid).polygon, gt)
-        out[f"{key}/union_polygons"] = _iou(_shape_union(mm[0], pose2d.apply(pred.pose, mm[1])), gt)
+        out[f"{key}/union_paper"] = metrics.iou_2d(polygon_to_mostly_manhattan(merged, pred.grid or grid).polygon, gt)
+        out[f"{key}/union_polygons"] = metrics.iou_2d(_shape_union(mm[0], pose2d.apply(pred.pose, mm[1])), gt)
         if cond == "gt":  # the single view alone does not depend on the pose: one row is enough
-            out[f"{key}/single_view"] = 0.5 * (_iou(mm[0], batch["layout_anchor"][i]) + _iou(mm[1], batch["layout_secondary"][i]))
+            out[f"{key}/single_view"] = 0.5 * (metrics.iou_2d(mm[0], batch["layout_anchor"][i])
+                                               + metrics.iou_2d(mm[1], batch["layout_secondary"][i]))
     return out
 
 
@@ -541,11 +536,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         try:
             thresholds = [float(t) for t in args.threshold_table.split(",") if t.strip()]
         except ValueError:
+            thresholds = [math.nan]  # refused just below, with the same message as a value out of range
+        if not all(0.0 < t < 1.0 for t in thresholds):
             raise ValueError(f"--threshold-table: expected comma-separated numbers in (0, 1), got {args.threshold_table!r}")
         if not 0.0 < args.mask_threshold < 1.0:
             raise ValueError(f"--mask-threshold: expected a number in (0, 1), got {args.mask_threshold}")
-        if not all(0.0 < t < 1.0 for t in thresholds):
-            raise ValueError(f"--threshold-table: expected comma-separated numbers in (0, 1), got {args.threshold_table!r}")
         weights = Path(__file__).resolve().parent / "weights"
         if args.oracle:
             from .model import PSMNetConfig

@@ -186,8 +186,8 @@ class PSMNetEstimator:
         self.pose_refinement = pose_refinement
         self.align_config = align_config
         self.two_way = bool(two_way)
-        if self.two_way:
-            canvas_grid(self.grid)  # refuses a top-down size the canvas cannot centre, here rather than per pair
+        # the grid the layout is read from: A's view, or the two-way canvas (an odd size is refused here)
+        self.layout_grid = canvas_grid(self.grid) if self.two_way else self.grid
 
     # ------------------------------------------------------------------------------------------
     def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:
@@ -220,10 +220,9 @@ class PSMNetEstimator:
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
-            layout_prob, layout_grid = prob, self.grid
+            layout_prob = prob
             if self.two_way:
                 layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)
-                layout_grid = canvas_grid(self.grid)
         self._sync()
         align = refiner.results if isinstance(refiner, BoundaryPoseRefiner) else []
         model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs)
@@ -232,7 +231,7 @@ class PSMNetEstimator:
             t1 = time.perf_counter()
             h = p.camera_height
             poly = mask_to_polygon(
-                layout_prob[k], layout_grid, self.polygon_method, threshold=self.mask_threshold,
+                layout_prob[k], self.layout_grid, self.polygon_method, threshold=self.mask_threshold,
                 gamma_deg=self.manhattan_threshold_deg,
             )
             layout = np.asarray(poly.polygon, dtype=np.float64).reshape(-1, 2) * h

@@ -15,8 +15,7 @@ pose that is already right and doubles the network time, so it is off by default
 """
 from __future__ import annotations
 
-import math
-from typing import Callable, Optional
+from typing import Callable, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -31,17 +30,19 @@ CANVAS_FACTOR = 2  # the two-way canvas is this many times as wide as A's grid
 
 def canvas_grid(grid: TopDownGrid) -> TopDownGrid:
     """A grid in A's frame ``CANVAS_FACTOR`` times as wide as ``grid``, with the same pixels and A's grid at its centre."""
-    if grid.size % 2:
-        raise ValueError(f"the two-way canvas needs an even top-down size, got {grid.size}")
-    return TopDownGrid(grid.size * CANVAS_FACTOR, 2.0 * math.degrees(math.atan(CANVAS_FACTOR * grid.half_extent)))
+    return grid.widened(CANVAS_FACTOR)
+
+
+def _a_in_canvas(grid: TopDownGrid) -> Tuple[slice, slice]:
+    """The (rows, columns) slices of the canvas that hold A's grid."""
+    off = grid.widened_offset(CANVAS_FACTOR)
+    return slice(off, off + grid.size), slice(off, off + grid.size)
 
 
 def embed_in_canvas(prob_a: np.ndarray, grid: TopDownGrid) -> np.ndarray:
     """A's (S, S) map placed at the centre of its canvas (zero around it)."""
-    s = grid.size
-    off = (CANVAS_FACTOR - 1) * s // 2
-    out = np.zeros((CANVAS_FACTOR * s, CANVAS_FACTOR * s), np.float32)
-    out[off:off + s, off:off + s] = prob_a
+    out = np.zeros((CANVAS_FACTOR * grid.size, CANVAS_FACTOR * grid.size), np.float32)
+    out[_a_in_canvas(grid)] = prob_a
     return out
 
 
@@ -72,8 +73,9 @@ def fuse_two_way(prob_a: np.ndarray, prob_b: np.ndarray, pose: np.ndarray, grid:
     canvas = canvas_grid(grid)
     r, c = _b_pixels(pose, grid, canvas)
     covered = _remap(np.ones_like(prob_b, dtype=np.float32), r, c) > 0.999  # no border zeros in the bilinear mix
-    in_a = embed_in_canvas(np.ones_like(prob_a, dtype=np.float32), grid) > 0.5
-    return np.where(in_a, embed_in_canvas(prob_a, grid), np.where(covered, _remap(prob_b, r, c), 0.0)).astype(np.float32)
+    out = np.where(covered, _remap(prob_b, r, c), 0.0).astype(np.float32)
+    out[_a_in_canvas(grid)] = prob_a
+    return out
 
 
 def reverse_pass_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor,

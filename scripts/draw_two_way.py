@@ -21,10 +21,6 @@ from psmnet_core.datasets.zind import ZindPairDataset
 from psmnet_core.inference import PSMNetEstimator
 
 
-def _iou(poly: np.ndarray, gt: np.ndarray) -> float:
-    return metrics.iou_2d(poly, gt) if len(poly) >= 3 else 0.0
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, help="a ZInD tour or folder of tours")
@@ -47,7 +43,7 @@ def main() -> None:
         r1 = one.estimate(rec.anchor_rgb, rec.secondary_rgb, pose_m, h)
         r2 = two.estimate(rec.anchor_rgb, rec.secondary_rgb, pose_m, h)
         gt = rec.joint_layout * h
-        found.append((_iou(r2.layout, gt) - _iou(r1.layout, gt), rec.id, gt, r1.layout, r2.layout, pose_m, h))
+        found.append((metrics.iou_2d(r2.layout, gt) - metrics.iou_2d(r1.layout, gt), rec.id, gt, r1.layout, r2.layout, pose_m, h))
     if not found:
         raise SystemExit(f"draw_two_way: no pair under {args.data} has a joint layout past A's top-down view")
     found.sort(key=lambda f: -f[0])
@@ -55,8 +51,8 @@ def main() -> None:
     for gain, pid, gt, l1, l2, pose_m, h in found[: args.pairs]:
         view = e * h * np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
         short = " / ".join(re.findall(r"pano_\d+", pid)) or pid[-24:]
-        title = f"{short}: one pass {100 * _iou(l1, gt):.0f} %, two-way {100 * _iou(l2, gt):.0f} %"
-        print(f"{pid}: one pass {100 * _iou(l1, gt):.1f} %, two-way {100 * _iou(l2, gt):.1f} %")
+        title = f"{short}: one pass {100 * metrics.iou_2d(l1, gt):.0f} %, two-way {100 * metrics.iou_2d(l2, gt):.0f} %"
+        print(f"{pid}: one pass {100 * metrics.iou_2d(l1, gt):.1f} %, two-way {100 * metrics.iou_2d(l2, gt):.1f} %")
         tiles.append(viz.plot_topdown(None, [("A's top-down view", view, (170, 170, 170)),
                                              ("truth", gt, (0, 0, 0)),
                                              ("one pass", l1, (230, 60, 60)),

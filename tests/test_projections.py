@@ -241,6 +241,20 @@ def test_e2p_grid_cached_and_cp2_grid_depends_on_pose():
         PR.cp2_grid(torch.zeros(3), grid)
 
 
+@pytest.mark.parametrize("size,factor", [(8, 2), (8, 3), (7, 3)])
+def test_widened_view_has_the_same_pixels_with_the_view_at_its_centre(size, factor):
+    grid = TopDownGrid(size, 120.0)
+    wide, o = grid.widened(factor), grid.widened_offset(factor)
+    assert wide.size == factor * size and wide.pixel_size == pytest.approx(grid.pixel_size)
+    np.testing.assert_allclose(wide.floor_points()[o:o + size, o:o + size], grid.floor_points(), atol=1e-12)
+
+
+def test_a_view_that_cannot_be_widened_on_whole_pixels_is_refused():
+    for size, factor in ((7, 2), (8, 0)):
+        with pytest.raises(ValueError, match="whole pixels"):
+            TopDownGrid(size, 120.0).widened(factor)
+
+
 def test_topdown_grid_conventions():
     grid = TopDownGrid(8, 90.0)
     assert grid.half_extent == pytest.approx(1.0)

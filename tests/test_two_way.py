@@ -37,7 +37,7 @@ def test_canvas_has_a_s_pixels_at_its_centre():
     ones = embed_in_canvas(np.ones((64, 64), np.float32), GRID) > 0.5
     inner = canvas.floor_points()[ones].reshape(64, 64, 2)
     assert np.allclose(inner, GRID.floor_points())
-    with pytest.raises(ValueError, match="even"):
+    with pytest.raises(ValueError, match="whole pixels"):
         canvas_grid(TopDownGrid(63, 160.0))
 
 

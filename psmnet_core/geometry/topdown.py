@@ -48,6 +48,19 @@ class TopDownGrid:
         y = (1.0 - 2.0 * (c + 0.5) / s) * e
         return xp.stack([x, y], -1)
 
+    def widened(self, factor: int) -> "TopDownGrid":
+        """A view ``factor`` times as wide with the same pixels, this one at its centre: pixel (r, c) here is
+        pixel (r + o, c + o) there, o = ``widened_offset(factor)``."""
+        self.widened_offset(factor)  # refuses a size the wider view cannot centre on whole pixels
+        return TopDownGrid(self.size * factor, 2.0 * math.degrees(math.atan(factor * self.half_extent)))
+
+    def widened_offset(self, factor: int) -> int:
+        """Row (and column) of ``widened(factor)`` where this view's pixel 0 lies."""
+        if factor < 1 or (factor - 1) * self.size % 2:
+            raise ValueError(f"a top-down view of {self.size} pixels cannot be widened {factor} times around its "
+                             "centre on whole pixels (factor >= 1, and (factor - 1) x size even)")
+        return (factor - 1) * self.size // 2
+
     def floor_to_pixel(self, points: Array) -> tuple[Array, Array]:
         """Floor points (..., 2) in camera heights to fractional (row, column)."""
         e, s = self.half_extent, self.size
