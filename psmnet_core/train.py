@@ -274,12 +274,6 @@ def val_guess(pose_true: np.ndarray, camera_height: float, index: int, seed: int
     return pose2d.add_delta(pose_true, noise * np.array([s, s, 1.0]))
 
 
-def units_per_metre_default() -> float:
-    from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M
-
-    return 1.0 / DEFAULT_CAMERA_HEIGHT_M
-
-
 @torch.no_grad()
 def validate(model: torch.nn.Module, loader: DataLoader, mcfg: PSMNetConfig, aug: AugmentConfig, seed: int,
              device: torch.device, layout_pose: str = "refined") -> Dict[str, float]:
@@ -304,8 +298,7 @@ def validate(model: torch.nn.Module, loader: DataLoader, mcfg: PSMNetConfig, aug
         union = (pred | gt).flatten(1).sum(1).float().clamp_min(1)
         ious.extend((inter / union).tolist())
         if "pose" in out:
-            h = torch.tensor([c if math.isfinite(c) else 1.0 / units_per_metre_default() for c in batch["camera_height"]],
-                             device=device)
+            h = torch.tensor([1.0 / units_per_metre_at(c) for c in batch["camera_height"]], device=device)
             for pose, tl, rl in ((b["pose_guess"], tg, rg), (out["pose"].float(), tr, rr)):
                 t, r = pose2d.pose_error(pose.double(), b["pose_true"].double())
                 tl.extend((t * h).tolist())

@@ -209,6 +209,6 @@ def test_nudged_true_pose_has_the_configured_spread_in_metres_and_exact_share():
     assert float(d[first, 0].std()) == pytest.approx(0.05, rel=0.1)
     second = moved.clone()
     second[: n // 2] = False
-    from psmnet_core.train import units_per_metre_default
-    assert float(d[second, 1].std()) == pytest.approx(0.1 * units_per_metre_default(), rel=0.1)
+    from psmnet_core.datasets.augment import units_per_metre_at
+    assert float(d[second, 1].std()) == pytest.approx(0.1 * units_per_metre_at(None), rel=0.1)
     assert math.degrees(float(d[moved, 2].std())) == pytest.approx(2.0, rel=0.1)
