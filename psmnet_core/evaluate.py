@@ -235,21 +235,25 @@ def _shape_union(a: np.ndarray, b_in_a: np.ndarray) -> np.ndarray:
 
 
 def threshold_scores(pred: Prediction, row: str, batch: Dict[str, Any], i: int, grid: TopDownGrid,
-                     thresholds: Sequence[float], cond: str = "gt") -> Dict[str, float]:
+                     thresholds: Sequence[float], cond: str = "gt",
+                     known: Optional[Dict[float, np.ndarray]] = None) -> Dict[str, float]:
     """2D IoU at each mask threshold, for the threshold table of pose condition ``cond`` (see ``THRESHOLD_VARIANTS``).
 
     PSMNet's row gives ``psmnet``; the union row gives ``union`` (the baseline as in Table 1) and, from its
     per-view maps, ``union_paper`` (each view post-processed without Manhattan snapping, Douglas-Peucker as
     AtlantaNet's, the shapes merged, Mostly Manhattan on the merged shape: the paper's procedure),
     ``union_polygons`` (each view Mostly Manhattan, the shapes merged, nothing after) and ``single_view``
-    (each view's polygon against its own true layout, mean of the two views; true-pose condition only)."""
+    (each view's polygon against its own true layout, mean of the two views; true-pose condition only).
+    ``known``: the row's Mostly Manhattan polygons already made at some thresholds (reused, not redone)."""
     out: Dict[str, float] = {}
+    known = known or {}
     if pred.prob is None:
         return out
     gt = batch["joint_layout"][i]
     for t in thresholds:
         key = f"thr/{cond}/{t:g}"
-        out[f"{key}/{row}"] = metrics.iou_2d(mask_to_polygon(pred.prob, pred.grid or grid, threshold=t).polygon, gt)
+        poly = known[t] if t in known else mask_to_polygon(pred.prob, pred.grid or grid, threshold=t).polygon
+        out[f"{key}/{row}"] = metrics.iou_2d(poly, gt)
         if row != "union" or pred.views is None:
             continue
         pa, pb = pred.views
@@ -330,9 +334,10 @@ def evaluate(
                 known = row_name == "psmnet" and cond == "gt" and psmnet_true is not None
                 preds = (psmnet_true if known else pred_fn)(batch)
                 for i, p in enumerate(preds):
-                    if thresholds:
-                        rows[i].update(threshold_scores(p, row_name, batch, i, grid, thresholds, cond))
                     polys = polygons_of(p, grid, methods, mask_threshold)
+                    if thresholds:
+                        rows[i].update(threshold_scores(p, row_name, batch, i, grid, thresholds, cond,
+                                                        known={mask_threshold: polys["mostly_manhattan"]} if p.polygon is None else None))
                     for m, poly in polys.items():
                         s = score(poly, batch, i, with_delta=delta and m == "mostly_manhattan")
                         for k, v in s.items():

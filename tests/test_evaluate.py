@@ -174,6 +174,11 @@ def test_threshold_table_thresholds_each_map_at_each_column(toy_set):
                              thresholds=())
     assert high["table1"]["psmnet/gt"]["iou"]["overall"]["mean"] == 0.0
     assert high["table1"]["union/gt"]["iou"]["overall"]["mean"] > 0.95 and high["threshold_table"] == {}
+    # the column at the main threshold reuses Table 1's polygons; the other columns still make their own
+    both = evaluate.evaluate(ds, psmnet, union, grid, sweep_levels=0, delta=False, progress=False, mask_threshold=0.7,
+                             thresholds=(0.6, 0.7))["threshold_table"]
+    assert both["gt/psmnet"]["0.7"] == 0.0 and both["gt/psmnet"]["0.6"] > 0.95
+    assert both["gt/union"]["0.7"] > 0.95 and both["gt/union"]["0.6"] > 0.95
     md = evaluate.to_markdown(res)
     assert "### Mask threshold" in md and "| PSMNet | 9" in md
     with pytest.raises(ValueError, match="mask thresholds"):
