@@ -298,17 +298,22 @@ def evaluate(
     psmnet_true: Optional[Predictor] = None,
     mask_threshold: float = 0.5,
     thresholds: Sequence[float] = THRESHOLDS,
+    keep_layouts: bool = False,
 ) -> Dict[str, Any]:
     """All tables as a JSON-ready dict (see module doc).
 
     ``psmnet_true``: PSMNet for the layout rows with the true pose (the paper removes pose refinement
     there); None uses ``psmnet``. The pose-error row of the true pose always comes from ``psmnet``.
     ``mask_threshold``: the probability above which a top-down pixel is floor, for every table but the
-    threshold table, whose columns are ``thresholds`` (both poses; empty: no table)."""
+    threshold table, whose columns are ``thresholds`` (both poses; empty: no table).
+    ``keep_layouts``: also return ``layouts``, per pair the polygons (Mostly Manhattan, camera heights, A's
+    frame) of each row and pose and the poses (true, and PSMNet's guess and refinement per pose
+    condition), for pictures (``eval_pictures``); not written to results.json."""
     if not 0.0 < mask_threshold < 1.0 or not all(0.0 < t < 1.0 for t in thresholds):
         raise ValueError(f"mask thresholds must lie in (0, 1), got {mask_threshold} and {list(thresholds)}")
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0, collate_fn=collate_pairs)
     pairs: List[Dict[str, Any]] = []
+    layouts: List[Dict[str, Any]] = []
     sweep: List[Dict[str, Any]] = []
     bar = None
     if progress:
@@ -322,6 +327,7 @@ def evaluate(
         heights = [float(h) for h in batch["camera_height"]]
         rows = [{"id": batch["id"][i], "overlap": float(batch["overlap"][i]), "covisibility": float(batch["covisibility"][i]),
                  "camera_height_m": heights[i]} for i in range(n)]
+        lay = [{"joint": np.asarray(batch["joint_layout"][i]), "pose_true": true[i]} for i in range(n)]
         for cond in ("gt", "noisy"):
             if cond == "gt":
                 guesses = true.copy()
@@ -335,6 +341,7 @@ def evaluate(
                 preds = (psmnet_true if known else pred_fn)(batch)
                 for i, p in enumerate(preds):
                     polys = polygons_of(p, grid, methods, mask_threshold)
+                    lay[i][f"{row_name}/{cond}"] = polys["mostly_manhattan"]
                     if thresholds:
                         rows[i].update(threshold_scores(p, row_name, batch, i, grid, thresholds, cond,
                                                         known={mask_threshold: polys["mostly_manhattan"]} if p.polygon is None else None))
@@ -351,6 +358,7 @@ def evaluate(
                         tr, rr = metrics.pose_errors(p.pose, true[i])
                         rows[i].update({f"pose/{cond}/guess_t_m": tg * h, f"pose/{cond}/guess_r_deg": rg,
                                         f"pose/{cond}/refined_t_m": tr * h, f"pose/{cond}/refined_r_deg": rr})
+                        lay[i].update({f"pose_guess/{cond}": guesses[i], f"pose_refined/{cond}": np.asarray(p.pose)})
         for level in range(sweep_levels):
             guesses = np.stack([sweep_guess(true[i], heights[i], index + i, seed, level) for i in range(n)])
             batch["pose_guess"] = torch.as_tensor(guesses, dtype=torch.float32)
@@ -362,6 +370,8 @@ def evaluate(
                     sweep.append({"level": level, "row": row_name, "overlap": rows[i]["overlap"],
                                   **score(poly, batch, i, with_delta=False)})
         pairs.extend(rows)
+        if keep_layouts:
+            layouts.extend(lay)
         index += n
         if bar is not None:
             bar.update(n)
@@ -373,6 +383,8 @@ def evaluate(
         f"{cond}/{v}": {f"{t:g}": float(np.mean([r[f"thr/{cond}/{t:g}/{v}"] for r in pairs])) for t in thresholds}
         for cond in ("gt", "noisy") for v in THRESHOLD_VARIANTS
         if pairs and thresholds and all(f"thr/{cond}/{t:g}/{v}" in r for r in pairs for t in thresholds)}
+    if keep_layouts:
+        res["layouts"] = layouts
     return res
 
 
@@ -530,6 +542,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                    help="probability above which a top-down pixel is floor, both rows (default 0.5, as the estimator)")
     p.add_argument("--threshold-table", default=",".join(f"{t:g}" for t in THRESHOLDS),
                    help="comma-separated thresholds of the threshold table (empty: skip it)")
+    p.add_argument("--pictures", type=int, default=0,
+                   help="draw the N pairs PSMNet scores worst with the noisy pose into OUT/worst_pairs.png (0: none)")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--title", help="heading of results.md")
     args = p.parse_args(argv)
@@ -546,6 +560,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             raise ValueError(f"--threshold-table: expected comma-separated numbers in (0, 1), got {args.threshold_table!r}")
         if not 0.0 < args.mask_threshold < 1.0:
             raise ValueError(f"--mask-threshold: expected a number in (0, 1), got {args.mask_threshold}")
+        if args.pictures < 0:
+            raise ValueError(f"--pictures: expected a number of pairs >= 0, got {args.pictures}")
         weights = Path(__file__).resolve().parent / "weights"
         if args.oracle:
             from .model import PSMNetConfig
@@ -585,7 +601,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     res = evaluate(ds, psm, uni, cfg.grid, seed=args.seed, sweep_levels=args.sweep_levels,
                    batch_size=args.batch_size, delta=not args.no_delta,
                    psmnet_true=None if args.oracle or args.true_pose_refinement == args.pose_refinement else psm_true,
-                   mask_threshold=args.mask_threshold, thresholds=thresholds)
+                   mask_threshold=args.mask_threshold, thresholds=thresholds, keep_layouts=args.pictures > 0)
+    layouts = res.pop("layouts", None)
     meta = {"data": str(args.data), "kind": kind, "pairs": res["pairs"], "oracle": bool(args.oracle), "pose_refinement": None if args.oracle else args.pose_refinement,
             "true_pose_refinement": None if args.oracle else args.true_pose_refinement,
             "two_way": None if args.oracle else psm.two_way,
@@ -593,6 +610,14 @@ def main(argv: Optional[List[str]] = None) -> int:
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "mask_threshold": args.mask_threshold, "seed": args.seed, "seconds": round(time.time() - t0, 1)}
     write_results(res, Path(args.out), args.title or f"Evaluation on {Path(args.data).name}", meta)
+    if layouts is not None:
+        from .eval_pictures import worst_pairs_picture
+        from .viz import write_png
+
+        try:
+            write_png(Path(args.out) / "worst_pairs.png", worst_pairs_picture(ds, {**res, "layouts": layouts}, args.pictures))
+        except ValueError as exc:  # e.g. no PSMNet row to rank by: the tables are written all the same
+            log.warning("no worst_pairs.png: %s", exc)
     print(to_markdown(res, args.title or f"Evaluation on {Path(args.data).name}"))
     return 0
 

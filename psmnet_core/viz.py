@@ -78,7 +78,7 @@ def draw_layout_on_pano(
     image_rgb: np.ndarray,
     polygon_in_this_pano_frame: np.ndarray,
     camera_height: float,
-    ceiling_height: float,
+    ceiling_height: Optional[float],
     color: Colour = (0, 255, 0),
     thickness: int = 2,
     ceiling_color: Optional[Colour] = None,
@@ -88,7 +88,7 @@ def draw_layout_on_pano(
 
     polygon_in_this_pano_frame: floor polygon (N, 2) in the panorama's own frame, same unit as
     the heights (metres, or camera heights with camera_height = 1). ceiling_height is floor to
-    ceiling. Every edge is sampled densely on the floor, projected with the equirect formulas,
+    ceiling; None draws the floor boundary alone (no ceiling line, no corners). Every edge is sampled densely on the floor, projected with the equirect formulas,
     and broken at the image seam; ``corners`` adds the vertical wall-wall lines.
     """
     img = np.array(image_rgb, dtype=np.uint8, copy=True)
@@ -100,9 +100,12 @@ def draw_layout_on_pano(
     if len(poly) < 2 or not np.isfinite(poly).all():
         return img
     ceiling_color = color if ceiling_color is None else ceiling_color
-    up = float(ceiling_height) - float(camera_height)
     pts = _dense_boundary(poly, w_img)
     col_f, row_f = equirect.floor_to_pixel(pts, w_img, h_img, float(camera_height))
+    if ceiling_height is None:
+        _polyline(img, _seam_runs(col_f, row_f, w_img), color, thickness)
+        return img
+    up = float(ceiling_height) - float(camera_height)
     phi, _ = equirect.floor_to_angles(pts, float(camera_height))
     dist = np.linalg.norm(pts, axis=-1)
     col_c, row_c = equirect.angles_to_pixel(phi, equirect.height_to_elevation(dist, up), w_img, h_img)

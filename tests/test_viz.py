@@ -36,6 +36,16 @@ def test_floor_and_ceiling_boundaries_are_drawn_where_they_project() -> None:
     assert (img[h - 5:] == 0).all()
 
 
+def test_unknown_ceiling_draws_the_floor_boundary_alone() -> None:
+    w, h, cam = 256, 128, 1.4
+    room = np.array([[-2.0, -3.0], [3.0, -3.0], [3.0, 2.0], [-2.0, 2.0]])
+    img = draw_layout_on_pano(np.zeros((h, w, 3), np.uint8), room, cam, None, color=GREEN, thickness=3)
+    for p in ([3.0, 0.5], [-2.0, -1.0], [1.0, 2.0], [0.0, -3.0]):
+        c, r = equirect.floor_to_pixel(np.array(p), w, h, cam)
+        assert _is(img, r, c, GREEN), p
+    assert not img[: h // 2].any()  # nothing above the horizon: no ceiling line, no corner lines
+
+
 def test_lines_break_at_the_seam_without_streaking() -> None:
     # Turning the room by 180 degrees about the camera shifts its picture by exactly W/2 columns.
     # The room's edge from (-2.5, 1) to (-1, -3) crosses the seam (phi = 180 deg) in one picture and

@@ -1,0 +1,79 @@
+"""psmnet-eval --pictures: the worst pairs are picked by PSMNet's noisy-pose IoU and drawn where they project."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from psmnet_core import eval_pictures, evaluate
+from psmnet_core.datasets.synthetic import cache_path, write_cached_record
+from psmnet_core.datasets.toy import toy_pair
+from psmnet_core.geometry import equirect, pose2d
+from psmnet_core.geometry.topdown import TopDownGrid
+
+
+@pytest.fixture(scope="module")
+def toy_set(tmp_path_factory):
+    d = tmp_path_factory.mktemp("toyset_pictures")
+    for s in range(4):
+        write_cached_record(cache_path(d, s), toy_pair(2_100_000 + s, 128))
+    return d
+
+
+def test_worst_pairs_ranks_by_the_noisy_pose_iou_and_skips_pairs_without_one():
+    key = eval_pictures.WORST_BY
+    rows = [{key: 0.9}, {key: 0.2}, {}, {key: float("nan")}, {key: 0.5}]
+    assert eval_pictures.worst_pairs(rows, 2) == [1, 4]
+    assert eval_pictures.worst_pairs(rows, 10) == [1, 4, 0]
+    assert eval_pictures.worst_pairs(rows, 0) == []
+
+
+def _on(img: np.ndarray, row: float, col: float, colour) -> bool:
+    r, c = int(round(float(np.ravel(row)[0]))), int(round(float(np.ravel(col)[0])))
+    patch = img[max(r - 2, 0): r + 3, max(c - 2, 0): c + 3].reshape(-1, 3)
+    return bool((patch == np.array(colour, np.uint8)).all(1).any())
+
+
+def test_the_layouts_are_drawn_on_both_panoramas_through_the_true_pose(toy_set):
+    grid = TopDownGrid(128, 160.0)
+    ds = evaluate.build_dataset({"kind": "cache", "path": str(toy_set)}, 128, grid, augment=None)
+    res = evaluate.evaluate(ds, evaluate.oracle_psmnet, evaluate.oracle_union, grid, sweep_levels=0, delta=False,
+                            progress=False, thresholds=(), keep_layouts=True)
+    lay = res["layouts"]
+    assert len(lay) == len(ds) == res["pairs"]
+    item = ds[1]
+    assert np.allclose(lay[1]["joint"], item["joint_layout"]) and np.allclose(lay[1]["pose_true"], item["pose_true"])
+    assert {"psmnet/gt", "psmnet/noisy", "union/gt", "union/noisy", "pose_refined/noisy", "pose_guess/noisy"} <= set(lay[1])
+    img = eval_pictures.pair_picture(item, lay[1], res["per_pair"][1])
+    s = eval_pictures.PANO_SCALE
+    h, w = 128 * s, 256 * s
+    assert img.shape == (2 * h, 2 * h + w, 3)
+    # the oracle's noisy-pose layout is the truth, drawn last (magenta) over the ground truth:
+    # a point on a wall's foot lands on its projection in A's panorama and, through the true pose, in B's
+    joint = np.asarray(item["joint_layout"], np.float64)
+    foot = 0.5 * (joint[0] + joint[1])
+    col, row = equirect.floor_to_pixel(foot, w, h, 1.0)
+    assert _on(img[:h, 2 * h:], row, col, eval_pictures.MAGENTA)
+    col_b, row_b = equirect.floor_to_pixel(pose2d.apply_inverse(np.asarray(item["pose_true"], np.float64), foot), w, h, 1.0)
+    assert _on(img[h:, 2 * h:], row_b, col_b, eval_pictures.MAGENTA)
+    # a point well inside the room (not on a wall) stays unpainted in A's panorama
+    inner = 0.5 * foot
+    col_i, row_i = equirect.floor_to_pixel(inner, w, h, 1.0)
+    assert not _on(img[:h, 2 * h:], row_i, col_i, eval_pictures.MAGENTA)
+    with pytest.raises(ValueError, match="keep_layouts"):
+        eval_pictures.worst_pairs_picture(ds, {k: v for k, v in res.items() if k != "layouts"}, 2)
+
+
+def test_cli_writes_the_picture_and_keeps_layouts_out_of_the_json(toy_set, tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(out), "--sweep-levels", "0", "--no-delta",
+                          "--pictures", "2"]) == 0
+    import cv2
+
+    img = cv2.imread(str(out / "worst_pairs.png"))
+    h = 128 * eval_pictures.PANO_SCALE
+    assert img.shape == (2 * 2 * h, 2 * h + 2 * h, 3)  # two rows; each a square plot beside two stacked panoramas
+    assert "layouts" not in json.loads((out / "results.json").read_text())
+    assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(tmp_path / "e2"), "--pictures", "-1"]) == 2
+    assert "--pictures" in capsys.readouterr().err
