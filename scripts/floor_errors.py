@@ -1,0 +1,81 @@
+"""Where the predicted floor goes wrong: floor called beyond the true walls, and floor missed.
+
+For every pair of a set (synthetic set, pair cache, ZInD tour, ...) the single-view model's layout of
+each panorama is compared with that panorama's visible layout, and PSMNet's layout with the true pose
+(kept as given) with the joint layout. Per prediction: its area over the true area, the area it
+claims outside the truth ("excess") and the true area it misses ("missed"), both as shares of the
+true area. Medians and means over the set are printed as a Markdown table (docs/results.md quotes
+them for the synthetic validation pairs and the ZInD sample tour).
+
+    python scripts/floor_errors.py --data ../shared/data/zind_sample_000
+    python scripts/floor_errors.py --data runs/val_128_v2
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Dict, List
+
+import numpy as np
+import torch
+from shapely.geometry import Polygon
+from shapely.validation import make_valid
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from psmnet_core.datasets import build_dataset, collate_pairs, detect_kind
+from psmnet_core.evaluate import PSMNetPredictor, SingleViewUnionPredictor, load_model
+from psmnet_core.postprocess import mask_to_polygon
+
+
+def _shape(poly: np.ndarray) -> Polygon:
+    poly = np.asarray(poly, np.float64).reshape(-1, 2)
+    return make_valid(Polygon(poly)) if len(poly) >= 3 else Polygon()
+
+
+def errors(pred: np.ndarray, true: np.ndarray) -> Dict[str, float]:
+    """Area ratio, excess and missed shares of one predicted polygon against the true one."""
+    p, t = _shape(pred), _shape(true)
+    a = t.area
+    return {"area": p.area / a, "excess": p.difference(t).area / a, "missed": t.difference(p).area / a}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--checkpoint", default="psmnet_core/weights/psmnet_default.pt")
+    ap.add_argument("--single-view-checkpoint", default="psmnet_core/weights/single_view_default.pt")
+    ap.add_argument("--mask-threshold", type=float, default=0.5)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    psm = load_model(args.checkpoint, "cpu", single_view=False)
+    sv = SingleViewUnionPredictor(load_model(args.single_view_checkpoint, "cpu", single_view=True))
+    known = PSMNetPredictor(psm, "cpu", "none")
+    grid = psm.cfg.grid
+    ds = build_dataset({"kind": detect_kind(args.data), "path": args.data, "root": args.data}, psm.cfg.equi_height, grid,
+                       augment=None)
+    rows: Dict[str, List[Dict[str, float]]] = {"single view, each panorama": [], "PSMNet, true pose": []}
+    seen = set()  # a panorama in several pairs (ZInD) counts once for the single view
+    for batch in tqdm(DataLoader(ds, batch_size=4, collate_fn=collate_pairs), desc="pairs"):
+        batch["pose_guess"] = batch["pose_true"].float()
+        for i, (pa, pb) in enumerate(sv.view_probs(batch)):
+            for prob, layout in ((pa, batch["layout_anchor"][i]), (pb, batch["layout_secondary"][i])):
+                key = np.round(np.asarray(layout, np.float64), 6).tobytes()  # its layout, in its own frame, names it
+                if key in seen:
+                    continue
+                seen.add(key)
+                poly = mask_to_polygon(prob, grid, threshold=args.mask_threshold).polygon
+                rows["single view, each panorama"].append(errors(poly, layout))
+        for i, p in enumerate(known(batch)):
+            poly = mask_to_polygon(p.prob, grid, threshold=args.mask_threshold).polygon
+            rows["PSMNet, true pose"].append(errors(poly, batch["joint_layout"][i]))
+    print(f"\n{args.data}: {len(ds)} pairs, shares of the true area (median / mean)\n")
+    print("| prediction | n | area / true area | excess: floor beyond the true walls | missed: true floor not called |")
+    print("|---|---|---|---|---|")
+    for name, rs in rows.items():
+        cells = [f"{np.median([r[k] for r in rs]):.2f} / {np.mean([r[k] for r in rs]):.2f}" for k in ("area", "excess", "missed")]
+        print(f"| {name} | {len(rs)} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
