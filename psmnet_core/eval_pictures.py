@@ -14,6 +14,7 @@ from typing import Any, List, Mapping, Sequence
 import cv2
 import numpy as np
 
+from .datasets.augment import units_per_metre_at
 from .geometry import pose2d
 from .viz import draw_layout_on_pano, plot_topdown
 
@@ -43,7 +44,7 @@ def pair_picture(item: Mapping[str, Any], layouts: Mapping[str, Any], scores: Ma
     """The picture row (RGB) of one pair: ``item`` is the dataset's item, ``layouts`` the pair's entry of
     ``evaluate(..., keep_layouts=True)["layouts"]`` (camera-height units, A's frame), ``scores`` its per-pair row."""
     a, b = _pano(item["anchor"]), _pano(item["secondary"])
-    h_m = float(item["camera_height"]) if math.isfinite(float(item["camera_height"])) else 1.0
+    h_m = 1.0 / units_per_metre_at(float(item["camera_height"]))  # metres per camera height, as psmnet-eval's pose errors
     ceiling = float(item["ceiling_height"])
     ceiling = ceiling if math.isfinite(ceiling) and ceiling > 1.0 else None
     true = np.asarray(layouts["pose_true"], np.float64)

@@ -33,7 +33,8 @@ at one threshold can be checked against each method at its best.
 
 ``--oracle`` replaces both models by the ground truth (the joint layout and the true
 pose; the union of the true single-view layouts through the given pose) to check
-the pipeline: its 2D IoU with the true pose is 1.
+the pipeline: its 2D IoU with the true pose is 1. ``--pictures N`` draws the N pairs PSMNet
+scores worst with the noisy pose into ``worst_pairs.png`` (psmnet_core.eval_pictures).
 """
 from __future__ import annotations
 
@@ -69,6 +70,7 @@ log = logging.getLogger("psmnet.eval")
 GROUPS = ("overall", "high", "medium", "low")
 GROUP_TITLES = {"overall": "Overall", "high": "Overlap-High", "medium": "Overlap-Medium", "low": "Overlap-Low"}
 METHODS = ("mostly_manhattan", "douglas_peucker")
+MAX_PICTURES = 50  # rows of worst_pairs.png (each 768 x 1536 pixels at 128-row panoramas)
 SWEEP_LEVELS = 11  # 0 .. 10 x (0.1 m, 4 deg)
 THRESHOLDS = (0.5, 0.6, 0.7, 0.8)  # the threshold table's columns (the shipped estimator uses 0.5)
 THRESHOLD_VARIANTS = {
@@ -337,8 +339,8 @@ def evaluate(
             for row_name, pred_fn, methods in (("psmnet", psmnet, METHODS), ("union", union, METHODS[:1])):
                 if pred_fn is None:
                     continue
-                known = row_name == "psmnet" and cond == "gt" and psmnet_true is not None
-                preds = (psmnet_true if known else pred_fn)(batch)
+                true_pose_run = row_name == "psmnet" and cond == "gt" and psmnet_true is not None
+                preds = (psmnet_true if true_pose_run else pred_fn)(batch)
                 for i, p in enumerate(preds):
                     polys = polygons_of(p, grid, methods, mask_threshold)
                     lay[i][f"{row_name}/{cond}"] = polys["mostly_manhattan"]
@@ -351,7 +353,7 @@ def evaluate(
                             rows[i][f"{row_name}/{cond}/{m}/{k}"] = v
                 if row_name == "psmnet":
                     # what refinement does to this guess, also when the layout rows kept the true pose
-                    refined = pred_fn(batch) if known else preds
+                    refined = pred_fn(batch) if true_pose_run else preds
                     for i, p in enumerate(refined):
                         h = heights[i] if math.isfinite(heights[i]) else DEFAULT_CAMERA_HEIGHT_M
                         tg, rg = metrics.pose_errors(guesses[i], true[i])
@@ -523,7 +525,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--data", required=True, help="synthetic set, ZInD tour(s), pair-file folder or pair cache")
     p.add_argument("--zind-root", help="ZInD tours holding the panoramas of pair files (default: --data)")
     p.add_argument("--split", help="ZInD official split (train/val/test) when --data holds many tours")
-    p.add_argument("--out", required=True, help="folder for results.md, results.json, noise_sweep.png")
+    p.add_argument("--out", required=True, help="folder for results.md, results.json, noise_sweep.png (and worst_pairs.png)")
     p.add_argument("--max-pairs", type=int, default=0, help="evaluate only the first N pairs (0: all)")
     p.add_argument("--sweep-levels", type=int, default=SWEEP_LEVELS, help="noise levels of the sweep (0 to skip)")
     p.add_argument("--no-delta", action="store_true", help="skip delta_1 (faster)")
@@ -560,8 +562,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             raise ValueError(f"--threshold-table: expected comma-separated numbers in (0, 1), got {args.threshold_table!r}")
         if not 0.0 < args.mask_threshold < 1.0:
             raise ValueError(f"--mask-threshold: expected a number in (0, 1), got {args.mask_threshold}")
-        if args.pictures < 0:
-            raise ValueError(f"--pictures: expected a number of pairs >= 0, got {args.pictures}")
+        if not 0 <= args.pictures <= MAX_PICTURES:
+            raise ValueError(f"--pictures: expected a number of pairs from 0 to {MAX_PICTURES}, got {args.pictures}")
         weights = Path(__file__).resolve().parent / "weights"
         if args.oracle:
             from .model import PSMNetConfig
@@ -610,13 +612,17 @@ def main(argv: Optional[List[str]] = None) -> int:
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "mask_threshold": args.mask_threshold, "seed": args.seed, "seconds": round(time.time() - t0, 1)}
     write_results(res, Path(args.out), args.title or f"Evaluation on {Path(args.data).name}", meta)
+    picture = Path(args.out) / "worst_pairs.png"
+    picture.unlink(missing_ok=True)  # a picture left by an earlier run would not belong to these tables
     if layouts is not None:
+        import cv2
+
         from .eval_pictures import worst_pairs_picture
         from .viz import write_png
 
         try:
-            write_png(Path(args.out) / "worst_pairs.png", worst_pairs_picture(ds, {**res, "layouts": layouts}, args.pictures))
-        except ValueError as exc:  # e.g. no PSMNet row to rank by: the tables are written all the same
+            write_png(picture, worst_pairs_picture(ds, {**res, "layouts": layouts}, args.pictures))
+        except (ValueError, OSError, MemoryError, cv2.error) as exc:  # the tables are written all the same
             log.warning("no worst_pairs.png: %s", exc)
     print(to_markdown(res, args.title or f"Evaluation on {Path(args.data).name}"))
     return 0

@@ -88,7 +88,8 @@ def draw_layout_on_pano(
 
     polygon_in_this_pano_frame: floor polygon (N, 2) in the panorama's own frame, same unit as
     the heights (metres, or camera heights with camera_height = 1). ceiling_height is floor to
-    ceiling; None draws the floor boundary alone (no ceiling line, no corners). Every edge is sampled densely on the floor, projected with the equirect formulas,
+    ceiling; None (or a value that is not finite or not above the camera) draws the floor boundary
+    alone (no ceiling line, no corners). Every edge is sampled densely on the floor, projected with the equirect formulas,
     and broken at the image seam; ``corners`` adds the vertical wall-wall lines.
     """
     img = np.array(image_rgb, dtype=np.uint8, copy=True)
@@ -102,7 +103,7 @@ def draw_layout_on_pano(
     ceiling_color = color if ceiling_color is None else ceiling_color
     pts = _dense_boundary(poly, w_img)
     col_f, row_f = equirect.floor_to_pixel(pts, w_img, h_img, float(camera_height))
-    if ceiling_height is None:
+    if ceiling_height is None or not math.isfinite(float(ceiling_height)) or float(ceiling_height) <= float(camera_height):
         _polyline(img, _seam_runs(col_f, row_f, w_img), color, thickness)
         return img
     up = float(ceiling_height) - float(camera_height)

@@ -13,6 +13,7 @@ them for the synthetic validation pairs and the ZInD sample tour).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Dict, List
 
 import numpy as np
@@ -22,9 +23,12 @@ from shapely.validation import make_valid
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+import psmnet_core
 from psmnet_core.datasets import build_dataset, collate_pairs, detect_kind
 from psmnet_core.evaluate import PSMNetPredictor, SingleViewUnionPredictor, load_model
 from psmnet_core.postprocess import mask_to_polygon
+
+WEIGHTS = Path(psmnet_core.__file__).resolve().parent / "weights"  # the shipped models, from any folder
 
 
 def _shape(poly: np.ndarray) -> Polygon:
@@ -33,23 +37,28 @@ def _shape(poly: np.ndarray) -> Polygon:
 
 
 def errors(pred: np.ndarray, true: np.ndarray) -> Dict[str, float]:
-    """Area ratio, excess and missed shares of one predicted polygon against the true one."""
+    """Area ratio, excess and missed shares of one predicted polygon against the true one (NaN without a true area)."""
     p, t = _shape(pred), _shape(true)
     a = t.area
+    if not a > 0:
+        return {"area": float("nan"), "excess": float("nan"), "missed": float("nan")}
     return {"area": p.area / a, "excess": p.difference(t).area / a, "missed": t.difference(p).area / a}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
-    ap.add_argument("--checkpoint", default="psmnet_core/weights/psmnet_default.pt")
-    ap.add_argument("--single-view-checkpoint", default="psmnet_core/weights/single_view_default.pt")
+    ap.add_argument("--checkpoint", default=str(WEIGHTS / "psmnet_default.pt"))
+    ap.add_argument("--single-view-checkpoint", default=str(WEIGHTS / "single_view_default.pt"))
     ap.add_argument("--mask-threshold", type=float, default=0.5)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     psm = load_model(args.checkpoint, "cpu", single_view=False)
-    sv = SingleViewUnionPredictor(load_model(args.single_view_checkpoint, "cpu", single_view=True))
+    sv_model = load_model(args.single_view_checkpoint, "cpu", single_view=True)
+    if (sv_model.cfg.topdown_size, sv_model.cfg.topdown_fov_deg) != (psm.cfg.topdown_size, psm.cfg.topdown_fov_deg):
+        raise SystemExit("floor_errors: the single-view and PSMNet checkpoints use different top-down grids")
+    sv = SingleViewUnionPredictor(sv_model)
     known = PSMNetPredictor(psm, "cpu", "none")
     grid = psm.cfg.grid
     ds = build_dataset({"kind": detect_kind(args.data), "path": args.data, "root": args.data}, psm.cfg.equi_height, grid,
@@ -73,7 +82,7 @@ def main() -> None:
     print("| prediction | n | area / true area | excess: floor beyond the true walls | missed: true floor not called |")
     print("|---|---|---|---|---|")
     for name, rs in rows.items():
-        cells = [f"{np.median([r[k] for r in rs]):.2f} / {np.mean([r[k] for r in rs]):.2f}" for k in ("area", "excess", "missed")]
+        cells = [f"{np.nanmedian([r[k] for r in rs]):.2f} / {np.nanmean([r[k] for r in rs]):.2f}" for k in ("area", "excess", "missed")]
         print(f"| {name} | {len(rs)} | " + " | ".join(cells) + " |")
 
 

@@ -75,5 +75,9 @@ def test_cli_writes_the_picture_and_keeps_layouts_out_of_the_json(toy_set, tmp_p
     h = 128 * eval_pictures.PANO_SCALE
     assert img.shape == (2 * 2 * h, 2 * h + 2 * h, 3)  # two rows; each a square plot beside two stacked panoramas
     assert "layouts" not in json.loads((out / "results.json").read_text())
-    assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(tmp_path / "e2"), "--pictures", "-1"]) == 2
-    assert "--pictures" in capsys.readouterr().err
+    # a rerun without pictures leaves no picture that belongs to the earlier tables
+    assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(out), "--sweep-levels", "0", "--no-delta"]) == 0
+    assert not (out / "worst_pairs.png").exists()
+    for bad in ("-1", str(evaluate.MAX_PICTURES + 1)):
+        assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(tmp_path / "e2"), "--pictures", bad]) == 2
+        assert "--pictures" in capsys.readouterr().err

@@ -255,3 +255,34 @@ def test_union_on_the_canvas_reaches_past_a_s_view():
         assert t["thr/gt/0.5/union"] == pytest.approx(ious[extend])
     assert ious[False] < 0.8 and ious[True] > 0.95
     assert canvas_grid(grid).half_extent == pytest.approx(2 * grid.half_extent)
+
+
+def test_the_threshold_column_at_the_main_threshold_reuses_table1s_polygons(toy_set, monkeypatch):
+    """A column at the main threshold costs no post-processing of the row's map; one elsewhere costs one per row."""
+    grid = TopDownGrid(128, 160.0)
+    ds = evaluate.build_dataset({"kind": "cache", "path": str(toy_set)}, 128, grid, augment=None)
+    calls = {"n": 0}
+    real = evaluate.mask_to_polygon
+
+    def counting(*args, **kwargs):
+        calls["n"] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate, "mask_to_polygon", counting)
+
+    def psmnet(batch):
+        return [evaluate.Prediction(pose=p.double().numpy(), prob=0.9 * grid.rasterize(np.asarray(j)).astype(np.float32))
+                for p, j in zip(batch["pose_true"], batch["joint_layout"])]
+
+    def run(thresholds):
+        calls["n"] = 0
+        res = evaluate.evaluate(ds, psmnet, None, grid, sweep_levels=0, delta=False, progress=False,
+                                mask_threshold=0.5, thresholds=thresholds)
+        return calls["n"], res
+
+    base, _ = run(())
+    same, res = run((0.5,))
+    other, _ = run((0.6,))
+    rows = len(ds) * 2  # each pair, with the true and the noisy pose
+    assert same == base and other == base + rows
+    assert res["threshold_table"]["gt/psmnet"]["0.5"] == pytest.approx(res["table1"]["psmnet/gt"]["iou"]["overall"]["mean"])

@@ -44,6 +44,8 @@ def test_unknown_ceiling_draws_the_floor_boundary_alone() -> None:
         c, r = equirect.floor_to_pixel(np.array(p), w, h, cam)
         assert _is(img, r, c, GREEN), p
     assert not img[: h // 2].any()  # nothing above the horizon: no ceiling line, no corner lines
+    for bad in (float("nan"), cam):  # an unknown or impossible ceiling is drawn as no ceiling
+        assert np.array_equal(draw_layout_on_pano(np.zeros((h, w, 3), np.uint8), room, cam, bad, color=GREEN, thickness=3), img)
 
 
 def test_lines_break_at_the_seam_without_streaking() -> None:
