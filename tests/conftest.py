@@ -40,3 +40,15 @@ def tiny_ckpt(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
     save_checkpoint(path, cfg.to_dict(), PSMNet(cfg).state_dict(), {"steps": 0, "data": "random init"})
     return path
+
+
+@pytest.fixture(scope="session")
+def toy_set(tmp_path_factory) -> Path:
+    """A pair cache of five analytic toy rooms (test seeds 2,000,000..), for the evaluation tests."""
+    from psmnet_core.datasets.synthetic import cache_path, write_cached_record
+    from psmnet_core.datasets.toy import toy_pair
+
+    d = tmp_path_factory.mktemp("toyset")
+    for s in range(5):
+        write_cached_record(cache_path(d, s), toy_pair(2_000_000 + s, 128))
+    return d

@@ -7,18 +7,8 @@ import numpy as np
 import pytest
 
 from psmnet_core import eval_pictures, evaluate
-from psmnet_core.datasets.synthetic import cache_path, write_cached_record
-from psmnet_core.datasets.toy import toy_pair
 from psmnet_core.geometry import equirect, pose2d
 from psmnet_core.geometry.topdown import TopDownGrid
-
-
-@pytest.fixture(scope="module")
-def toy_set(tmp_path_factory):
-    d = tmp_path_factory.mktemp("toyset_pictures")
-    for s in range(4):
-        write_cached_record(cache_path(d, s), toy_pair(2_100_000 + s, 128))
-    return d
 
 
 def test_worst_pairs_ranks_by_the_noisy_pose_iou_and_skips_pairs_without_one():

@@ -10,20 +10,11 @@ import torch
 from psmnet_core.synth import cli as synth_cli
 from psmnet_core import evaluate, metrics
 from psmnet_core.checkpoint import save_checkpoint
-from psmnet_core.datasets.synthetic import cache_path, write_cached_record
 from psmnet_core.datasets.toy import toy_pair
 from psmnet_core.geometry import pose2d
 from psmnet_core.geometry.topdown import TopDownGrid
 from psmnet_core.model import PSMNet, PSMNetConfig
 from psmnet_core.postprocess import PolygonResult
-
-
-@pytest.fixture(scope="module")
-def toy_set(tmp_path_factory):
-    d = tmp_path_factory.mktemp("toyset")
-    for s in range(5):
-        write_cached_record(cache_path(d, s), toy_pair(2_000_000 + s, 128))
-    return d
 
 
 def test_oracle_scores_one_with_the_true_pose(toy_set, tmp_path):
