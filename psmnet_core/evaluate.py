@@ -57,7 +57,7 @@ from .curves import line_chart
 from .atomic_io import atomic_write_text
 from .viz import write_png
 from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
-from .datasets.augment import DEFAULT_CAMERA_HEIGHT_M, fixed_pose_noise, sample_pose_noise, units_per_metre_at
+from .datasets.augment import fixed_pose_noise, sample_pose_noise, units_per_metre_at
 from .datasets.common import batch_to_device, polygon_union
 from .geometry import pose2d
 from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner
@@ -355,7 +355,7 @@ def evaluate(
                     # what refinement does to this guess, also when the layout rows kept the true pose
                     refined = pred_fn(batch) if true_pose_run else preds
                     for i, p in enumerate(refined):
-                        h = heights[i] if math.isfinite(heights[i]) else DEFAULT_CAMERA_HEIGHT_M
+                        h = 1.0 / units_per_metre_at(heights[i])  # metres per camera height
                         tg, rg = metrics.pose_errors(guesses[i], true[i])
                         tr, rr = metrics.pose_errors(p.pose, true[i])
                         rows[i].update({f"pose/{cond}/guess_t_m": tg * h, f"pose/{cond}/guess_r_deg": rg,
