@@ -111,6 +111,12 @@ def load_model(path: str, device: str, single_view: Optional[bool] = None) -> to
     return model.eval()
 
 
+def check_same_grid(psmnet_cfg, single_view_cfg) -> None:
+    """Refuse a single-view model whose top-down view differs from PSMNet's (their maps are compared pixel for pixel)."""
+    if (single_view_cfg.topdown_size, single_view_cfg.topdown_fov_deg) != (psmnet_cfg.topdown_size, psmnet_cfg.topdown_fov_deg):
+        raise ValueError("the single-view and PSMNet checkpoints use different top-down grids")
+
+
 class PSMNetPredictor:
     """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference)."""
 
@@ -583,8 +589,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             uni = None
             if sv and Path(sv).is_file() or args.single_view_checkpoint:
                 sv_model = load_model(sv, args.device, single_view=True)
-                if (sv_model.cfg.topdown_size, sv_model.cfg.topdown_fov_deg) != (cfg.topdown_size, cfg.topdown_fov_deg):
-                    raise ValueError("the single-view and PSMNet checkpoints use different top-down grids")
+                check_same_grid(cfg, sv_model.cfg)
                 uni = SingleViewUnionPredictor(sv_model, args.device, extend=two_way)
             else:
                 log.warning("no single-view checkpoint (%s): the union baseline row is left out", sv)

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 import psmnet_core
 from psmnet_core.datasets import build_dataset, collate_pairs, detect_kind
-from psmnet_core.evaluate import PSMNetPredictor, SingleViewUnionPredictor, load_model
+from psmnet_core.evaluate import PSMNetPredictor, SingleViewUnionPredictor, check_same_grid, load_model
 from psmnet_core.postprocess import mask_to_polygon
 
 WEIGHTS = Path(psmnet_core.__file__).resolve().parent / "weights"  # the shipped models, from any folder
@@ -56,8 +56,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     psm = load_model(args.checkpoint, "cpu", single_view=False)
     sv_model = load_model(args.single_view_checkpoint, "cpu", single_view=True)
-    if (sv_model.cfg.topdown_size, sv_model.cfg.topdown_fov_deg) != (psm.cfg.topdown_size, psm.cfg.topdown_fov_deg):
-        raise SystemExit("floor_errors: the single-view and PSMNet checkpoints use different top-down grids")
+    try:
+        check_same_grid(psm.cfg, sv_model.cfg)
+    except ValueError as exc:
+        raise SystemExit(f"floor_errors: {exc}")
     sv = SingleViewUnionPredictor(sv_model)
     known = PSMNetPredictor(psm, "cpu", "none")
     grid = psm.cfg.grid
