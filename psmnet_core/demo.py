@@ -28,7 +28,7 @@ from psmnet_core.geometry import equirect as E
 from psmnet_core.geometry import pose2d as P
 from psmnet_core.geometry import projections as PR
 from psmnet_core.geometry import zind_frames as Z
-from psmnet_core.viz import draw_layout_on_pano, write_png
+from psmnet_core.viz import draw_layout_on_pano, label, write_png
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_ZIND = (REPO_ROOT / ".." / "shared" / "data" / "zind_sample_000").resolve()
@@ -203,14 +203,6 @@ def draw_layout(img: np.ndarray, poly: np.ndarray, ceiling: float, colour, thick
     return draw_layout_on_pano(img, poly, camera_height=1.0, ceiling_height=ceiling, color=colour, thickness=thickness)
 
 
-def _label(img: np.ndarray, text: str, org=(6, 6), scale: float = 0.5) -> None:
-    """White text on a dark box at the top-left corner (in place)."""
-    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-    x, y = org
-    cv2.rectangle(img, (x, y), (x + tw + 8, y + th + base + 6), (20, 20, 20), -1)
-    cv2.putText(img, text, (x + 4, y + th + 3), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
-
-
 def _draw_topdown_overlay(view: np.ndarray, grid: TopDownGrid, layouts, pose: np.ndarray) -> np.ndarray:
     out = view.copy()
     shift = 4
@@ -273,17 +265,17 @@ def run(pair: DemoPair, out_dir: Path, grid: TopDownGrid) -> List[Path]:
 
     pano_a = draw_layout(pair.image_a, layout_b_in_a, pair.ceiling_a, COLOUR_B)
     pano_a = draw_layout(pano_a, pair.layout_a, pair.ceiling_a, COLOUR_A)
-    _label(pano_a, f"A = {pair.name_a}: A's visible layout (green), B's in A's frame (orange)")
+    label(pano_a, f"A = {pair.name_a}: A's visible layout (green), B's in A's frame (orange)")
     pano_b = draw_layout(pair.image_b, layout_a_in_b, pair.ceiling_b, COLOUR_A)
     pano_b = draw_layout(pano_b, pair.layout_b, pair.ceiling_b, COLOUR_B)
-    _label(pano_b, f"B = {pair.name_b}: B's visible layout (orange), A's in B's frame (green)")
+    label(pano_b, f"B = {pair.name_b}: B's visible layout (orange), A's in B's frame (green)")
 
     top_a, top_b = topdown_views(pair, grid)
     blend = ((top_a.astype(np.float32) + top_b.astype(np.float32)) / 2.0 + 0.5).astype(np.uint8)
     layouts = [(pair.layout_a, COLOUR_A), (layout_b_in_a, COLOUR_B)]
     panels = [_draw_topdown_overlay(v, grid, layouts, pair.pose) for v in (top_a, top_b, blend)]
     for panel, text in zip(panels, ("E2P(A)", "CP2(B, true pose)", "blend")):
-        _label(panel, text)
+        label(panel, text)
     sep = np.full((grid.size, 6, 3), 255, np.uint8)
     topdown = np.concatenate([panels[0], sep, panels[1], sep, panels[2]], 1)
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from .datasets.augment import units_per_metre_at
 from .geometry import pose2d
-from .viz import draw_layout_on_pano, plot_topdown
+from .viz import draw_layout_on_pano, label, plot_topdown
 
 GREEN, BLUE, MAGENTA, ORANGE = (30, 170, 30), (40, 90, 230), (220, 30, 200), (240, 140, 0)
 WORST_BY = "psmnet/noisy/mostly_manhattan/iou"  # the product's case: a rough pose guess
@@ -32,12 +32,6 @@ def worst_pairs(per_pair: Sequence[Mapping[str, Any]], n: int, key: str = WORST_
 def _pano(tensor) -> np.ndarray:
     img = (np.clip(tensor.permute(1, 2, 0).numpy(), 0.0, 1.0) * 255.0).round().astype(np.uint8)
     return cv2.resize(img, (img.shape[1] * PANO_SCALE, img.shape[0] * PANO_SCALE), interpolation=cv2.INTER_CUBIC)
-
-
-def _label(img: np.ndarray, text: str) -> None:
-    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
-    cv2.rectangle(img, (0, 0), (tw + 10, th + base + 8), (20, 20, 20), -1)
-    cv2.putText(img, text, (5, th + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
 
 
 def pair_picture(item: Mapping[str, Any], layouts: Mapping[str, Any], scores: Mapping[str, Any]) -> np.ndarray:
@@ -60,8 +54,8 @@ def pair_picture(item: Mapping[str, Any], layouts: Mapping[str, Any], scores: Ma
     for poly, colour in ((gt, GREEN), (noisy, MAGENTA)):
         a = draw_layout_on_pano(a, poly, 1.0, ceiling, color=colour, thickness=2)
         b = draw_layout_on_pano(b, in_b(poly), 1.0, ceiling, color=colour, thickness=2)
-    _label(a, f"anchor  {item['id']}")
-    _label(b, "secondary (layouts through the true pose)")
+    label(a, f"anchor  {item['id']}")
+    label(b, "secondary (layouts through the true pose)")
 
     def pct(key: str) -> str:
         v = scores.get(key, float("nan"))

@@ -29,6 +29,14 @@ def write_png(path: str | os.PathLike, image_rgb: np.ndarray) -> None:
     atomic_write_bytes(path, buf.tobytes())
 
 
+def label(img: np.ndarray, text: str, org: Tuple[int, int] = (6, 6), scale: float = 0.5) -> None:
+    """White text on a dark box whose top-left corner is ``org`` (in place)."""
+    (tw, th), base = cv2.getTextSize(text, _FONT, scale, 1)
+    x, y = org
+    cv2.rectangle(img, (x, y), (x + tw + 8, y + th + base + 6), (20, 20, 20), -1)
+    cv2.putText(img, text, (x + 4, y + th + 3), _FONT, scale, (255, 255, 255), 1, cv2.LINE_AA)
+
+
 # ----------------------------------------------------------------------------- layout on a panorama
 
 
@@ -238,4 +246,4 @@ def plot_topdown(
     return img
 
 
-__all__ = ["draw_layout_on_pano", "plot_topdown", "write_png"]
+__all__ = ["draw_layout_on_pano", "label", "plot_topdown", "write_png"]
