@@ -1,7 +1,8 @@
 """Contact sheet of synthetic pairs with their visible layouts drawn on them (docs/img/synth_contact_sheet.png).
 
 Each row: anchor panorama | secondary panorama | top-down plan (room footprint, both
-visible layouts, joint layout, cameras). Only synthetic data is drawn.
+visible layouts, joint layout, cameras). Floor seen through an opening, outside the layout,
+is outlined in magenta. Only synthetic data is drawn.
 
     python scripts/make_contact_sheet.py [--out docs/img/synth_contact_sheet.png] [--seeds 0 1 2 ...]
 """
@@ -16,6 +17,7 @@ import numpy as np
 from psmnet_core import viz
 from psmnet_core.geometry import pose2d
 from psmnet_core.synth import make_pair
+from psmnet_core.synth.render import FLOOR_BEYOND
 
 DEFAULT_SEEDS = [3, 14, 25, 36, 47, 58, 69, 80]
 
@@ -25,6 +27,11 @@ def _label(img: np.ndarray, text: str) -> None:
     cv2.putText(img, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
 
 
+def _outline_beyond(img: np.ndarray, surface: np.ndarray) -> None:
+    contours, _ = cv2.findContours((surface == FLOOR_BEYOND).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, contours, -1, (255, 0, 255), 1, cv2.LINE_AA)
+
+
 def row(seed: int, width: int) -> np.ndarray:
     p = make_pair(seed, width)
     h = width // 2
@@ -32,6 +39,8 @@ def row(seed: int, width: int) -> np.ndarray:
                                 color=(0, 255, 0), thickness=2)
     b = viz.draw_layout_on_pano(p.secondary_rgb, p.layout_secondary, p.camera_height, p.ceiling_height,
                                 color=(255, 200, 0), thickness=2)
+    _outline_beyond(a, p.surface_anchor)
+    _outline_beyond(b, p.surface_secondary)
     _label(a, f"seed {seed}  anchor  {p.stratum} overlap {p.overlap:.2f}")
     _label(b, f"secondary  covis {p.covisibility:.2f}")
     plan = viz.plot_topdown(None, [("room", p.footprint, (150, 150, 150)),

@@ -205,3 +205,100 @@ def test_visibility_polygon_is_exact_behind_a_partition():
     # a ray straight right meets the stub at 1 m; straight up, the far wall at 3 m
     d, idx = ray_segment_distances(np.array([1.0, 1.0]), np.array([0.0, math.pi / 2]), walls)
     assert np.allclose(d, [1.0, 3.0]) and idx[0] == 4
+
+
+def _room_with_opening(s0: float = 1.5, s1: float = 2.5, top: float = 2.1, depth: float = 2.0):
+    """A 4 x 4 m room, camera in the middle; a gap in the wall x = 4 (y from s0 to s1) onto a box
+    reaching ``depth`` further, 0.5 m wider than the gap on either side."""
+    from psmnet_core.synth.footprints import Footprint
+    from psmnet_core.synth.scene import OPENING, Prisms, Scene
+    from shapely.geometry import box
+    fp = Footprint(box(0, 0, 4, 4))
+    walls = fp.wall_segments()
+    k = int(np.flatnonzero(np.isclose(walls[:, 0], 4) & np.isclose(walls[:, 2], 4))[0])  # (4, 0) -> (4, 4)
+    decor = np.array([[k, s0, s1, 0.0, top, OPENING]])
+    annexes = np.array([[0, k, s0, s1, top, s0 - 0.5, s1 + 0.5, depth]])
+    scene = Scene(fp, walls, 4, 2.6, 1.4, Prisms(), decor, np.array([[2.0, 2.0]]), fp.polygon.buffer(-0.4), annexes)
+    return scene
+
+
+def test_rays_through_an_opening_see_the_space_beyond_outside_the_layout():
+    from psmnet_core.synth.render import CEILING_BEYOND, FLOOR_BEYOND, WALL, WALL_BEYOND
+    scene = _room_with_opening()
+    width, height = 512, 256
+    tr = trace(scene, np.array([2.0, 2.0, 0.0]), width)
+    phi, eps = equirect.pixel_to_angles(np.arange(width) + 0.0, np.zeros(width), width, height)
+    ahead = int(np.argmin(np.abs(phi)))  # the column looking at x = 4, y = 2: the gap's middle
+    col = tr.surface[:, ahead]
+    wall_d, far_d = 2.0 / math.cos(phi[ahead]), 4.0 / math.cos(phi[ahead])  # the column is a hair off x
+    # the floor goes on past the wall line (2 m away) and the far wall of the annex is 4 m away
+    assert (col == FLOOR_BEYOND).sum() > 5 and (col == WALL_BEYOND).sum() > 5 and (col == CEILING_BEYOND).any()
+    assert np.all(tr.distance[col == FLOOR_BEYOND, ahead] > wall_d - 1e-9)
+    assert np.all(tr.distance[col == FLOOR_BEYOND, ahead] < far_d + 1e-9)
+    assert np.allclose(tr.distance[col == WALL_BEYOND, ahead], far_d)
+    assert np.all(tr.distance[col == FLOOR, ahead] <= wall_d + 1e-9)
+    # the header above a 2.1 m gap is wall, at the wall line
+    assert (col == WALL).any() and np.allclose(tr.distance[col == WALL, ahead], wall_d)
+    # ground truth stops at the opening: nothing beyond it is layout floor
+    assert not tr.floor_mask[col == FLOOR_BEYOND, ahead].any()
+    assert tr.floor_mask[col == FLOOR, ahead].all()
+    # a ray through the gap's edge at a slant meets the annex's side wall: 0.5 m past the gap
+    a_side = math.atan2(0.45, 2.0)  # hits the wall at y = 2.45, inside the gap
+    c = int(np.argmin(np.abs(phi - a_side)))
+    d_side = tr.annex_distance[c]
+    assert tr.annex[c] == 0 and 2.0 / math.cos(phi[c]) < d_side <= 4.0 / math.cos(phi[c]) + 1e-9
+    # looking at a solid wall, nothing lies beyond
+    behind = int(np.argmin(np.abs(phi - math.pi / 2)))
+    assert tr.annex[behind] == -1
+    assert not np.isin(tr.surface[:, behind], (FLOOR_BEYOND, WALL_BEYOND, CEILING_BEYOND)).any()
+
+
+def test_full_height_opening_has_no_header_and_solid_walls_skip_the_gap():
+    from psmnet_core.synth.render import CEILING_BEYOND, WALL
+    scene = _room_with_opening(top=2.6)
+    tr = trace(scene, np.array([2.0, 2.0, 0.0]), 512)
+    ahead = int(np.argmin(np.abs(equirect.pixel_to_angles(np.arange(512) + 0.0, np.zeros(512), 512, 256)[0])))
+    assert not (tr.surface[:, ahead] == WALL).any() and (tr.surface[:, ahead] == CEILING_BEYOND).any()
+    solid = scene.solid_segments()
+    gap_mid = shapely.points([4.0, 2.0])
+    segs = shapely.linestrings(solid.reshape(-1, 2, 2))
+    assert shapely.distance(segs, gap_mid).min() > 0.4  # the wall stops 0.5 m either side of the gap's middle
+    assert shapely.distance(segs, shapely.points([4.0, 0.5])).min() < 1e-9  # and stands beside it
+    # the annex's far wall is among the solid ones
+    assert shapely.distance(segs, shapely.points([6.0, 2.0])).min() < 1e-9
+
+
+@pytest.mark.parametrize("seed", range(30, 60, 3))
+def test_annexes_stay_outside_the_room_and_behind_see_through_gaps(seed):
+    from psmnet_core.synth.scene import SEE_THROUGH
+    g = sample_pair_geometry(seed, SynthConfig(opening_prob=1.0))
+    sc = g.scene
+    room = sc.polygon
+    for (d, k, s0, s1, top, a0, a1, depth), quad in zip(sc.annexes, sc.annex_quads()):
+        assert Polygon(quad).intersection(room).area < 1e-3
+        assert sc.decor[int(d), 5] in SEE_THROUGH and int(sc.decor[int(d), 0]) == int(k) < sc.n_boundary
+        assert a0 <= s0 < s1 <= a1 and depth >= 0.7 and 0 < top <= sc.ceiling_height
+    # every see-through gap on the room's boundary has its space behind it
+    n_gaps = sum(1 for d in sc.decor if d[5] in SEE_THROUGH and int(d[0]) < sc.n_boundary)
+    assert n_gaps == len(sc.annexes)
+
+
+def test_openings_appear_in_the_configured_share_of_rooms_and_render():
+    from psmnet_core.synth.render import FLOOR_BEYOND
+    from psmnet_core.synth.scene import OPENING
+    none = [sample_pair_geometry(s, SynthConfig(opening_prob=0.0)).scene for s in range(200, 230)]
+    some = [sample_pair_geometry(s, SynthConfig(opening_prob=1.0)).scene for s in range(200, 230)]
+    assert not any((sc.decor[:, 5] == OPENING).any() for sc in none)
+    assert sum((sc.decor[:, 5] == OPENING).any() for sc in some) >= 20
+    # the opening's own stream leaves the rest of the room as it was: same footprint, same cameras
+    a = sample_pair_geometry(205, SynthConfig(opening_prob=0.0))
+    b = sample_pair_geometry(205, SynthConfig(opening_prob=1.0))
+    assert a.scene.polygon.equals(b.scene.polygon)
+    # a rendered pair with annexes shows floor beyond its layout, and it is not layout floor
+    seen = 0
+    for s in range(200, 212):
+        p = make_pair(s, 128, SynthConfig(opening_prob=1.0))
+        beyond = p.surface_anchor == FLOOR_BEYOND
+        assert not p.floor_mask_anchor[beyond].any()
+        seen += int(beyond.any())
+    assert seen >= 3

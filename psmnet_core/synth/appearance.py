@@ -9,12 +9,13 @@ pair photometrically consistent, as real diffuse rooms are.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Dict, Tuple
 
 import cv2
 import numpy as np
 from shapely.geometry import Polygon
+from shapely.ops import unary_union
 
 from . import textures as tx
 from .scene import DOOR, DOORWAY, OUTLET, PICTURE, SWITCH, TV, WINDOW, Scene
@@ -34,6 +35,12 @@ class Atlas:
     objects: Dict[int, np.ndarray]  # material -> tiling modulation texture
     object_tile_m: float
     wall_color: np.ndarray
+    # the spaces seen through openings (one row per scene annex): wall and baseboard radiance,
+    # and one door or window on their walls (along0, along1, z0, z1, r, g, b; along0 > along1: none)
+    annex_walls: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    annex_baseboard: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    annex_features: np.ndarray = field(default_factory=lambda: np.zeros((0, 7), np.float32))
+    baseboard_height: float = 0.1
 
     def mips(self, name: str) -> list:
         """Pyramid of the floor, ceiling or walls image (built once)."""
@@ -117,7 +124,7 @@ def _window_view(rng, hpx: int, wpx: int, radiance: float, cell_px: float) -> np
 
 
 def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, texel: float, wall_color,
-                    window_radiance: float, floor_color: np.ndarray, emissive: np.ndarray) -> None:
+                    window_radiance: float, emissive: np.ndarray) -> None:
     """Paint doors, windows, pictures and outlets into the wall atlas; window views are marked ``emissive``."""
     hc = scene.ceiling_height
     trim_wood = rng.random() < 0.55
@@ -148,15 +155,7 @@ def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, t
                     _paint_rect(walls, cm - 0.01 / texel, cm + 0.01 / texel, r0, r1, door_slab * 0.6)
                 kx = c1 - 0.08 / texel if rng.random() < 0.5 else c0 + 0.06 / texel
                 _paint_rect(walls, kx, kx + 0.03 / texel, zrow(0.98), zrow(0.93), np.array([0.25, 0.22, 0.18]))
-            else:
-                # a glimpse into the next room: its floor below, its dimmer walls above
-                hor = scene.camera_height * rng.uniform(0.45, 0.75)
-                far = (wall_color * rng.uniform(0.35, 0.7)).astype(np.float32)
-                _paint_rect(walls, c0, c1, r0, r1, far)
-                _paint_rect(walls, c0, c1, zrow(hor), r1, (floor_color * rng.uniform(0.4, 0.8)).astype(np.float32))
-                if rng.random() < 0.5:  # a door or window on the far wall
-                    m = (c1 - c0) * rng.uniform(0.2, 0.35)
-                    _paint_rect(walls, c0 + m, c1 - m, zrow(hor + 0.9), zrow(hor), trim * 0.6)
+            # an open doorway is a gap: the renderer shows the space behind it (render._through_gaps)
         elif kind == WINDOW:
             f = 0.06 / texel
             _paint_rect(walls, c0 - f, c1 + f, r0 - f, r1 + f, trim)
@@ -209,9 +208,14 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     """Materials, decoration and baked light of ``scene`` at ``texel`` metres per texel."""
     poly = scene.polygon
     hc = scene.ceiling_height
+    arng = rng.spawn(1)[0]  # the annexes' looks: their own stream, so rooms without one look as before
+    quads = scene.annex_quads()
     perimeter = float(np.linalg.norm(scene.walls[:, 2:] - scene.walls[:, :2], axis=1).sum())
     texel = max(texel, (perimeter + 4 * texel * len(scene.walls)) / 30000.0, 17.0 / 30000.0)  # OpenCV image sides < 32767
     minx, miny, maxx, maxy = poly.bounds
+    if len(quads):  # the floor and ceiling atlases reach into the annexes
+        minx, miny = min(minx, quads[..., 0].min()), min(miny, quads[..., 1].min())
+        maxx, maxy = max(maxx, quads[..., 0].max()), max(maxy, quads[..., 1].max())
     pad = 2 * texel
     x0, y0 = minx - pad, miny - pad
     nx = int(math.ceil((maxx - minx + 2 * pad) / texel))
@@ -234,6 +238,10 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
         d = p1 - p0
         side = (gx[None, :] - p0[0]) * d[1] - (gy[:, None] - p0[1]) * d[0] > 0
         floor = np.where(side[..., None], other, floor)
+    masks = _annex_masks(quads, (x0, y0), texel, (ny, nx))
+    for inside, _ in masks:
+        if arng.random() < 0.5:  # another floor past the threshold (a hall's tiles, the next room's carpet)
+            floor = np.where(inside[..., None], tx.floor_material(arng, (ny, nx), texel)[1], floor)
     ceiling = tx.ceiling_surface(rng, (ny, nx), texel)
     a, e, n, lens = _wall_frames(scene)
     gap = 4 * texel
@@ -255,10 +263,9 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     walls[int((hc - bb_h) / texel):] = bb_col
     walls[int((hc - bb_h) / texel)] *= 0.85  # its top edge catches a shadow line
     window_radiance = rng.uniform(3.0, 8.0)
-    floor_mean = floor.reshape(-1, 3).mean(0)
     walls = np.minimum(walls, 0.97)  # reflectance: paint never reflects more than it receives
     emissive = np.zeros(walls.shape[:2], bool)
-    _decorate_walls(rng, scene, walls, offs_px, texel, wall_color, window_radiance, floor_mean, emissive)
+    _decorate_walls(rng, scene, walls, offs_px, texel, wall_color, window_radiance, emissive)
     # rugs
     if rng.random() < 0.3:
         cx, cy = poly.representative_point().coords[0]
@@ -289,7 +296,7 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     # darkening near walls (floor and ceiling) and contact shadows under furniture
     scale = 1.0 / (nx * texel / cnx)
     wall_img = np.full((cny, cnx), 255, np.uint8)
-    for s in scene.walls:
+    for s in scene.solid_segments():  # not across the gaps of openings
         p0 = (int(round((s[0] - x0) * scale)), int(round((s[1] - y0) * scale)))
         p1 = (int(round((s[2] - x0) * scale)), int(round((s[3] - y0) * scale)))
         cv2.line(wall_img, p0, p1, 0, 1)
@@ -321,11 +328,20 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
             el = math.radians(rng.uniform(20, 55))
             rot = math.radians(rng.uniform(-50, 50))
             dh = np.array([n[k, 0] * math.cos(rot) - n[k, 1] * math.sin(rot), n[k, 0] * math.sin(rot) + n[k, 1] * math.cos(rot)])
-            corners = []
-            for s, z in ((s0, z0), (s1, z0), (s1, z1), (s0, z1)):
-                p = a[k] + e[k] * s
-                corners.append(p + dh * (z / math.tan(el)))
-            patch = Polygon(corners).buffer(0).intersection(poly)
+            # one patch per pane: the frame and mullions cast sharp dark bars across the light
+            n_v, n_h = int(arng.integers(1, 4)), int(arng.integers(1, 3))
+            bar = arng.uniform(0.03, 0.08)
+            panes = []
+            for iv in range(n_v):
+                for ih in range(n_h):
+                    ps0 = s0 + (s1 - s0) * iv / n_v + bar / 2
+                    ps1 = s0 + (s1 - s0) * (iv + 1) / n_v - bar / 2
+                    pz0 = z0 + (z1 - z0) * ih / n_h + bar / 2
+                    pz1 = z0 + (z1 - z0) * (ih + 1) / n_h - bar / 2
+                    if ps1 - ps0 > 0.05 and pz1 - pz0 > 0.05:
+                        panes.append(Polygon([a[k] + e[k] * s_ + dh * (z_ / math.tan(el))
+                                              for s_, z_ in ((ps0, pz0), (ps1, pz0), (ps1, pz1), (ps0, pz1))]).buffer(0))
+            patch = unary_union(panes).intersection(poly) if panes else Polygon()
             if not patch.is_empty and patch.area > 0.05:
                 m = np.zeros((ny, nx), np.float32)
                 geoms = getattr(patch, "geoms", [patch])
@@ -334,9 +350,12 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
                         pp = np.round((np.asarray(g.exterior.coords) - [x0, y0]) / texel * 16).astype(np.int32)
                         cv2.fillPoly(m, [pp], 1.0, lineType=cv2.LINE_AA, shift=4)
                 m = cv2.GaussianBlur(m, (0, 0), max(0.01 / texel, 0.5))
-                sun = rng.uniform(0.8, 2.5) * ambient
+                sun = rng.uniform(0.8, 2.5) * ambient * (arng.uniform(1.0, 2.5) if arng.random() < 0.5 else 1.0)  # often blown out
                 sun_col = (colors[1] * np.array([1.08, 1.0, 0.9])).astype(np.float32)  # direct sun is warmer than sky
                 floor = floor + (floor / np.maximum(lf_full, 1e-3)) * m[..., None] * sun * sun_col
+    annex = _annex_looks(arng, quads, masks, floor, ceiling,
+                         tx.wall_paint_color(arng) if arng.random() < 0.5 else wall_color, bb_col,
+                         (amb + e_floor).reshape(-1, 3).mean(0), window_radiance, bb_col)
     # ceiling fixtures (emissive): flush domes, small recessed cans, fans with a light kit
     px = lambda x, y: (int(round((x - x0) / texel)), int(round((y - y0) / texel)))  # noqa: E731
     glow = lambda: tuple(float(v) for v in np.array([6.0, 5.8, 5.2]) * rng.uniform(0.7, 1.3))  # noqa: E731
@@ -402,4 +421,49 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     size_px = max(8, int(round(tile_m / texel)))
     objects = {m: tx.object_material(rng, m, size_px, texel) for m in range(4)}
     return Atlas(texel, floor.astype(np.float32), ceiling.astype(np.float32), (x0, y0), walls.astype(np.float32),
-                 offsets, lf_full, objects, tile_m, wall_color)
+                 offsets, lf_full, objects, tile_m, wall_color, *annex, baseboard_height=float(bb_h))
+
+
+def _annex_masks(quads: np.ndarray, origin, texel: float, shape) -> list:
+    """Per annex: (inside (Hf, Wf) bool, distance past the wall line (Hf, Wf)) on the floor atlas grid."""
+    ny, nx = shape
+    GX, GY = np.meshgrid(origin[0] + (np.arange(nx) + 0.5) * texel, origin[1] + (np.arange(ny) + 0.5) * texel)
+    out = []
+    for q in quads:
+        width, depth = float(np.linalg.norm(q[1] - q[0])), float(np.linalg.norm(q[3] - q[0]))
+        e, away = (q[1] - q[0]) / width, (q[3] - q[0]) / depth
+        u = (GX - q[0][0]) * e[0] + (GY - q[0][1]) * e[1]
+        v = (GX - q[0][0]) * away[0] + (GY - q[0][1]) * away[1]
+        out.append(((u >= -texel) & (u <= width + texel) & (v > 0) & (v <= depth + texel), v))
+    return out
+
+
+def _annex_looks(rng, quads: np.ndarray, masks: list, floor: np.ndarray, ceiling: np.ndarray, paint: np.ndarray,
+                 bb_col: np.ndarray, room_light: np.ndarray, window_radiance: float, trim_color: np.ndarray):
+    """Light of the spaces behind openings (scales ``floor`` and ``ceiling`` in place) and their walls.
+
+    Another room has its own light: its floor and ceiling fade to a level of their own within
+    a metre or so past the gap. Returns the Atlas's annex fields.
+    """
+    n = len(quads)
+    walls_rad = np.zeros((n, 3), np.float32)
+    bb = np.zeros((n, 3), np.float32)
+    feats = np.tile(np.array([1, 0, 0, 0, 0, 0, 0], np.float32), (n, 1))
+    for o, (q, (inside, v)) in enumerate(zip(quads, masks)):
+        level = rng.uniform(0.35, 1.1)
+        gain = np.where(inside, 1.0 + (level - 1.0) * np.clip(v / rng.uniform(0.3, 1.2), 0, 1), 1.0)
+        floor *= gain[..., None].astype(np.float32)
+        ceiling *= gain[..., None].astype(np.float32)
+        light = room_light * level * rng.uniform(0.7, 1.0)
+        walls_rad[o] = np.minimum(paint, 0.97) * light
+        bb[o] = bb_col * light
+        width, depth = float(np.linalg.norm(q[1] - q[0])), float(np.linalg.norm(q[3] - q[0]))
+        r = rng.random()
+        if r < 0.5 and width > 1.2:  # a door or a window on the far wall
+            w = rng.uniform(0.7, min(1.6, width - 0.3))
+            s0 = depth + rng.uniform(0.1, width - w - 0.1)
+            if r < 0.3:
+                feats[o] = [s0, s0 + w, 0.0, 2.05, *(trim_color * light * rng.uniform(0.6, 1.0))]
+            else:
+                feats[o] = [s0, s0 + w, rng.uniform(0.8, 1.1), rng.uniform(1.9, 2.3), *np.full(3, window_radiance * 0.6)]
+    return walls_rad, bb, feats

@@ -21,6 +21,7 @@ class SynthConfig:
     empty_room_prob: float = 0.35  # share of rooms with at most two pieces of furniture
     half_wall_prob: float = 0.25
     island_prob: float = 0.3  # for open-plan and large rooms
+    opening_prob: float = 0.45  # share of rooms with a wide opening onto a space beyond the layout
     # camera pairs: target shares of the overlap strata High (> 0.9), Medium (0.5-0.9), Low (< 0.5)
     strata_probs: Tuple[float, float, float] = (0.3, 0.4, 0.3)
     max_position_tries: int = 40
@@ -34,7 +35,7 @@ class SynthConfig:
     camera_mount: bool = True  # dark tripod blob at the bottom of the image
     jpeg_quality_range: Tuple[int, int] = (55, 95)
     noise_sigma_range: Tuple[float, float] = (0.002, 0.012)
-    sun_prob: float = 0.35
+    sun_prob: float = 0.45
     texel_m: Optional[float] = None  # texture resolution; None picks it from the image width
 
     def __post_init__(self) -> None:

@@ -17,8 +17,8 @@ from .appearance import Atlas
 from .scene import HALF_WALL, LINTEL, Scene
 from .visibility import ray_segment_distances
 
-# surface ids of the per-pixel buffer
-FLOOR, CEILING, WALL, OBJECT = 1, 2, 3, 4
+# surface ids of the per-pixel buffer; the *_BEYOND ones are seen through an opening, outside the layout
+FLOOR, CEILING, WALL, OBJECT, FLOOR_BEYOND, CEILING_BEYOND, WALL_BEYOND = 1, 2, 3, 4, 5, 6, 7
 
 
 @dataclass
@@ -34,6 +34,39 @@ class Trace:
     obj_face: np.ndarray  # (H, W) int8: 0..3 side faces, 4 top, 5 bottom
     azimuth: np.ndarray  # (W,) room-frame azimuth of each column
     tan_eps: np.ndarray  # (H,)
+    annex: np.ndarray = None  # (W,) int: the annex a column looks into through a gap, -1 none
+    annex_distance: np.ndarray = None  # (W,) horizontal distance to the annex wall it meets
+    annex_s: np.ndarray = None  # (W,) position along that annex wall, metres
+
+
+def _through_gaps(scene: Scene, cam: np.ndarray, dirs: np.ndarray, d_wall: np.ndarray, w_idx: np.ndarray):
+    """Per column: the annex seen through a see-through gap (-1 none), its wall's distance and
+    the hit's position along it. Rays leave the room through the gap and end on the annex's far
+    or side walls (it is a box, so the exit is the nearest of three planes)."""
+    wdt = len(d_wall)
+    idx = np.full(wdt, -1, np.int64)
+    dist = np.full(wdt, np.inf)
+    along = np.zeros(wdt)
+    for o, (_, k, s0, s1, _, a0, a1, depth) in enumerate(scene.annexes):
+        w = scene.walls[int(k)]
+        e = (w[2:] - w[:2]) / np.linalg.norm(w[2:] - w[:2])
+        out = np.array([e[1], -e[0]])  # away from the room
+        hit = cam + d_wall[:, None] * dirs
+        s = (hit - w[:2]) @ e
+        cols = (w_idx == int(k)) & (s >= s0) & (s <= s1)
+        if not cols.any():
+            continue
+        u0, v0 = (cam - w[:2]) @ e, (cam - w[:2]) @ out
+        du, dv = dirs[cols] @ e, np.maximum(dirs[cols] @ out, 1e-12)
+        with np.errstate(divide="ignore"):
+            t_far = (depth - v0) / dv
+            t_side = np.where(du > 1e-12, (a1 - u0) / du, np.where(du < -1e-12, (a0 - u0) / du, np.inf))
+        t = np.minimum(t_far, t_side)
+        # along the annex's walls unrolled: side at a0 (0..depth), far wall, side at a1
+        u, v = u0 + t * du, v0 + t * dv
+        pos = np.where(t_far <= t_side, depth + (u - a0), np.where(du < 0, v, depth + (a1 - a0) + depth - v))
+        idx[cols], dist[cols], along[cols] = o, t, pos
+    return idx, dist, along
 
 
 def column_angles(width: int):
@@ -63,6 +96,15 @@ def trace(scene: Scene, pose: np.ndarray, width: int) -> Trace:
     surface = np.where(is_wall, np.uint8(WALL), plane_id[:, None])
     dist = np.minimum(d_plane[:, None], d_wall[None, :])
     floor_mask = (tan < 0)[:, None] & ~is_wall
+    annex, d_annex, annex_s = _through_gaps(scene, cam, dirs, d_wall, w_idx)
+    if (annex >= 0).any():
+        top = np.where(annex >= 0, scene.annexes[np.maximum(annex, 0), 4], 0.0)
+        z_at_wall = hc + d_wall[None, :] * tan[:, None]  # where the ray crosses the wall line
+        through = is_wall & (annex >= 0)[None, :] & (z_at_wall <= top[None, :])
+        beyond_plane = through & (d_plane[:, None] < d_annex[None, :])
+        surface = np.where(beyond_plane, np.where(tan < 0, FLOOR_BEYOND, CEILING_BEYOND)[:, None].astype(np.uint8),
+                           np.where(through, np.uint8(WALL_BEYOND), surface))
+        dist = np.where(beyond_plane, d_plane[:, None], np.where(through, d_annex[None, :], dist))
 
     hgt, wdt = surface.shape
     obj_index = np.full((hgt, wdt), -1, np.int32)
@@ -111,7 +153,8 @@ def trace(scene: Scene, pose: np.ndarray, width: int) -> Trace:
             hit_obj = obj_index >= 0
             surface = np.where(hit_obj, np.uint8(OBJECT), surface)
             dist = np.where(hit_obj, best, dist)
-    return Trace(surface.astype(np.uint8), dist, floor_mask, d_wall, w_idx, obj_index, obj_face, az, tan)
+    return Trace(surface.astype(np.uint8), dist, floor_mask, d_wall, w_idx, obj_index, obj_face, az, tan,
+                 annex, d_annex, annex_s)
 
 
 def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int = cv2.BORDER_REPLICATE) -> np.ndarray:
@@ -173,8 +216,9 @@ def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_
     dist = tr.distance.ravel()
     flat_out = out.reshape(-1, 3)
     alpha = np.pi / hgt  # angular size of a pixel
-    for sid, levels, dz in ((FLOOR, atlas.mips("floor"), hc), (CEILING, atlas.mips("ceiling"), ceil - hc)):
-        flat = np.flatnonzero(surf == sid)
+    for sids, levels, dz in (((FLOOR, FLOOR_BEYOND), atlas.mips("floor"), hc),
+                             ((CEILING, CEILING_BEYOND), atlas.mips("ceiling"), ceil - hc)):
+        flat = np.flatnonzero(np.isin(surf, sids))
         ii = flat % wdt
         d = dist[flat]
         px, py = cx + d * cos_az[ii], cy + d * sin_az[ii]
@@ -199,6 +243,17 @@ def render_linear(scene: Scene, atlas: Atlas, pose: np.ndarray, width: int, key_
         rng_ = np.sqrt(d * d + zrel * zrel)
         fp = alpha * rng_ / np.sqrt(cos_inc[ii] * np.maximum(d / rng_, 0.05)) / t
         flat_out[flat] = _sample_mip(atlas.mips("walls"), s_col[ii] / t - 0.5, (ceil - hc - zrel) / t - 0.5, fp)
+    flat = np.flatnonzero(surf == WALL_BEYOND)
+    if len(flat):
+        ii, jj = flat % wdt, flat // wdt
+        o = tr.annex[ii]
+        z = hc + tr.annex_distance[ii] * tr.tan_eps[jj]
+        col = atlas.annex_walls[o] * (1 - 0.3 * np.exp(-z / 0.25))[:, None] * (1 - 0.25 * np.exp(-(ceil - z) / 0.3))[:, None]
+        col = np.where((z < atlas.baseboard_height)[:, None], atlas.annex_baseboard[o], col)
+        f = atlas.annex_features[o]  # along0, along1, z0, z1, r, g, b (a door or window on the far side)
+        s_ = tr.annex_s[ii]
+        inside = (s_ >= f[:, 0]) & (s_ <= f[:, 1]) & (z >= f[:, 2]) & (z <= f[:, 3])
+        flat_out[flat] = np.where(inside[:, None], f[:, 4:7], col).astype(np.float32)
     flat = np.flatnonzero(surf == OBJECT)
     if len(flat):
         pr = scene.prisms

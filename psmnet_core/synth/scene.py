@@ -25,8 +25,9 @@ STRATA = ("high", "medium", "low")
 
 # prism kinds
 FURNITURE, HALF_WALL, ISLAND, LINTEL = 0, 1, 2, 3
-# wall decor kinds
-DOOR, WINDOW, DOORWAY, PICTURE, OUTLET, SWITCH, TV = range(7)
+# wall decor kinds; DOORWAY (an open door) and OPENING (a wide gap in the wall) are see-through
+DOOR, WINDOW, DOORWAY, PICTURE, OUTLET, SWITCH, TV, OPENING = range(8)
+SEE_THROUGH = (DOORWAY, OPENING)
 
 
 def stratum_of(overlap: float) -> str:
@@ -60,6 +61,39 @@ class Scene:
     decor: np.ndarray  # (D, 6) wall, s0, s1, z0, z1, kind (s along the wall from its start, metres)
     lights: np.ndarray  # (L, 2) ceiling light positions
     free_space: Polygon  # where a camera may stand
+    # the space behind each see-through decor item, seen through it but outside the layout:
+    # decor index, wall, s0, s1 (the gap along the wall), top (m), a0, a1 (the space's extent
+    # along the wall), depth (m, away from the room)
+    annexes: np.ndarray = field(default_factory=lambda: np.zeros((0, 8)))
+
+    def annex_quads(self) -> np.ndarray:
+        """(O, 4, 2) corners of each annex (room frame): the wall line at a0, a1, then depth away."""
+        out = np.zeros((len(self.annexes), 4, 2))
+        for i, (_, k, _, _, _, a0, a1, depth) in enumerate(self.annexes):
+            a, e, n = _wall_frame(self.walls[int(k)])
+            out[i] = [a + e * a0, a + e * a1, a + e * a1 - n * depth, a + e * a0 - n * depth]
+        return out
+
+    def solid_segments(self) -> np.ndarray:
+        """(S', 4) walls as built: the room's walls with the see-through gaps cut out, plus the
+        annexes' three far sides (what light and contact shadows meet)."""
+        segs = []
+        gaps: dict = {}
+        for _, k, s0, s1, *_ in self.annexes:
+            gaps.setdefault(int(k), []).append((s0, s1))
+        for k, w in enumerate(self.walls):
+            a, e, _ = _wall_frame(w)
+            start = 0.0
+            for s0, s1 in sorted(gaps.get(k, [])):
+                if s0 > start:
+                    segs.append(np.r_[a + e * start, a + e * s0])
+                start = max(start, s1)
+            length = float(np.linalg.norm(w[2:] - w[:2]))
+            if length > start:
+                segs.append(np.r_[a + e * start, a + e * length])
+        for q in self.annex_quads():
+            segs += [np.r_[q[1], q[2]], np.r_[q[2], q[3]], np.r_[q[3], q[0]]]
+        return np.asarray(segs, np.float64).reshape(-1, 4)
 
     @property
     def polygon(self) -> Polygon:
@@ -88,6 +122,13 @@ class PairGeometry:
     def pose(self) -> np.ndarray:
         """True pose of B in A (metres, radians)."""
         return pose2d.compose(pose2d.invert(self.pose_a), self.pose_b)
+
+
+def _wall_frame(w: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Start point, unit direction and inward normal (for boundary walls of a CCW room) of a wall."""
+    a = np.asarray(w[:2], np.float64)
+    e = (w[2:4] - w[:2]) / np.linalg.norm(w[2:4] - w[:2])
+    return a, e, np.array([-e[1], e[0]])
 
 
 def _rect(p0: np.ndarray, e: np.ndarray, length: float, depth: float) -> np.ndarray:
@@ -203,11 +244,62 @@ def _sample_decor(rng, walls: np.ndarray, n_boundary: int, ceiling: float) -> np
     return np.asarray(out, dtype=np.float64).reshape(-1, 6)
 
 
+def _add_openings(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_boundary: int, decor: np.ndarray,
+                  ceiling: float) -> Tuple[np.ndarray, np.ndarray]:
+    """A wide opening in a boundary wall now and then, and the space behind every see-through gap.
+
+    Real rooms often end at an opening (a living room open to the kitchen, a doorway onto a
+    hall): the floor goes on past the layout's edge. Each gap gets an annex, a box beyond the
+    wall that rays through the gap meet; it never overlaps the room. Returns (decor, annexes).
+    """
+    decor = [tuple(d) for d in decor]
+    lens = np.linalg.norm(walls[:n_boundary, 2:] - walls[:n_boundary, :2], axis=1)
+    if rng.random() < cfg.opening_prob and (lens >= 1.4).any():
+        k = int(rng.choice(n_boundary, p=np.where(lens >= 1.4, lens, 0.0) / lens[lens >= 1.4].sum()))
+        if rng.random() < 0.2:  # the whole wall is open
+            s0, s1 = rng.uniform(0.05, 0.3), lens[k] - rng.uniform(0.05, 0.3)
+        else:
+            w = rng.uniform(1.0, min(3.5, lens[k] - 0.4))
+            s0 = rng.uniform(0.2, lens[k] - 0.2 - w)
+            s1 = s0 + w
+        top = ceiling if rng.random() < 0.45 else min(rng.uniform(2.0, 2.4), ceiling - 0.05)
+        # small decor (pictures, outlets) in the way goes; doors and windows keep the wall
+        clash = [d for d in decor if int(d[0]) == k and d[1] < s1 + 0.1 and d[2] > s0 - 0.1]
+        if not any(d[5] in (DOOR, DOORWAY, WINDOW) for d in clash):
+            decor = [d for d in decor if d not in clash] + [(k, s0, s1, 0.0, top, OPENING)]
+    room = fp.polygon.buffer(-1e-3)
+    annexes, out = [], []
+    for d in decor:
+        k, s0, s1, _, top, kind = d
+        if kind not in SEE_THROUGH or int(k) >= n_boundary:
+            out.append(d)
+            continue
+        a, e, n = _wall_frame(walls[int(k)])
+        a0 = s0 - (0.0 if rng.random() < 0.35 else rng.uniform(0.2, 2.5))
+        a1 = s1 + (0.0 if rng.random() < 0.35 else rng.uniform(0.2, 2.5))
+        depth = rng.uniform(1.0, 5.0)
+        for attempt in range(6):
+            quad = [a + e * a0, a + e * a1, a + e * a1 - n * depth, a + e * a0 - n * depth]
+            if Polygon(quad).intersection(room).area < 1e-4:
+                break
+            depth *= 0.7
+            a0, a1 = max(a0, s0 - 0.05), min(a1, s1 + 0.05)
+        else:
+            depth = 0.0
+        if depth < 0.7:  # no room behind the wall here: the door stays shut, the opening is not made
+            if kind == DOORWAY:
+                out.append((k, s0, s1, 0.0, top, DOOR))
+            continue
+        out.append(d)
+        annexes.append((len(out) - 1, k, s0, s1, top, a0, a1, depth))
+    return np.asarray(out, np.float64).reshape(-1, 6), np.asarray(annexes, np.float64).reshape(-1, 8)
+
+
 def _blocked(decor: np.ndarray, walls: np.ndarray) -> List[Tuple[LineString, float]]:
     """Floor-level footprints of doors and windows: (segment on the wall, bottom height)."""
     out = []
     for k, s0, s1, z0, z1, kind in decor:
-        if kind in (DOOR, DOORWAY, WINDOW):
+        if kind in (DOOR, DOORWAY, OPENING, WINDOW):
             a, b = walls[int(k), :2], walls[int(k), 2:]
             e = (b - a) / np.linalg.norm(b - a)
             out.append((LineString([a + e * s0, a + e * s1]), z0 if kind == WINDOW else 0.0))
@@ -380,13 +472,15 @@ def make_scene(rng: np.random.Generator, cfg: SynthConfig, nonconvex: bool = Fal
     walls = fp.wall_segments()
     nb = len(fp.boundary_segments())
     decor = _sample_decor(rng, walls, nb, ceiling)
+    # openings draw from their own stream so that every other choice of the scene stays as it was
+    decor, annexes = _add_openings(rng.spawn(1)[0], cfg, fp, walls, nb, decor, ceiling)
     prisms = _place_furniture(rng, cfg, fp, walls, nb, decor, ceiling)
     obstacles = [LineString([p[:2], p[2:]]).buffer(cfg.wall_clearance) for p in fp.partitions]
     obstacles += [Polygon(q).buffer(cfg.furniture_clearance) for q, z0 in zip(prisms.polys, prisms.z0) if z0 < cam_h]
     free = fp.polygon.buffer(-cfg.wall_clearance)
     if obstacles:
         free = free.difference(unary_union(obstacles))
-    return Scene(fp, walls, nb, ceiling, cam_h, prisms, decor, _lights(rng, fp.polygon), free)
+    return Scene(fp, walls, nb, ceiling, cam_h, prisms, decor, _lights(rng, fp.polygon), free, annexes)
 
 
 def _sample_points(rng, region: Polygon, n: int) -> np.ndarray:
