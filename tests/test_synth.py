@@ -242,15 +242,28 @@ def test_rays_through_an_opening_see_the_space_beyond_outside_the_layout():
     # ground truth stops at the opening: nothing beyond it is layout floor
     assert not tr.floor_mask[col == FLOOR_BEYOND, ahead].any()
     assert tr.floor_mask[col == FLOOR, ahead].all()
-    # a ray through the gap's edge at a slant meets the annex's side wall: 0.5 m past the gap
-    a_side = math.atan2(0.45, 2.0)  # hits the wall at y = 2.45, inside the gap
-    c = int(np.argmin(np.abs(phi - a_side)))
-    d_side = tr.annex_distance[c]
-    assert tr.annex[c] == 0 and 2.0 / math.cos(phi[c]) < d_side <= 4.0 / math.cos(phi[c]) + 1e-9
+    # along the far wall (from the annex's corner at a0 = 1 m): the middle column is 1 m along, past a 2 m side
+    assert abs(tr.annex_s[ahead] - (2.0 + 1.0 + 4.0 * math.tan(phi[ahead]))) < 1e-9
     # looking at a solid wall, nothing lies beyond
     behind = int(np.argmin(np.abs(phi - math.pi / 2)))
     assert tr.annex[behind] == -1
     assert not np.isin(tr.surface[:, behind], (FLOOR_BEYOND, WALL_BEYOND, CEILING_BEYOND)).any()
+
+
+def test_slanted_rays_through_a_gap_end_on_the_annex_side_walls():
+    # camera 0.5 m from the gap: at a slope of 0.8 a ray crosses the gap 0.4 m off its middle and
+    # meets the annex's side (1 m off the middle) 1.25 m past the wall line, before the far wall
+    scene = _room_with_opening()
+    width = 2048
+    tr = trace(scene, np.array([3.5, 2.0, 0.0]), width)
+    phi, _ = equirect.pixel_to_angles(np.arange(width) + 0.0, np.zeros(width), width, width // 2)
+    for sign in (1, -1):
+        c = int(np.argmin(np.abs(phi - sign * math.atan(0.8))))
+        t = 1.0 / abs(math.sin(phi[c]))  # to the side at y = 3 (or y = 1)
+        past = 3.5 + t * math.cos(phi[c]) - 4.0  # how far past the wall line it lands
+        assert tr.annex[c] == 0 and abs(tr.annex_distance[c] - t) < 1e-9
+        # unrolled: the side at a0 runs 0..2 m from the wall line, the side at a1 from 6 m back to 4 m
+        assert abs(tr.annex_s[c] - (past if sign < 0 else 2.0 + 2.0 + 2.0 - past)) < 1e-9
 
 
 def test_full_height_opening_has_no_header_and_solid_walls_skip_the_gap():
@@ -290,10 +303,6 @@ def test_openings_appear_in_the_configured_share_of_rooms_and_render():
     some = [sample_pair_geometry(s, SynthConfig(opening_prob=1.0)).scene for s in range(200, 230)]
     assert not any((sc.decor[:, 5] == OPENING).any() for sc in none)
     assert sum((sc.decor[:, 5] == OPENING).any() for sc in some) >= 20
-    # the opening's own stream leaves the rest of the room as it was: same footprint, same cameras
-    a = sample_pair_geometry(205, SynthConfig(opening_prob=0.0))
-    b = sample_pair_geometry(205, SynthConfig(opening_prob=1.0))
-    assert a.scene.polygon.equals(b.scene.polygon)
     # a rendered pair with annexes shows floor beyond its layout, and it is not layout floor
     seen = 0
     for s in range(200, 212):
@@ -302,3 +311,38 @@ def test_openings_appear_in_the_configured_share_of_rooms_and_render():
         assert not p.floor_mask_anchor[beyond].any()
         seen += int(beyond.any())
     assert seen >= 3
+
+
+def test_openings_draw_from_their_own_stream(monkeypatch):
+    """With no opening added, a room is what it was without the openings step: same furniture,
+    lights and cameras (the annexes behind open doorways use their own draws too). A doorway with
+    no space behind it is shut, which changes the furniture's draws (no door leaf): not compared."""
+    import psmnet_core.synth.scene as scene_mod
+    cfg = SynthConfig(opening_prob=0.0)
+    real = [sample_pair_geometry(s, cfg) for s in range(200, 212)]
+    monkeypatch.setattr(scene_mod, "_add_openings", lambda rng, c, fp, walls, nb, decor, ceiling: (decor, np.zeros((0, 8))))
+    bare = [sample_pair_geometry(s, cfg) for s in range(200, 212)]
+    assert sum(len(g.scene.annexes) for g in real) > 0  # some doorways did get a space behind them
+    same = [(g, h) for g, h in zip(real, bare) if np.array_equal(g.scene.decor[:, 5], h.scene.decor[:, 5])]
+    assert len(same) >= 8
+    for g, h in same:
+        assert np.array_equal(g.scene.prisms.polys, h.scene.prisms.polys)
+        assert np.array_equal(g.scene.lights, h.scene.lights)
+        assert np.array_equal(g.pose_a, h.pose_a) and np.array_equal(g.pose_b, h.pose_b)
+
+
+@pytest.mark.parametrize("seed", [9, 28, 41, 71, 106, 133, 206])
+def test_annexes_do_not_overlap_and_gaps_stay_clear_of_partitions(seed):
+    """Seeds where, by default, two annexes met near a corner or a partition stub stood in a gap."""
+    from psmnet_core.synth.scene import SEE_THROUGH
+    sc = sample_pair_geometry(seed).scene
+    quads = [Polygon(q) for q in sc.annex_quads()]
+    for i in range(len(quads)):
+        for j in range(i + 1, len(quads)):
+            assert quads[i].intersection(quads[j]).area < 1e-3
+    for k, s0, s1, _, _, kind in sc.decor:
+        if kind in SEE_THROUGH and int(k) < sc.n_boundary:
+            w = sc.walls[int(k)]
+            e = (w[2:] - w[:2]) / np.linalg.norm(w[2:] - w[:2])
+            gap = LineString([w[:2] + e * s0, w[:2] + e * s1])
+            assert all(gap.distance(LineString([p[:2], p[2:]])) >= 0.1 - 1e-9 for p in sc.footprint.partitions)

@@ -240,8 +240,11 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
         floor = np.where(side[..., None], other, floor)
     masks = _annex_masks(quads, (x0, y0), texel, (ny, nx))
     for inside, _ in masks:
-        if arng.random() < 0.5:  # another floor past the threshold (a hall's tiles, the next room's carpet)
-            floor = np.where(inside[..., None], tx.floor_material(arng, (ny, nx), texel)[1], floor)
+        if arng.random() < 0.5 and inside.any():  # another floor past the threshold (a hall's tiles, the next room's carpet)
+            rows, cols = np.flatnonzero(inside.any(1)), np.flatnonzero(inside.any(0))
+            r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+            other = tx.floor_material(arng, (r1 - r0, c1 - c0), texel)[1]
+            floor[r0:r1, c0:c1] = np.where(inside[r0:r1, c0:c1, None], other, floor[r0:r1, c0:c1])
     ceiling = tx.ceiling_surface(rng, (ny, nx), texel)
     a, e, n, lens = _wall_frames(scene)
     gap = 4 * texel

@@ -37,7 +37,7 @@ class SynthPair:
     covisibility: float
     floor_mask_anchor: np.ndarray  # (H, W) bool: layout floor (furniture does not cut it)
     floor_mask_secondary: np.ndarray
-    surface_anchor: np.ndarray  # (H, W) uint8 surface ids (render.FLOOR/CEILING/WALL/OBJECT)
+    surface_anchor: np.ndarray  # (H, W) uint8 surface ids (render.FLOOR/CEILING/WALL/OBJECT/*_BEYOND)
     surface_secondary: np.ndarray
     stratum: str = ""
     islands: list = field(default_factory=list)  # kitchen-island footprints (4, 2), A's frame (ZInD "internal")

@@ -25,7 +25,7 @@ FLOOR, CEILING, WALL, OBJECT, FLOOR_BEYOND, CEILING_BEYOND, WALL_BEYOND = 1, 2, 
 class Trace:
     """Per-pixel ray-casting result for one camera."""
 
-    surface: np.ndarray  # (H, W) uint8: FLOOR / CEILING / WALL / OBJECT
+    surface: np.ndarray  # (H, W) uint8: FLOOR / CEILING / WALL / OBJECT / *_BEYOND
     distance: np.ndarray  # (H, W) horizontal distance to the hit, metres
     floor_mask: np.ndarray  # (H, W) bool: the ray meets the floor inside the visible layout (furniture ignored)
     wall_distance: np.ndarray  # (W,) horizontal distance to the nearest full-height wall per column

@@ -255,19 +255,22 @@ def _add_openings(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_bou
     decor = [tuple(d) for d in decor]
     lens = np.linalg.norm(walls[:n_boundary, 2:] - walls[:n_boundary, :2], axis=1)
     if rng.random() < cfg.opening_prob and (lens >= 1.4).any():
-        k = int(rng.choice(n_boundary, p=np.where(lens >= 1.4, lens, 0.0) / lens[lens >= 1.4].sum()))
-        if rng.random() < 0.2:  # the whole wall is open
-            s0, s1 = rng.uniform(0.05, 0.3), lens[k] - rng.uniform(0.05, 0.3)
-        else:
-            w = rng.uniform(1.0, min(3.5, lens[k] - 0.4))
-            s0 = rng.uniform(0.2, lens[k] - 0.2 - w)
-            s1 = s0 + w
-        top = ceiling if rng.random() < 0.45 else min(rng.uniform(2.0, 2.4), ceiling - 0.05)
-        # small decor (pictures, outlets) in the way goes; doors and windows keep the wall
-        clash = [d for d in decor if int(d[0]) == k and d[1] < s1 + 0.1 and d[2] > s0 - 0.1]
-        if not any(d[5] in (DOOR, DOORWAY, WINDOW) for d in clash):
-            decor = [d for d in decor if d not in clash] + [(k, s0, s1, 0.0, top, OPENING)]
-    room = fp.polygon.buffer(-1e-3)
+        for _ in range(4):  # a wall whose doors and windows leave space for it
+            k = int(rng.choice(n_boundary, p=np.where(lens >= 1.4, lens, 0.0) / lens[lens >= 1.4].sum()))
+            if rng.random() < 0.2:  # the whole wall is open
+                s0, s1 = rng.uniform(0.05, 0.3), lens[k] - rng.uniform(0.05, 0.3)
+            else:
+                w = rng.uniform(1.0, min(3.5, lens[k] - 0.4))
+                s0 = rng.uniform(0.2, lens[k] - 0.2 - w)
+                s1 = s0 + w
+            top = ceiling if rng.random() < 0.45 else min(rng.uniform(2.0, 2.4), ceiling - 0.05)
+            # small decor (pictures, outlets) in the way goes; doors and windows keep the wall
+            clash = [d for d in decor if int(d[0]) == k and d[1] < s1 + 0.1 and d[2] > s0 - 0.1]
+            if not any(d[5] in (DOOR, DOORWAY, WINDOW) for d in clash):
+                decor = [d for d in decor if d not in clash] + [(k, s0, s1, 0.0, top, OPENING)]
+                break
+    taken = fp.polygon.buffer(-1e-3)  # the room, then each annex as it is made: annexes never overlap
+    stubs = [LineString([p[:2], p[2:]]) for p in fp.partitions]
     annexes, out = [], []
     for d in decor:
         k, s0, s1, _, top, kind = d
@@ -278,9 +281,12 @@ def _add_openings(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_bou
         a0 = s0 - (0.0 if rng.random() < 0.35 else rng.uniform(0.2, 2.5))
         a1 = s1 + (0.0 if rng.random() < 0.35 else rng.uniform(0.2, 2.5))
         depth = rng.uniform(1.0, 5.0)
+        gap = LineString([a + e * s0, a + e * s1])
+        if any(gap.distance(st) < 0.1 for st in stubs):
+            depth = 0.0  # a partition stands at the gap: a wall would show in the middle of it
         for attempt in range(6):
-            quad = [a + e * a0, a + e * a1, a + e * a1 - n * depth, a + e * a0 - n * depth]
-            if Polygon(quad).intersection(room).area < 1e-4:
+            quad = Polygon([a + e * a0, a + e * a1, a + e * a1 - n * depth, a + e * a0 - n * depth])
+            if depth == 0.0 or quad.intersection(taken).area < 1e-4:
                 break
             depth *= 0.7
             a0, a1 = max(a0, s0 - 0.05), min(a1, s1 + 0.05)
@@ -290,6 +296,7 @@ def _add_openings(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_bou
             if kind == DOORWAY:
                 out.append((k, s0, s1, 0.0, top, DOOR))
             continue
+        taken = taken.union(quad.buffer(-1e-3))
         out.append(d)
         annexes.append((len(out) - 1, k, s0, s1, top, a0, a1, depth))
     return np.asarray(out, np.float64).reshape(-1, 6), np.asarray(annexes, np.float64).reshape(-1, 8)
