@@ -21,7 +21,10 @@ class SynthConfig:
     empty_room_prob: float = 0.35  # share of rooms with at most two pieces of furniture
     half_wall_prob: float = 0.25
     island_prob: float = 0.3  # for open-plan and large rooms
-    opening_prob: float = 0.45  # share of rooms with a wide opening onto a space beyond the layout
+    # chance a room tries for a wide opening onto a space outside its layout (another room's);
+    # most openings join parts of one room instead (the 'joined' and 'open_plan' footprints)
+    opening_prob: float = 0.15
+    doorway_share: float = 0.6  # share of doors that stand open
     # camera pairs: target shares of the overlap strata High (> 0.9), Medium (0.5-0.9), Low (< 0.5)
     strata_probs: Tuple[float, float, float] = (0.3, 0.4, 0.3)
     max_position_tries: int = 40

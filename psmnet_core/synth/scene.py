@@ -190,7 +190,7 @@ class _PrismBuilder:
                       np.stack(self.color), np.asarray(self.material))
 
 
-def _sample_decor(rng, walls: np.ndarray, n_boundary: int, ceiling: float) -> np.ndarray:
+def _sample_decor(rng, walls: np.ndarray, n_boundary: int, ceiling: float, doorway_share: float = 0.6) -> np.ndarray:
     """Doors, windows, open doorways, pictures, outlets and switches on the boundary walls."""
     out = []
     lens = np.linalg.norm(walls[:, 2:] - walls[:, :2], axis=1)
@@ -215,7 +215,7 @@ def _sample_decor(rng, walls: np.ndarray, n_boundary: int, ceiling: float) -> np
         s0 = place(k, w)
         if s0 is not None:
             top = min(rng.uniform(2.0, 2.15), ceiling - 0.05)
-            kind = DOORWAY if rng.random() < 0.4 else DOOR
+            kind = DOORWAY if rng.random() < doorway_share else DOOR
             out.append((k, s0, s0 + w, 0.0, top, kind))
     for _ in range(n_windows):
         k = int(rng.choice(n_boundary, p=bw))
@@ -248,9 +248,11 @@ def _add_openings(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_bou
                   ceiling: float) -> Tuple[np.ndarray, np.ndarray]:
     """A wide opening in a boundary wall now and then, and the space behind every see-through gap.
 
-    Real rooms often end at an opening (a living room open to the kitchen, a doorway onto a
-    hall): the floor goes on past the layout's edge. Each gap gets an annex, a box beyond the
-    wall that rays through the gap meet; it never overlaps the room. Returns (decor, annexes).
+    Through an open door, or an opening onto another room (a hall beyond a living room), the
+    floor goes on past the layout's edge: ZInD's visible layouts stop at doors and at openings
+    that bound the room, and pass through openings between parts of one room (those are the
+    'joined' and 'open_plan' footprints). Each gap gets an annex, a box beyond the wall that
+    rays through the gap meet; it never overlaps the room. Returns (decor, annexes).
     """
     decor = [tuple(d) for d in decor]
     lens = np.linalg.norm(walls[:n_boundary, 2:] - walls[:n_boundary, :2], axis=1)
@@ -478,7 +480,7 @@ def make_scene(rng: np.random.Generator, cfg: SynthConfig, nonconvex: bool = Fal
     cam_h = float(rng.uniform(*cfg.camera_height_range))
     walls = fp.wall_segments()
     nb = len(fp.boundary_segments())
-    decor = _sample_decor(rng, walls, nb, ceiling)
+    decor = _sample_decor(rng, walls, nb, ceiling, cfg.doorway_share)
     # openings draw from their own stream so that every other choice of the scene stays as it was
     decor, annexes = _add_openings(rng.spawn(1)[0], cfg, fp, walls, nb, decor, ceiling)
     prisms = _place_furniture(rng, cfg, fp, walls, nb, decor, ceiling)
