@@ -333,9 +333,9 @@ def test_openings_draw_from_their_own_stream(monkeypatch):
 
 @pytest.mark.parametrize("seed", [9, 28, 41, 71, 106, 133, 206])
 def test_annexes_do_not_overlap_and_gaps_stay_clear_of_partitions(seed):
-    """Seeds where, by default, two annexes met near a corner or a partition stub stood in a gap."""
+    """Seeds where two annexes met near a corner, or a partition stub stood in a gap, before either was ruled out."""
     from psmnet_core.synth.scene import SEE_THROUGH
-    sc = sample_pair_geometry(seed).scene
+    sc = sample_pair_geometry(seed, SynthConfig(opening_prob=0.45)).scene
     quads = [Polygon(q) for q in sc.annex_quads()]
     for i in range(len(quads)):
         for j in range(i + 1, len(quads)):

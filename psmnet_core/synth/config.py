@@ -21,9 +21,10 @@ class SynthConfig:
     empty_room_prob: float = 0.35  # share of rooms with at most two pieces of furniture
     half_wall_prob: float = 0.25
     island_prob: float = 0.3  # for open-plan and large rooms
-    # chance a room tries for a wide opening onto a space outside its layout (another room's);
-    # most openings join parts of one room instead (the 'joined' and 'open_plan' footprints)
-    opening_prob: float = 0.15
+    # chance a room tries for a wide opening onto a space outside its layout (another room's).
+    # Off by default: ZInD's layouts pass through most openings (the 'joined' and 'open_plan'
+    # footprints build those), and training with 0.15 cost PSMNet 2 points on the real tour
+    opening_prob: float = 0.0
     doorway_share: float = 0.6  # share of doors that stand open
     # camera pairs: target shares of the overlap strata High (> 0.9), Medium (0.5-0.9), Low (< 0.5)
     strata_probs: Tuple[float, float, float] = (0.3, 0.4, 0.3)
