@@ -358,7 +358,7 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
                 floor = floor + (floor / np.maximum(lf_full, 1e-3)) * m[..., None] * sun * sun_col
     annex = _annex_looks(arng, quads, masks, floor, ceiling,
                          tx.wall_paint_color(arng) if arng.random() < 0.5 else wall_color, bb_col,
-                         (amb + e_floor).reshape(-1, 3).mean(0), window_radiance, bb_col)
+                         (amb + e_floor).reshape(-1, 3).mean(0), window_radiance)
     # ceiling fixtures (emissive): flush domes, small recessed cans, fans with a light kit
     px = lambda x, y: (int(round((x - x0) / texel)), int(round((y - y0) / texel)))  # noqa: E731
     glow = lambda: tuple(float(v) for v in np.array([6.0, 5.8, 5.2]) * rng.uniform(0.7, 1.3))  # noqa: E731
@@ -442,7 +442,7 @@ def _annex_masks(quads: np.ndarray, origin, texel: float, shape) -> list:
 
 
 def _annex_looks(rng, quads: np.ndarray, masks: list, floor: np.ndarray, ceiling: np.ndarray, paint: np.ndarray,
-                 bb_col: np.ndarray, room_light: np.ndarray, window_radiance: float, trim_color: np.ndarray):
+                 bb_col: np.ndarray, room_light: np.ndarray, window_radiance: float):
     """Light of the spaces behind openings (scales ``floor`` and ``ceiling`` in place) and their walls.
 
     Another room has its own light: its floor and ceiling fade to a level of their own within
@@ -465,8 +465,8 @@ def _annex_looks(rng, quads: np.ndarray, masks: list, floor: np.ndarray, ceiling
         if r < 0.5 and width > 1.2:  # a door or a window on the far wall
             w = rng.uniform(0.7, min(1.6, width - 0.3))
             s0 = depth + rng.uniform(0.1, width - w - 0.1)
-            if r < 0.3:
-                feats[o] = [s0, s0 + w, 0.0, 2.05, *(trim_color * light * rng.uniform(0.6, 1.0))]
+            if r < 0.3:  # a door in the baseboard's wood or paint
+                feats[o] = [s0, s0 + w, 0.0, 2.05, *(bb_col * light * rng.uniform(0.6, 1.0))]
             else:
                 feats[o] = [s0, s0 + w, rng.uniform(0.8, 1.1), rng.uniform(1.9, 2.3), *np.full(3, window_radiance * 0.6)]
     return walls_rad, bb, feats

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..geometry import equirect
 from .appearance import Atlas
-from .scene import HALF_WALL, LINTEL, Scene
+from .scene import HALF_WALL, LINTEL, Scene, _wall_frame
 from .visibility import ray_segment_distances
 
 # surface ids of the per-pixel buffer; the *_BEYOND ones are seen through an opening, outside the layout
@@ -34,9 +34,9 @@ class Trace:
     obj_face: np.ndarray  # (H, W) int8: 0..3 side faces, 4 top, 5 bottom
     azimuth: np.ndarray  # (W,) room-frame azimuth of each column
     tan_eps: np.ndarray  # (H,)
-    annex: np.ndarray = None  # (W,) int: the annex a column looks into through a gap, -1 none
-    annex_distance: np.ndarray = None  # (W,) horizontal distance to the annex wall it meets
-    annex_s: np.ndarray = None  # (W,) position along that annex wall, metres
+    annex: np.ndarray  # (W,) int: the annex a column looks into through a gap, -1 none
+    annex_distance: np.ndarray  # (W,) horizontal distance to the annex wall it meets
+    annex_s: np.ndarray  # (W,) position along that annex wall, metres
 
 
 def _through_gaps(scene: Scene, cam: np.ndarray, dirs: np.ndarray, d_wall: np.ndarray, w_idx: np.ndarray):
@@ -47,16 +47,15 @@ def _through_gaps(scene: Scene, cam: np.ndarray, dirs: np.ndarray, d_wall: np.nd
     idx = np.full(wdt, -1, np.int64)
     dist = np.full(wdt, np.inf)
     along = np.zeros(wdt)
+    hit = cam + d_wall[:, None] * dirs  # where each column meets the room's walls
     for o, (_, k, s0, s1, _, a0, a1, depth) in enumerate(scene.annexes):
-        w = scene.walls[int(k)]
-        e = (w[2:] - w[:2]) / np.linalg.norm(w[2:] - w[:2])
-        out = np.array([e[1], -e[0]])  # away from the room
-        hit = cam + d_wall[:, None] * dirs
-        s = (hit - w[:2]) @ e
+        start, e, inward = _wall_frame(scene.walls[int(k)])
+        out = -inward  # away from the room
+        s = (hit - start) @ e
         cols = (w_idx == int(k)) & (s >= s0) & (s <= s1)
         if not cols.any():
             continue
-        u0, v0 = (cam - w[:2]) @ e, (cam - w[:2]) @ out
+        u0, v0 = (cam - start) @ e, (cam - start) @ out
         du, dv = dirs[cols] @ e, np.maximum(dirs[cols] @ out, 1e-12)
         with np.errstate(divide="ignore"):
             t_far = (depth - v0) / dv

@@ -286,7 +286,7 @@ def _add_openings(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_bou
         gap = LineString([a + e * s0, a + e * s1])
         if any(gap.distance(st) < 0.1 for st in stubs):
             depth = 0.0  # a partition stands at the gap: a wall would show in the middle of it
-        for attempt in range(6):
+        for _ in range(6):
             quad = Polygon([a + e * a0, a + e * a1, a + e * a1 - n * depth, a + e * a0 - n * depth])
             if depth == 0.0 or quad.intersection(taken).area < 1e-4:
                 break
