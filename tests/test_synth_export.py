@@ -109,3 +109,77 @@ def test_cli_skips_a_failing_seed_and_goes_on(tmp_path, monkeypatch, capsys):
     assert [l["id"] for l in lines] == ["synth_00000100", "synth_00000102"]
     out = capsys.readouterr()
     assert "seed 101 failed" in out.out + out.err and "1 failed" in out.out
+
+
+def _items(layout: dict, mpu: float) -> list:
+    """A ZInD layout's wall items back in the pano frame, metres: (key, ends (2, 2), z0, z1) above the floor."""
+    out = []
+    for key in ("doors", "windows", "openings"):
+        t = layout[key]
+        assert len(t) % 3 == 0
+        for i in range(0, len(t), 3):
+            ends = zind_frames.zind_local_to_pano(np.asarray(t[i:i + 2])) * mpu
+            out.append((key, ends, (t[i + 2][0] + 1.0) * mpu, (t[i + 2][1] + 1.0) * mpu))
+    return out
+
+
+def test_zind_export_lists_doors_windows_and_openings(tmp_path):
+    from shapely.geometry import LineString, Point
+
+    from psmnet_core.synth import SynthConfig
+    from psmnet_core.synth.export import ZindWriter
+    from psmnet_core.synth.scene import DOOR, DOORWAY, OPENING, WINDOW, sample_pair_geometry
+
+    cfg = SynthConfig(opening_prob=1.0)
+    seeds = [40, 41, 42, 43, 44, 45]
+    writer = ZindWriter(str(tmp_path))
+    pairs = [make_pair(s, 32, cfg) for s in seeds]
+    for p in pairs:
+        writer.add(p)
+    writer.close()
+    data = json.loads((tmp_path / "zind_data.json").read_text())
+    truth = [json.loads(l) for l in (tmp_path / "synth_pairs.jsonl").read_text().splitlines()]
+    seen = {"doors": 0, "windows": 0, "openings": 0}
+    for seed, pair, rec in zip(seeds, pairs, truth):
+        scene = sample_pair_geometry(seed, cfg).scene
+        kinds = scene.decor[:, 5].astype(int)
+        on_boundary = scene.decor[:, 0] < scene.n_boundary
+        want = {"doors": int(np.sum(on_boundary & np.isin(kinds, (DOOR, DOORWAY)))),
+                "windows": int(np.sum(on_boundary & (kinds == WINDOW))),
+                "openings": int(np.sum(on_boundary & (kinds == OPENING)))}
+        room = data["merger"]["floor_01"][rec["complete_room"]][rec["partial_room"]]
+        pa, pb = room[rec["anchor_pano"]], room[rec["secondary_pano"]]
+        mpu = pair.camera_height
+        rel = zind_frames.zind_relative_pose(pa["floor_plan_transformation"], pb["floor_plan_transformation"])
+        rel_m = np.array([rel[0] * mpu, rel[1] * mpu, rel[2]])
+        comp_a = _items(pa["layout_complete"], mpu)
+        # every item of the room is on its complete layout, once, with its true ends and heights
+        assert {k: sum(1 for it in comp_a if it[0] == k) for k in want} == want
+        assert len(comp_a) == len(pair.wall_items)
+        for (key, ends, z0, z1), (tkey, tends, tz0, tz1) in zip(comp_a, sorted(pair.wall_items, key=lambda t: list(want).index(t[0]))):
+            assert key == tkey and np.allclose(ends, tends, atol=1e-9) and abs(z0 - tz0) < 1e-9 and abs(z1 - tz1) < 1e-9
+        room_poly = Polygon(pair.footprint)
+        for key, ends, z0, z1 in comp_a:
+            seen[key] += 1
+            assert z1 > z0 >= 0.0
+            if key == "doors":
+                assert z0 == 0.0  # doors and doorways reach the floor
+            # ZInD's order (its windows on the sample tour): the room lies left of right -> left
+            d = (ends[0] - ends[1]) / np.linalg.norm(ends[0] - ends[1])
+            inward = np.array([-d[1], d[0]])
+            mid = ends.mean(0)
+            assert room_poly.contains(Point(mid + 0.05 * inward)) and not room_poly.contains(Point(mid - 0.05 * inward))
+        # B lists the same items in its own frame
+        comp_b = _items(pb["layout_complete"], mpu)
+        assert len(comp_b) == len(comp_a)
+        for (_, ea, *_), (_, eb, *_) in zip(comp_a, comp_b):
+            assert np.allclose(pose2d.apply(rel_m, eb), ea, atol=1e-6)
+        # the visible layouts list the items on their own boundary, and only those
+        for p, layout_m in ((pa, pair.layout_anchor), (pb, pair.layout_secondary)):
+            vis = _items(p["layout_visible"], mpu)
+            edge = Polygon(layout_m).exterior
+            assert all(edge.distance(Point(e)) < 1e-6 for _, ends, *_ in vis for e in ends)
+            comp = _items(p["layout_complete"], mpu)
+            on_edge = [it for it in comp if edge.buffer(1e-6).contains(LineString(it[1]))]
+            assert len(vis) == len(on_edge)
+    assert min(seen.values()) > 0, seen

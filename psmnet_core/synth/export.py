@@ -12,6 +12,7 @@ from typing import Dict, List, Optional
 
 import cv2
 import numpy as np
+from shapely.geometry import LineString, Polygon
 
 from ..atomic_io import atomic_write_bytes, atomic_write_text
 from ..geometry import pose2d, zind_frames
@@ -90,9 +91,17 @@ class JsonlWriter:
 _LABELS = ("living room", "bedroom", "kitchen", "dining room", "office", "family room", "bonus room", "hallway")
 
 
-def _zind_layout(poly_m: np.ndarray, camera_height: float, internal: Optional[list] = None) -> dict:
+def _zind_layout(poly_m: np.ndarray, camera_height: float, items: list, internal: Optional[list] = None) -> dict:
+    """One ZInD layout in the pano's local frame (camera heights). ``items`` (pano frame, metres:
+    SynthPair.wall_items) are listed where they lie on this layout's boundary, each as ZInD's
+    triplet [left_xy], [right_xy], [z_bottom, z_top], z from the camera (floor at -1)."""
     local = zind_frames.pano_to_zind_local(np.asarray(poly_m) / camera_height)
-    out = {"vertices": _pts(local), "windows": [], "doors": [], "openings": []}
+    out: dict = {"vertices": _pts(local), "windows": [], "doors": [], "openings": []}
+    edge = Polygon(np.asarray(poly_m)).exterior.buffer(1e-6)
+    for key, ends, z0, z1 in items:
+        if edge.contains(LineString(ends)):
+            left, right = zind_frames.pano_to_zind_local(np.asarray(ends) / camera_height)
+            out[key] += [_pts(left)[0], _pts(right)[0], [z0 / camera_height - 1.0, z1 / camera_height - 1.0]]
     if internal is not None:
         out["internal"] = internal
     return out
@@ -117,7 +126,7 @@ class ZindWriter:
         self.n_pano = 0
 
     def _pano(self, room: int, rgb: np.ndarray, layout_m: np.ndarray, footprint_m: np.ndarray, transform: dict,
-              pair: SynthPair, primary: bool, label: str, internal: list) -> tuple:
+              pair: SynthPair, primary: bool, label: str, internal: list, items: list) -> tuple:
         pano_id = self.n_pano
         self.n_pano += 1
         rel = f"panos/{self.floor}_partial_room_{room:02d}_pano_{pano_id}.jpg"
@@ -128,8 +137,8 @@ class ZindWriter:
             "is_primary": primary, "is_inside": True, "is_ceiling_flat": True, "label": label,
             "camera_height": 1.0, "ceiling_height": pair.ceiling_height / h, "floor_number": 1,
             "image_path": rel, "checksum": hashlib.md5(data).hexdigest(), "floor_plan_transformation": transform,
-            "layout_raw": _zind_layout(layout_m, h), "layout_visible": _zind_layout(layout_m, h),
-            "layout_complete": _zind_layout(footprint_m, h, internal),
+            "layout_raw": _zind_layout(layout_m, h, items), "layout_visible": _zind_layout(layout_m, h, items),
+            "layout_complete": _zind_layout(footprint_m, h, items, internal),
         }
         return f"pano_{pano_id}", rec
 
@@ -149,8 +158,11 @@ class ZindWriter:
         fp_b = pose2d.apply_inverse(pair.pose, pair.footprint)
         internal_b = [_pts(zind_frames.pano_to_zind_local(pose2d.apply_inverse(pair.pose, np.asarray(q)) / h))
                       for q in (islands_m or [])]
-        ka, ra = self._pano(room, pair.anchor_rgb, pair.layout_anchor, pair.footprint, t_a, pair, True, label, internal_a)
-        kb, rb = self._pano(room, pair.secondary_rgb, pair.layout_secondary, fp_b, t_b, pair, False, label, internal_b)
+        items_b = [(key, pose2d.apply_inverse(pair.pose, ends), z0, z1) for key, ends, z0, z1 in pair.wall_items]
+        ka, ra = self._pano(room, pair.anchor_rgb, pair.layout_anchor, pair.footprint, t_a, pair, True, label,
+                            internal_a, pair.wall_items)
+        kb, rb = self._pano(room, pair.secondary_rgb, pair.layout_secondary, fp_b, t_b, pair, False, label,
+                            internal_b, items_b)
         self.rooms[f"complete_room_{room:02d}"] = {f"partial_room_{room:02d}": {ka: ra, kb: rb}}
         guess = pose_guess(pair.seed, pair.pose, self.noise_m, self.noise_deg)
         rec = ground_truth_record(f"synth_{pair.seed:08d}", pair, guess)

@@ -41,6 +41,9 @@ class SynthPair:
     surface_secondary: np.ndarray
     stratum: str = ""
     islands: list = field(default_factory=list)  # kitchen-island footprints (4, 2), A's frame (ZInD "internal")
+    # doors, windows and openings on the room's walls: (ZInD key, ends (2, 2) left then right, z bottom, z top),
+    # A's frame, metres above the floor (Scene.wall_items)
+    wall_items: list = field(default_factory=list)
 
     def topdown_mask(self, grid: TopDownGrid) -> np.ndarray:
         """(S, S) bool mask of the joint layout in A's top-down view (CONVENTIONS 5)."""
@@ -112,4 +115,5 @@ def make_pair(seed: int, width: int = 512, config: Optional[SynthConfig] = None)
         floor_mask_anchor=tr_a.floor_mask, floor_mask_secondary=tr_b.floor_mask,
         surface_anchor=tr_a.surface, surface_secondary=tr_b.surface, stratum=geo.stratum,
         islands=[pose2d.apply_inverse(geo.pose_a, q) for q, k in zip(geo.scene.prisms.polys, geo.scene.prisms.kind)
-                 if k == ISLAND])
+                 if k == ISLAND],
+        wall_items=[(key, pose2d.apply_inverse(geo.pose_a, ends), z0, z1) for key, ends, z0, z1 in geo.scene.wall_items()])

@@ -28,6 +28,8 @@ FURNITURE, HALF_WALL, ISLAND, LINTEL = 0, 1, 2, 3
 # wall decor kinds; DOORWAY (an open door) and OPENING (a wide gap in the wall) are see-through
 DOOR, WINDOW, DOORWAY, PICTURE, OUTLET, SWITCH, TV, OPENING = range(8)
 SEE_THROUGH = (DOORWAY, OPENING)
+# ZInD's lists of wall items (open and shut doors are both "doors")
+ZIND_ITEM_KEYS = {DOOR: "doors", DOORWAY: "doors", WINDOW: "windows", OPENING: "openings"}
 
 
 def stratum_of(overlap: float) -> str:
@@ -94,6 +96,22 @@ class Scene:
         for q in self.annex_quads():
             segs += [np.r_[q[1], q[2]], np.r_[q[2], q[3]], np.r_[q[3], q[0]]]
         return np.asarray(segs, np.float64).reshape(-1, 4)
+
+    def wall_items(self) -> List[Tuple[str, np.ndarray, float, float]]:
+        """Doors (shut or open), windows and openings on the boundary walls, as ZInD lists them:
+        (key, ends (2, 2): left then right, z bottom, z top) in the room frame, metres above the floor.
+
+        Left and right are as seen from inside the room facing the wall (ZInD's windows are
+        listed so on the sample tour); on a CCW boundary the left end is the one further along
+        the wall."""
+        out = []
+        for k, s0, s1, z0, z1, kind in self.decor:
+            key = ZIND_ITEM_KEYS.get(int(kind))
+            if key is None or int(k) >= self.n_boundary:
+                continue
+            a, e, _ = _wall_frame(self.walls[int(k)])
+            out.append((key, np.stack([a + e * s1, a + e * s0]), float(z0), float(z1)))
+        return out
 
     @property
     def polygon(self) -> Polygon:
