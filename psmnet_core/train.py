@@ -359,7 +359,8 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
         state = torch.load(resume_path, map_location="cpu", weights_only=True)
         if state.get("format") != RESUME_FORMAT:
             raise ValueError(f"{resume_path}: not a training state file ({RESUME_FORMAT})")
-        if state["model_config"] != mcfg.to_dict():
+        # through from_dict, so a state saved before a config field existed compares with its default
+        if PSMNetConfig.from_dict(state["model_config"]).to_dict() != mcfg.to_dict():
             raise ValueError(f"{resume_path}: saved with another model config; resume with the config it was started with")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
@@ -372,8 +373,9 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
             log.info("--resume: no %s yet, starting from step 0", resume_path)
         if t["init_from"]:
             init = load_checkpoint(t["init_from"])
-            if init.config != mcfg.to_dict():
-                raise ValueError(f"train.init_from {t['init_from']}: its model config differs from this config's model section")
+            if PSMNetConfig.from_dict(init.config).network_dict() != mcfg.network_dict():
+                raise ValueError(f"train.init_from {t['init_from']}: its model config differs from this config's model section "
+                                 "(only the loss_* weights may differ)")
             model.load_state_dict(init.state_dict)
             if dd.main:
                 log.info("initial weights from %s (%s)", t["init_from"], init.metadata.get("note", "no note"))

@@ -2,9 +2,11 @@
 
 For every pair of a set (synthetic set, pair cache, ZInD tour, ...) the single-view model's layout of
 each panorama is compared with that panorama's visible layout, and PSMNet's layout with the true pose
-(kept as given) with the joint layout. Per prediction: its area over the true area, the area it
-claims outside the truth ("excess") and the true area it misses ("missed"), both as shares of the
-true area. Medians and means over the set are printed as a Markdown table (docs/results.md quotes
+(kept as given) and the single-view union's (Table 1's: maps merged through the true pose, then Mostly
+Manhattan) with the joint layout. Per prediction: its area over the true area, the area it claims
+outside the truth ("excess") and the true area it misses ("missed"), both as shares of the true
+area; for the two-view rows also the share missed of the floor only B sees (the joint layout outside
+A's visible layout), where merging the second view has to add what A cannot see. Medians and means over the set are printed as a Markdown table (docs/results.md quotes
 them for the synthetic validation pairs and the ZInD sample tour).
 
     python scripts/floor_errors.py --data ../shared/data/zind_sample_000
@@ -14,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
@@ -36,13 +38,19 @@ def _shape(poly: np.ndarray) -> Polygon:
     return make_valid(Polygon(poly)) if len(poly) >= 3 else Polygon()
 
 
-def errors(pred: np.ndarray, true: np.ndarray) -> Dict[str, float]:
-    """Area ratio, excess and missed shares of one predicted polygon against the true one (NaN without a true area)."""
+def errors(pred: np.ndarray, true: np.ndarray, seen_by_a: Optional[np.ndarray] = None) -> Dict[str, float]:
+    """Area ratio, excess and missed shares of one predicted polygon against the true one (NaN without a true area);
+    with ``seen_by_a`` (A's visible layout) also ``missed_b``: the share missed of the true floor outside it."""
     p, t = _shape(pred), _shape(true)
     a = t.area
-    if not a > 0:
-        return {"area": float("nan"), "excess": float("nan"), "missed": float("nan")}
-    return {"area": p.area / a, "excess": p.difference(t).area / a, "missed": t.difference(p).area / a}
+    out = {"area": float("nan"), "excess": float("nan"), "missed": float("nan"), "missed_b": float("nan")}
+    if a > 0:
+        out.update(area=p.area / a, excess=p.difference(t).area / a, missed=t.difference(p).area / a)
+    if a > 0 and seen_by_a is not None:
+        only_b = t.difference(_shape(seen_by_a))
+        if only_b.area > 1e-3 * a:
+            out["missed_b"] = only_b.difference(p).area / only_b.area
+    return out
 
 
 def main() -> None:
@@ -65,7 +73,8 @@ def main() -> None:
     grid = psm.cfg.grid
     ds = build_dataset({"kind": detect_kind(args.data), "path": args.data, "root": args.data}, psm.cfg.equi_height, grid,
                        augment=None)
-    rows: Dict[str, List[Dict[str, float]]] = {"single view, each panorama": [], "PSMNet, true pose": []}
+    rows: Dict[str, List[Dict[str, float]]] = {"single view, each panorama": [], "PSMNet, true pose": [],
+                                               "single-view union, true pose": []}
     seen = set()  # a panorama in several pairs (ZInD) counts once for the single view
     for batch in tqdm(DataLoader(ds, batch_size=4, collate_fn=collate_pairs), desc="pairs"):
         batch["pose_guess"] = batch["pose_true"].float()
@@ -77,14 +86,19 @@ def main() -> None:
                 seen.add(key)
                 poly = mask_to_polygon(prob, grid, threshold=args.mask_threshold).polygon
                 rows["single view, each panorama"].append(errors(poly, layout))
-        for i, p in enumerate(known(batch)):
-            poly = mask_to_polygon(p.prob, grid, threshold=args.mask_threshold).polygon
-            rows["PSMNet, true pose"].append(errors(poly, batch["joint_layout"][i]))
+        for name, predict in (("PSMNet, true pose", known), ("single-view union, true pose", sv)):
+            for i, p in enumerate(predict(batch)):
+                poly = mask_to_polygon(p.prob, grid, threshold=args.mask_threshold).polygon
+                rows[name].append(errors(poly, batch["joint_layout"][i], batch["layout_anchor"][i]))
     print(f"\n{args.data}: {len(ds)} pairs, shares of the true area (median / mean)\n")
-    print("| prediction | n | area / true area | excess: floor beyond the true walls | missed: true floor not called |")
-    print("|---|---|---|---|---|")
+    print("| prediction | n | area / true area | excess: floor beyond the true walls | missed: true floor not called "
+          "| missed of the floor only B sees |")
+    print("|---|---|---|---|---|---|")
     for name, rs in rows.items():
-        cells = [f"{np.nanmedian([r[k] for r in rs]):.2f} / {np.nanmean([r[k] for r in rs]):.2f}" for k in ("area", "excess", "missed")]
+        cells = []
+        for k in ("area", "excess", "missed", "missed_b"):
+            v = [r[k] for r in rs if np.isfinite(r[k])]
+            cells.append(f"{np.median(v):.2f} / {np.mean(v):.2f}" if v else "-")
         print(f"| {name} | {len(rs)} | " + " | ".join(cells) + " |")
 
 

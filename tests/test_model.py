@@ -304,3 +304,34 @@ def test_layout_pose_steers_only_the_layout_and_keeps_sp2_pose_for_the_loss():
     assert not torch.allclose(via_layout["topdown_logits"], plain["topdown_logits"])
     with pytest.raises(ValueError, match="layout_pose"):
         m(a, b, p, layout_pose=fixed[:1])
+
+
+def test_secondary_only_weight_scales_the_top_down_loss_where_only_b_adds_floor():
+    from psmnet_core.model.losses import secondary_only_weight
+
+    torch.manual_seed(0)
+    n, s = 2, 8
+    joint = torch.zeros(n, 1, s, s)
+    joint[:, :, 2:6, 1:7] = 1.0
+    own = torch.zeros(n, 1, s, s)
+    own[:, :, 2:6, 1:4] = 1.0  # A sees the left half of the joint floor
+    w = secondary_only_weight({"topdown_mask": joint, "topdown_mask_anchor": own}, 3.0)
+    assert torch.equal(w[:, :, 2:6, 4:7], torch.full((n, 1, 4, 3), 3.0))
+    assert float(w.sum()) == n * (s * s + 2.0 * 12)  # 3 only on the 12 pixels per sample A lacks
+    assert secondary_only_weight({"topdown_mask": joint}, 1.0) is None  # the paper's loss needs no A mask
+    out = {"topdown_logits": torch.randn(n, 1, s, s), "equi_logits_anchor": torch.randn(n, 1, 4, 8),
+           "equi_logits_secondary": torch.randn(n, 1, 4, 8), "pose": torch.zeros(n, 3), "pose_log_scale": torch.zeros(n, 3)}
+    batch = {"topdown_mask": joint, "topdown_mask_anchor": own, "equi_mask_anchor": torch.ones(n, 1, 4, 8),
+             "equi_mask_secondary": torch.ones(n, 1, 4, 8), "pose_true": torch.zeros(n, 3)}
+    plain = psmnet_loss(out, batch, {"b": 1.0})["topdown_ce"]
+    heavy = psmnet_loss(out, batch, {"b": 3.0})["topdown_ce"]
+    per_px = torch.nn.functional.binary_cross_entropy_with_logits(out["topdown_logits"], joint, reduction="none")
+    assert torch.allclose(plain, per_px.mean())
+    assert torch.allclose(heavy, (per_px * w).mean())
+    assert torch.allclose(psmnet_loss(out, batch, PSMNetConfig(loss_secondary_only_weight=3.0))["topdown_ce"], heavy)
+    single = {"topdown_logits": out["topdown_logits"], "equi_logits_anchor": out["equi_logits_anchor"]}
+    assert torch.allclose(psmnet_loss(single, batch, {"b": 3.0})["topdown_ce"], plain)  # single view: unweighted
+    with pytest.raises(KeyError, match="topdown_mask_anchor"):
+        psmnet_loss(out, {k: v for k, v in batch.items() if k != "topdown_mask_anchor"}, {"b": 3.0})
+    with pytest.raises(ValueError, match="loss_secondary_only_weight"):
+        PSMNetConfig(loss_secondary_only_weight=0.0)

@@ -174,6 +174,13 @@ def test_init_from_warm_starts_from_a_checkpoint_and_refuses_another_model(tmp_p
     other["model"] = dict(other["model"], topdown_size=other["model"].get("topdown_size", 64) + 32)
     with pytest.raises(ValueError, match="init_from"):
         train.run(other)
+    # a fine-tune may change the loss weights: the same network starts from the checkpoint
+    reweighted = tiny_config(tmp_path / "reweighted", 1, init_from=str(first / "last.pt"))
+    reweighted["model"] = dict(reweighted["model"], loss_secondary_only_weight=3.0)
+    reweighted["train"]["lr"] = 0.0
+    train.run(reweighted)
+    c = _weights(tmp_path / "reweighted" / "last.pt")
+    assert all(torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point() and "running" not in k)
 
 
 def test_cosine_can_start_after_a_constant_stretch():

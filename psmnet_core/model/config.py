@@ -39,6 +39,7 @@ class PSMNetConfig:
     loss_mu: float = 0.5                        # L_p = mu L1(rot) + (1 - mu) L1(trans)
     loss_lambda: float = 0.5                    # L = (1 - lambda) L_p + lambda L_l
     loss_nll_weight: float = 0.1                # weight of the Laplace NLL of the pose scale
+    loss_secondary_only_weight: float = 1.0     # top-down CE weight of the joint floor A does not see (two-view)
 
     def __post_init__(self) -> None:
         self.equi_decoder_channels = tuple(int(c) for c in self.equi_decoder_channels)
@@ -67,6 +68,8 @@ class PSMNetConfig:
         for name in ("loss_mu", "loss_lambda"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not self.loss_secondary_only_weight > 0:
+            raise ValueError(f"loss_secondary_only_weight must be positive, got {self.loss_secondary_only_weight}")
 
     # ---- derived sizes -------------------------------------------------------------------
     @property
@@ -100,6 +103,10 @@ class PSMNetConfig:
         if unknown:
             raise ValueError(f"unknown model config field(s): {', '.join(unknown)}")
         return cls(**d)
+
+    def network_dict(self) -> Dict[str, Any]:
+        """``to_dict`` without the loss weights: what fixes the weights' meaning (a fine-tune may change the loss)."""
+        return {k: v for k, v in self.to_dict().items() if not k.startswith("loss_")}
 
     @classmethod
     def paper(cls, **overrides: Any) -> "PSMNetConfig":
