@@ -159,6 +159,19 @@ def test_sigterm_saves_the_state_and_resume_continues(tmp_path):
     assert summary["start"] == state["step"] and load_checkpoint(out / "last.pt").metadata["step"] == state["step"] + 1
 
 
+def test_resume_reads_a_state_saved_before_a_config_field_existed_and_refuses_another_model(tmp_path):
+    out = tmp_path / "run"
+    train.run(tiny_config(out, 2))
+    state = torch.load(out / "resume.pt", weights_only=True)
+    state["model_config"].pop("loss_secondary_only_weight")  # as saved by an older version
+    torch.save(state, out / "resume.pt")
+    assert train.run(tiny_config(out, 3), resume=True)["start"] == 2
+    other = tiny_config(out, 4)
+    other["model"] = dict(other["model"], loss_secondary_only_weight=2.0)  # resume is exact: the loss too
+    with pytest.raises(ValueError, match="another model config"):
+        train.run(other, resume=True)
+
+
 def test_init_from_warm_starts_from_a_checkpoint_and_refuses_another_model(tmp_path):
     first = tmp_path / "first"
     train.run(tiny_config(first, 2))
