@@ -7,8 +7,8 @@ Manhattan) with the joint layout. Per prediction: its area over the true area, t
 outside the truth ("excess") and the true area it misses ("missed"), both as shares of the true
 area; for the two-view rows also the share missed of the floor only B sees (the joint layout outside
 A's visible layout), where merging the second view has to add what A cannot see, both for the layout
-polygon and for the top-down map before post-processing (its pixels above the threshold; pairs where
-that floor covers at least 10 pixels). Medians and means over the set are printed as a Markdown table (docs/results.md quotes
+polygon and for the top-down map before post-processing (its pixels above the threshold), both over
+the pairs where that floor covers at least 10 top-down pixels (their number in brackets). Medians and means over the set are printed as a Markdown table (docs/results.md quotes
 them for the synthetic validation pairs and the ZInD sample tour).
 
     python scripts/floor_errors.py --data ../shared/data/zind_sample_000
@@ -94,7 +94,10 @@ def main() -> None:
                 r = errors(poly, batch["joint_layout"][i], batch["layout_anchor"][i])
                 only_b = grid.rasterize(np.asarray(batch["joint_layout"][i])) & ~grid.rasterize(np.asarray(batch["layout_anchor"][i]))
                 n_b = int(only_b.sum())
-                r["missed_b_map"] = float((only_b & ~(p.prob > args.mask_threshold)).sum() / n_b) if n_b >= 10 else float("nan")
+                if n_b >= 10 and np.isfinite(r["missed_b"]):
+                    r["missed_b_map"] = float((only_b & ~(p.prob > args.mask_threshold)).sum() / n_b)
+                else:  # both columns over the same pairs
+                    r["missed_b"] = r["missed_b_map"] = float("nan")
                 rows[name].append(r)
     print(f"\n{args.data}: {len(ds)} pairs, shares of the true area (median / mean)\n")
     print("| prediction | n | area / true area | excess: floor beyond the true walls | missed: true floor not called "
@@ -104,7 +107,8 @@ def main() -> None:
         cells = []
         for k in ("area", "excess", "missed", "missed_b", "missed_b_map"):
             v = [r[k] for r in rs if np.isfinite(r.get(k, np.nan))]
-            cells.append(f"{np.median(v):.2f} / {np.mean(v):.2f}" if v else "-")
+            n = f" ({len(v)})" if k.startswith("missed_b") and v else ""  # only pairs where B adds floor
+            cells.append(f"{np.median(v):.2f} / {np.mean(v):.2f}{n}" if v else "-")
         print(f"| {name} | {len(rs)} | " + " | ".join(cells) + " |")
 
 

@@ -335,3 +335,5 @@ def test_secondary_only_weight_scales_the_top_down_loss_where_only_b_adds_floor(
         psmnet_loss(out, {k: v for k, v in batch.items() if k != "topdown_mask_anchor"}, {"b": 3.0})
     with pytest.raises(ValueError, match="loss_secondary_only_weight"):
         PSMNetConfig(loss_secondary_only_weight=0.0)
+    with pytest.raises(ValueError, match="loss_secondary_only_weight"):
+        psmnet_loss(out, batch, {"b": -1.0})

@@ -174,12 +174,26 @@ def test_zind_export_lists_doors_windows_and_openings(tmp_path):
         assert len(comp_b) == len(comp_a)
         for (_, ea, *_), (_, eb, *_) in zip(comp_a, comp_b):
             assert np.allclose(pose2d.apply(rel_m, eb), ea, atol=1e-6)
-        # the visible layouts list the items on their own boundary, and only those
+        # the visible layouts list the parts of the items on their own boundary: each part lies on the
+        # boundary, inside one of the room's items of the same kind and height, in the same left-right
+        # order; every point of an item that is on the boundary is in a listed part
         for p, layout_m in ((pa, pair.layout_anchor), (pb, pair.layout_secondary)):
             vis = _items(p["layout_visible"], mpu)
-            edge = Polygon(layout_m).exterior
-            assert all(edge.distance(Point(e)) < 1e-6 for _, ends, *_ in vis for e in ends)
             comp = _items(p["layout_complete"], mpu)
-            on_edge = [it for it in comp if edge.buffer(1e-6).contains(LineString(it[1]))]
-            assert len(vis) == len(on_edge)
-    assert min(seen.values()) > 0, seen
+            edge = Polygon(layout_m).exterior
+            for key, ends, z0, z1 in vis:
+                assert all(edge.distance(Point(q)) < 1e-6 for q in (ends[0], ends.mean(0), ends[1]))
+                d = (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0])
+                assert any(k == key and abs(z0 - c0) < 1e-9 and abs(z1 - c1) < 1e-9
+                           and LineString(ce).distance(Point(ends[0])) < 1e-6 and LineString(ce).distance(Point(ends[1])) < 1e-6
+                           and d @ (ce[1] - ce[0]) / np.linalg.norm(ce[1] - ce[0]) > 1 - 1e-9
+                           for k, ce, c0, c1 in comp), (key, ends)
+                seen["visible " + key] = seen.get("visible " + key, 0) + 1
+            for key, ce, *_ in comp:
+                for f in np.linspace(0.02, 0.98, 25):
+                    q = ce[0] + f * (ce[1] - ce[0])
+                    if edge.distance(Point(q)) < 1e-7:
+                        assert any(k == key and LineString(ends).distance(Point(q)) < 1e-6 for k, ends, *_ in vis), (key, q)
+                    else:
+                        assert not any(LineString(ends).distance(Point(q)) < 1e-9 for k, ends, *_ in vis if k == key)
+    assert min(seen.values()) > 0 and len(seen) == 6, seen

@@ -28,6 +28,10 @@ class LossWeights:
     nll: float = 0.1
     b: float = 1.0  # top-down CE weight of the floor only the secondary view adds (needs topdown_mask_anchor)
 
+    def __post_init__(self) -> None:
+        if not self.b > 0:
+            raise ValueError(f"loss weight b (loss_secondary_only_weight) must be positive, got {self.b}")
+
     @classmethod
     def of(cls, cfg_or_weights: Union["LossWeights", PSMNetConfig, Mapping[str, Any], None]) -> "LossWeights":
         if cfg_or_weights is None:

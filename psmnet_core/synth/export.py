@@ -12,7 +12,6 @@ from typing import Dict, List, Optional
 
 import cv2
 import numpy as np
-from shapely.geometry import LineString, Polygon
 
 from ..atomic_io import atomic_write_bytes, atomic_write_text
 from ..geometry import pose2d, zind_frames
@@ -91,17 +90,42 @@ class JsonlWriter:
 _LABELS = ("living room", "bedroom", "kitchen", "dining room", "office", "family room", "bonus room", "hallway")
 
 
+def items_on_boundary(poly_m: np.ndarray, items: list, min_length_m: float = 0.01, tol_m: float = 1e-6) -> list:
+    """The parts of wall items (key, ends (2, 2) left then right, z0, z1) that lie on a layout's boundary,
+    as (key, left, right, z0, z1), each part still ordered left to right. A visible layout that sees
+    only part of a wall lists the visible part of its items (as ZInD's visible layouts do)."""
+    ring = np.asarray(poly_m, np.float64).reshape(-1, 2)
+    edges = np.stack([ring, np.roll(ring, -1, 0)], 1)  # (N, 2, 2)
+    out = []
+    for key, ends, z0, z1 in items:
+        ends = np.asarray(ends, np.float64)
+        length = float(np.linalg.norm(ends[1] - ends[0]))
+        if length <= 0:
+            continue
+        e = (ends[1] - ends[0]) / length
+        rel = edges - ends[0]
+        off = np.abs(rel[..., 0] * e[1] - rel[..., 1] * e[0])  # distance of the edges' ends from the item's line
+        t = np.sort(np.clip(rel @ e, 0.0, length), axis=1)  # the edges' extent along the item
+        spans = sorted((a, b) for (a, b), o in zip(t, off) if o.max() < tol_m and b > a)
+        merged: list = []
+        for a, b in spans:  # consecutive collinear edges make one part
+            if merged and a <= merged[-1][1] + tol_m:
+                merged[-1][1] = max(merged[-1][1], b)
+            else:
+                merged.append([a, b])
+        out += [(key, ends[0] + e * a, ends[0] + e * b, z0, z1) for a, b in merged if b - a >= min_length_m]
+    return out
+
+
 def _zind_layout(poly_m: np.ndarray, camera_height: float, items: list, internal: Optional[list] = None) -> dict:
     """One ZInD layout in the pano's local frame (camera heights). ``items`` (pano frame, metres:
-    SynthPair.wall_items) are listed where they lie on this layout's boundary, each as ZInD's
-    triplet [left_xy], [right_xy], [z_bottom, z_top], z from the camera (floor at -1)."""
+    SynthPair.wall_items) are listed where they lie on this layout's boundary (items_on_boundary),
+    each as ZInD's triplet [left_xy], [right_xy], [z_bottom, z_top], z from the camera (floor at -1)."""
     local = zind_frames.pano_to_zind_local(np.asarray(poly_m) / camera_height)
     out: dict = {"vertices": _pts(local), "windows": [], "doors": [], "openings": []}
-    edge = Polygon(np.asarray(poly_m)).exterior.buffer(1e-6)
-    for key, ends, z0, z1 in items:
-        if edge.contains(LineString(ends)):
-            left, right = zind_frames.pano_to_zind_local(np.asarray(ends) / camera_height)
-            out[key] += [_pts(left)[0], _pts(right)[0], [z0 / camera_height - 1.0, z1 / camera_height - 1.0]]
+    for key, left, right, z0, z1 in items_on_boundary(poly_m, items):
+        left, right = zind_frames.pano_to_zind_local(np.stack([left, right]) / camera_height)
+        out[key] += [_pts(left)[0], _pts(right)[0], [z0 / camera_height - 1.0, z1 / camera_height - 1.0]]
     if internal is not None:
         out["internal"] = internal
     return out
