@@ -327,8 +327,7 @@ def _blocked(decor: np.ndarray, walls: np.ndarray) -> List[Tuple[LineString, flo
     out = []
     for k, s0, s1, z0, z1, kind in decor:
         if kind in (DOOR, DOORWAY, OPENING, WINDOW):
-            a, b = walls[int(k), :2], walls[int(k), 2:]
-            e = (b - a) / np.linalg.norm(b - a)
+            a, e, _ = _wall_frame(walls[int(k)])
             out.append((LineString([a + e * s0, a + e * s1]), z0 if kind == WINDOW else 0.0))
     return out
 
@@ -365,9 +364,7 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
         if kind != DOORWAY or rng.random() < 0.3:
             continue
         k = int(k)
-        a, b = walls[k, :2], walls[k, 2:]
-        e = (b - a) / np.linalg.norm(b - a)
-        nrm = np.array([-e[1], e[0]])
+        a, e, nrm = _wall_frame(walls[k])
         width = s1 - s0
         hinge_at_start = rng.random() < 0.5
         hinge = a + e * (s0 if hinge_at_start else s1) + nrm * 0.03
