@@ -76,23 +76,46 @@ def _mask_to_polygon():
     return mask_to_polygon
 
 
-def validate_pose(pose_guess: Any, camera_height: Any) -> Tuple[np.ndarray, float]:
-    """A finite (3,) pose (x, y metres, yaw radians) and a finite positive camera height, or ValueError."""
+# Sanity ranges of the inputs: a pair of panoramas of one room, a camera on a tripod, a robot or a helmet.
+MAX_POSE_TRANSLATION_M = 100.0
+MAX_CAMERA_HEIGHT_M = 10.0
+MIN_PANORAMA_HEIGHT = 64  # pixels; half the shipped model's input height
+
+
+def validate_pose(pose_guess: Any, camera_height: Any,
+                  max_translation_m: float = MAX_POSE_TRANSLATION_M) -> Tuple[np.ndarray, float]:
+    """A finite (3,) pose (x, y metres, yaw radians) within ``max_translation_m`` of the anchor and a camera
+    height in (0, MAX_CAMERA_HEIGHT_M] metres, or ValueError naming the problem."""
     try:
         pose = np.asarray(pose_guess, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"pose_guess must be three numbers (x, y, yaw), got {pose_guess!r}") from exc
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ValueError(f"pose_guess must be three numbers (x, y, yaw), got {_short(pose_guess)}") from exc
     if pose.shape != (3,):
         raise ValueError(f"pose_guess must be three numbers (x, y, yaw), got {pose.size}")
     if not np.isfinite(pose).all():
         raise ValueError(f"pose_guess must be finite, got {pose.tolist()}")
+    if np.hypot(pose[0], pose[1]) > max_translation_m:
+        raise ValueError(
+            f"pose_guess translation ({pose[0]:.6g}, {pose[1]:.6g}) m is more than {max_translation_m:g} m from the "
+            "anchor; two panoramas of one room are never that far apart (check the units: metres)"
+        )
+    if abs(pose[2]) > 1e6:
+        raise ValueError(f"pose_guess yaw {pose[2]:.6g} rad is not a sane angle (radians expected)")
     try:
         h = float(camera_height)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"camera_height must be a number of metres, got {camera_height!r}") from exc
-    if not math.isfinite(h) or h <= 0:
-        raise ValueError(f"camera_height must be a finite positive number of metres, got {camera_height!r}")
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ValueError(f"camera_height must be a number of metres, got {_short(camera_height)}") from exc
+    if not math.isfinite(h) or h <= 0 or h > MAX_CAMERA_HEIGHT_M:
+        raise ValueError(
+            f"camera_height must be a number of metres in (0, {MAX_CAMERA_HEIGHT_M:g}], got {_short(camera_height)}"
+        )
     return pose, h
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """repr of a value, cut for error messages (a 400-digit integer stays readable)."""
+    text = repr(value) if not isinstance(value, int) or value.bit_length() < 200 else f"an integer of {len(str(value))} digits"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def prepare_panorama(image: Any, height: int, what: str = "panorama") -> torch.Tensor:
@@ -104,6 +127,11 @@ def prepare_panorama(image: Any, height: int, what: str = "panorama") -> torch.T
     if image.dtype != np.uint8:
         raise ValueError(f"{what} must be uint8 RGB, got dtype {image.dtype}")
     check_equirect_shape(image.shape[1], image.shape[0], what)
+    if image.shape[0] < MIN_PANORAMA_HEIGHT:
+        raise ValueError(
+            f"{what} is {image.shape[1]}x{image.shape[0]}; panoramas need at least "
+            f"{2 * MIN_PANORAMA_HEIGHT}x{MIN_PANORAMA_HEIGHT} pixels to give a layout"
+        )
     if image.shape[0] != height:
         image = cv2.resize(image, (2 * height, height), interpolation=cv2.INTER_AREA)
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
@@ -132,6 +160,8 @@ class PSMNetEstimator:
                   predicted floor boundaries, psmnet_core.pose_align; its covariance is reported when it is
                   reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
                   "none" keeps the given pose (for a pose known exactly; the covariance is the network's).
+    max_pose_translation_m: pose guesses farther than this from the anchor are refused (a wrong unit or
+                  a corrupt message, not a pair of one room).
     two_way:      also run the network with the secondary view as the anchor and take the layout from a
                   top-down canvas twice as wide as A's view, B's pass filling it beyond A's grid
                   (psmnet_core.two_way), so that big rooms are not cut at the view's edge; twice the
@@ -150,6 +180,7 @@ class PSMNetEstimator:
         pose_refinement: str = DEFAULT_POSE_REFINEMENT,
         align_config: Optional[Any] = None,
         two_way: bool = False,
+        max_pose_translation_m: float = MAX_POSE_TRANSLATION_M,
     ) -> None:
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
@@ -157,6 +188,12 @@ class PSMNetEstimator:
             raise ValueError(f"polygon_method must be one of {POLYGON_METHODS}, got {polygon_method!r}")
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
+        if not 0.0 < manhattan_threshold_deg <= 45.0:  # NaN fails too
+            raise ValueError(f"manhattan_threshold_deg must be in (0, 45] degrees, got {manhattan_threshold_deg}")
+        if not max_pose_translation_m > 0.0:
+            raise ValueError(f"max_pose_translation_m must be a positive number of metres, got {max_pose_translation_m}")
+        if num_threads is not None and int(num_threads) < 1:
+            raise ValueError(f"num_threads must be >= 1, got {num_threads}")
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
         self.device = resolve_device(device)
@@ -186,6 +223,7 @@ class PSMNetEstimator:
         self.pose_refinement = pose_refinement
         self.align_config = align_config
         self.two_way = bool(two_way)
+        self.max_pose_translation_m = float(max_pose_translation_m)
         # the grid the layout is read from: A's view, or the two-way canvas (an odd size is refused here)
         self.layout_grid = canvas_grid(self.grid) if self.two_way else self.grid
 
@@ -193,7 +231,7 @@ class PSMNetEstimator:
     def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:
         """Validate and resize one pair (ValueError naming the problem)."""
         t0 = time.perf_counter()
-        pose, h = validate_pose(pose_guess, camera_height)
+        pose, h = validate_pose(pose_guess, camera_height, self.max_pose_translation_m)
         a = prepare_panorama(anchor_rgb, self.cfg.equi_height, "anchor image")
         b = prepare_panorama(secondary_rgb, self.cfg.equi_height, "secondary image")
         units = np.array([pose[0] / h, pose[1] / h, pose[2]])

@@ -11,6 +11,8 @@ from typing import Any, Dict, Tuple
 import cv2
 import numpy as np
 
+from psmnet_core.image_decode import DEFAULT_MAX_PIXELS, ImageDecodeError, check_image_size, decode_image
+
 # encoding -> (numpy dtype, channels, channel order of the result before conversion to RGB)
 ENCODINGS: Dict[str, Tuple[np.dtype, int, str]] = {
     "rgb8": (np.dtype(np.uint8), 3, "rgb"),
@@ -62,8 +64,10 @@ def _to_uint8(arr: np.ndarray) -> np.ndarray:
     return (np.clip(f, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
-def image_msg_to_rgb(msg: Any) -> np.ndarray:
-    """``sensor_msgs/Image`` -> (H, W, 3) uint8 RGB, honouring ``step`` padding and ``is_bigendian``."""
+def image_msg_to_rgb(msg: Any, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """``sensor_msgs/Image`` -> (H, W, 3) uint8 RGB, honouring ``step`` padding and ``is_bigendian``.
+
+    Images of more than ``max_pixels`` pixels are refused before anything is allocated."""
     encoding = str(msg.encoding)
     if encoding not in ENCODINGS:
         raise ImageConversionError(
@@ -72,8 +76,10 @@ def image_msg_to_rgb(msg: Any) -> np.ndarray:
         )
     dtype, channels, order = ENCODINGS[encoding]
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
-    if height <= 0 or width <= 0:
-        raise ImageConversionError("empty_image", f"image has size {width}x{height}")
+    try:
+        check_image_size(width, height, max_pixels)
+    except ImageDecodeError as exc:
+        raise ImageConversionError(exc.kind, str(exc)) from None
     pixel_bytes = dtype.itemsize * channels
     if step < width * pixel_bytes:
         raise ImageConversionError(
@@ -103,17 +109,15 @@ def image_msg_to_rgb(msg: Any) -> np.ndarray:
     return np.repeat(arr, 3, axis=2)
 
 
-def compressed_msg_to_rgb(msg: Any) -> np.ndarray:
-    """``sensor_msgs/CompressedImage`` (JPEG, PNG, ...; ``format`` may be empty) -> (H, W, 3) uint8 RGB."""
-    raw = _data_bytes(msg.data)
-    if raw.size == 0:
-        raise ImageConversionError("corrupt_compressed", f"compressed image (format {msg.format!r}) has no data")
-    bgr = cv2.imdecode(raw, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ImageConversionError(
-            "corrupt_compressed", f"compressed image (format {msg.format!r}, {raw.size} bytes) could not be decoded"
-        )
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+def compressed_msg_to_rgb(msg: Any, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """``sensor_msgs/CompressedImage`` (JPEG, PNG or BMP; ``format`` may be empty) -> (H, W, 3) uint8 RGB.
+
+    The size is checked from the header before decoding; damaged data is refused
+    (psmnet_core.image_decode, the decoder every tool shares)."""
+    try:
+        return decode_image(_data_bytes(msg.data), max_pixels, f"compressed image (format {msg.format!r})")
+    except ImageDecodeError as exc:
+        raise ImageConversionError(exc.kind, str(exc)) from None
 
 
 def check_pair_shapes(anchor: np.ndarray, secondary: np.ndarray) -> None:

@@ -86,7 +86,7 @@ def test_any_2to1_size_is_accepted_and_resized_with_inter_area(ckpt_path):
     r1 = est.estimate(big_a, big_b, (1.0, 0.0, 0.0), 1.6)
     r2 = est.estimate(small(big_a), small(big_b), (1.0, 0.0, 0.0), 1.6)
     assert np.allclose(r1.pose, r2.pose) and np.allclose(r1.topdown_prob, r2.topdown_prob)
-    r3 = est.estimate(_pano(96, 5), _pano(32, 6), (1.0, 0.0, 0.0), 1.6)  # sizes may differ between the two
+    r3 = est.estimate(_pano(96, 5), _pano(64, 6), (1.0, 0.0, 0.0), 1.6)  # sizes may differ between the two
     assert r3.topdown_prob.shape == (64, 64)
 
 
