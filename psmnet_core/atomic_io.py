@@ -1,13 +1,35 @@
 """Atomic file writes: a temporary file in the target's folder, then os.replace.
 
-A reader (or a crash) never sees a half-written checkpoint, JSONL or picture.
+A reader (or a crash) never sees a half-written checkpoint, JSONL or picture. The new file gets the
+mode a plain ``open`` would give it (0666 less the umask), or keeps the mode of the file it replaces;
+``mkstemp`` alone would leave every output 0600.
 """
 from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
+import threading
 from typing import IO, Iterator
+
+_umask_lock = threading.Lock()
+
+
+def current_umask() -> int:
+    """The process umask (reading it means setting it: done under a lock and restored at once)."""
+    with _umask_lock:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
+
+
+def mode_for(path: str | os.PathLike) -> int:
+    """The permission bits a new file at ``path`` should get: the existing file's, else 0666 & ~umask."""
+    try:
+        return stat.S_IMODE(os.stat(path).st_mode)
+    except FileNotFoundError:
+        return 0o666 & ~current_umask()
 
 
 @contextlib.contextmanager
@@ -20,6 +42,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb", fsync: bool = False) 
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
     try:
+        os.fchmod(fd, mode_for(path))
         with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as f:
             yield f
             if fsync:

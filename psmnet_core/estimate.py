@@ -1,6 +1,7 @@
 """The result of estimating one panorama pair: what the inference API returns and the node publishes."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional
 
@@ -42,5 +43,8 @@ class PairEstimate:
         if self.layout_error:
             out["layout_error"] = self.layout_error
         if self.refinement is not None:
-            out["pose_refinement"] = dict(self.refinement)
+            # a report number that does not exist (no score when the registration found no boundary) is null:
+            # strict JSON has no NaN
+            out["pose_refinement"] = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                                      for k, v in self.refinement.items()}
         return out

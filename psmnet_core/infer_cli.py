@@ -1,27 +1,29 @@
 """``psmnet-infer``: batch inference over a JSON Lines file of pairs (CONVENTIONS section 7).
 
-    psmnet-infer PAIRS.jsonl --out OUT.jsonl [--checkpoint PATH] [--device D]
+    psmnet-infer PAIRS.jsonl --out OUT.jsonl [--resume] [--checkpoint PATH] [--device D]
 
 Each input line is one pair; image paths are relative to the JSONL file's folder
 unless absolute. Each output line, in the same order, is the estimate or
 ``{"id": ..., "error": "..."}`` for a line that cannot be processed; the run goes
-on past bad lines. The output file is written atomically.
+on past bad lines. Lines are written as they are answered, so an interrupted run
+(Ctrl-C, SIGTERM, a crash) leaves valid JSON Lines in input order, and ``--resume``
+continues it where it stopped.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import math
+import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import IO, Any, Dict, List, Optional, Sequence, Tuple
 
-import cv2
-import numpy as np
 from tqdm import tqdm
 
-from .atomic_io import atomic_open
+from .cli_io import (OutputPathError, check_writable_file, decode_line, dumps_strict, float_in, int_in, loads_line,
+                     refuse_inputs, split_jsonl)
+from .image_decode import DEFAULT_MAX_PIXELS, ImageDecodeError, read_image_file
 from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS
 
 REQUIRED = ("id", "anchor_image", "secondary_image", "pose_guess", "camera_height")
@@ -31,21 +33,30 @@ class LineError(ValueError):
     """A pair line that cannot be processed; the message is the reason written to the output."""
 
 
-def _read_image(path: Path, field: str) -> np.ndarray:
-    if not path.is_file():
-        raise LineError(f"{field} not found: {path}")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise LineError(f"{field} could not be decoded as an image: {path}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+def _number(value: Any, name: str) -> float:
+    """A JSON number as a finite float; LineError otherwise (a 400-digit integer included)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise LineError(f"{name} must be a finite number, got {_short(value)}")
+    try:
+        out = float(value)
+    except OverflowError:
+        raise LineError(f"{name} must be a finite number, got an integer of {len(str(value))} digits") from None
+    if not math.isfinite(out):
+        raise LineError(f"{name} must be a finite number, got {value!r}")
+    return out
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def parse_line(text: str, base: Path) -> Tuple[Any, Dict[str, Any]]:
     """(id, fields) of one JSONL line, image paths resolved against ``base``; LineError when malformed."""
     try:
-        rec = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise LineError(f"not valid JSON: {exc}") from exc
+        rec = loads_line(text)
+    except ValueError as exc:
+        raise LineError(str(exc)) from None
     if not isinstance(rec, dict):
         raise LineError(f"expected a JSON object, got {type(rec).__name__}")
     pid = rec.get("id")
@@ -55,14 +66,9 @@ def parse_line(text: str, base: Path) -> Tuple[Any, Dict[str, Any]]:
     pg = rec["pose_guess"]
     if not isinstance(pg, dict) or any(k not in pg for k in ("x", "y", "yaw")):
         raise LineError('pose_guess must be an object {"x": m, "y": m, "yaw": rad}')
-    vals = []
-    for k in ("x", "y", "yaw"):
-        v = pg[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise LineError(f"pose_guess.{k} must be a finite number, got {v!r}")
-        vals.append(float(v))
-    h = rec["camera_height"]
-    if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h) or h <= 0:
+    vals = [_number(pg[k], f"pose_guess.{k}") for k in ("x", "y", "yaw")]
+    h = _number(rec["camera_height"], "camera_height")
+    if h <= 0:
         raise LineError(f"camera_height must be a finite positive number of metres, got {h!r}")
     paths = {}
     for k in ("anchor_image", "secondary_image"):
@@ -70,25 +76,93 @@ def parse_line(text: str, base: Path) -> Tuple[Any, Dict[str, Any]]:
             raise LineError(f"{k} must be a non-empty path string")
         p = Path(rec[k])
         paths[k] = p if p.is_absolute() else base / p
-    return pid, {"paths": paths, "pose": vals, "camera_height": float(h)}
+    return pid, {"paths": paths, "pose": vals, "camera_height": h}
 
 
-def _write_atomic(path: Path, lines: Sequence[str]) -> None:
-    with atomic_open(path, "w") as f:
-        for line in lines:
-            f.write(line + "\n")
+def line_id(raw: bytes) -> Any:
+    """The ``id`` of an input line as its output line will carry it (None when the line has none)."""
+    try:
+        rec = loads_line(decode_line(raw))
+    except ValueError:
+        return None
+    return rec.get("id") if isinstance(rec, dict) else None
+
+
+def error_line(pid: Any, reason: str) -> str:
+    try:
+        return dumps_strict({"id": pid, "error": reason})
+    except (ValueError, RecursionError):  # an id that strict JSON cannot hold
+        return dumps_strict({"id": None, "error": f"{reason} (the line's id could not be written back)"})
+
+
+def result_line(pid: Any, res: Any) -> Tuple[str, bool]:
+    """(output line, whether it is an error line) for an estimate."""
+    try:
+        return dumps_strict(res.to_json(pid)), False
+    except (ValueError, RecursionError):
+        return error_line(pid, "the estimate holds a non-finite number (NaN or infinity) and was not written"), True
+
+
+class OrderedOutput:
+    """Writes answered lines to the output file in input order, each flushed as soon as every line before it
+    is answered, so the file is valid JSON Lines at every moment."""
+
+    def __init__(self, f: IO[bytes], start: int) -> None:
+        self.f = f
+        self.next = start
+        self.waiting: Dict[int, str] = {}
+        self.failed = 0
+        self.answered = 0
+
+    def put(self, idx: int, line: str, failed: bool) -> None:
+        self.waiting[idx] = line
+        self.failed += failed
+        self.answered += 1
+        while self.next in self.waiting:
+            self.f.write(self.waiting.pop(self.next).encode("ascii") + b"\n")
+            self.next += 1
+        self.f.flush()
+
+
+def resume_point(out: Path, lines: Sequence[bytes]) -> int:
+    """How many input lines ``out`` already answers. A last line cut by a hard kill is removed; an output
+    that does not answer this input line by line is refused (OutputPathError)."""
+    data = out.read_bytes()
+    if data and not data.endswith(b"\n"):
+        cut = data.rfind(b"\n") + 1
+        with open(out, "r+b") as f:
+            f.truncate(cut)
+        data = data[:cut]
+    done = split_jsonl(data)
+    if len(done) > len(lines):
+        raise OutputPathError(f"--out {out} has {len(done)} lines but the input has {len(lines)}; it answers another "
+                              "input and cannot be resumed")
+    for k, raw in enumerate(done):
+        try:
+            rec = loads_line(decode_line(raw))
+        except ValueError as exc:
+            raise OutputPathError(f"--out {out} line {k + 1} is not a result line ({exc}); cannot resume") from None
+        if not isinstance(rec, dict) or "id" not in rec or rec["id"] != line_id(lines[k]):
+            got = rec.get("id") if isinstance(rec, dict) else rec
+            raise OutputPathError(f"--out {out} line {k + 1} has id {_short(got)} but input line {k + 1} has id "
+                                  f"{_short(line_id(lines[k]))}; it answers another input and cannot be resumed")
+    return len(done)
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="psmnet-infer", description=__doc__.split("\n\n")[0])
     ap.add_argument("pairs", type=Path, help="input JSON Lines file, one pair per line")
-    ap.add_argument("--out", type=Path, required=True, help="output JSON Lines file (written atomically)")
+    ap.add_argument("--out", type=Path, required=True,
+                    help="output JSON Lines file, written as pairs are answered; must not exist unless --resume")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue an interrupted run: keep the lines --out already has and answer the rest")
     ap.add_argument("--checkpoint", type=Path, default=None, help="PSMNet checkpoint (default: the shipped one)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
-    ap.add_argument("--batch-size", type=int, default=1, help="pairs per network run (default 1)")
-    ap.add_argument("--num-threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    ap.add_argument("--mask-threshold", type=float, default=0.5)
-    ap.add_argument("--manhattan-threshold-deg", type=float, default=10.0)
+    ap.add_argument("--batch-size", type=int_in(1, 1024), default=1, help="pairs per network run (default 1)")
+    ap.add_argument("--num-threads", type=int_in(1, 1024), default=None,
+                    help="torch CPU threads (default: torch's choice)")
+    ap.add_argument("--mask-threshold", type=float_in(0.0, 1.0, lo_open=True, hi_open=True), default=0.5)
+    ap.add_argument("--manhattan-threshold-deg", type=float_in(0.0, 45.0, lo_open=True), default=10.0)
     ap.add_argument("--method", choices=("mostly_manhattan", "douglas_peucker"), default="mostly_manhattan")
     ap.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default=DEFAULT_POSE_REFINEMENT,
                     help="sp2: the network's pose; sp2+align: then register the predicted floor boundaries "
@@ -96,8 +170,19 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--two-way", action="store_true",
                     help="a second network pass with B as the anchor; the layout comes from a top-down view twice "
                          "as wide, so big rooms are not cut at its edge (twice the network time)")
+    ap.add_argument("--max-image-pixels", type=int_in(1), default=DEFAULT_MAX_PIXELS,
+                    help=f"refuse images with more pixels, read from the file header before decoding "
+                         f"(default {DEFAULT_MAX_PIXELS})")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: stop after the line being written, keep the output valid."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated()
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -105,12 +190,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from .checkpoint import CheckpointError
     from .inference import PSMNetEstimator
 
-    if args.batch_size < 1:
-        print("psmnet-infer: --batch-size must be >= 1", file=sys.stderr)
+    def fatal(msg: str) -> int:
+        print(f"psmnet-infer: error: {msg}", file=sys.stderr)
         return 2
+
     if not args.pairs.is_file():
-        print(f"psmnet-infer: input file not found: {args.pairs}", file=sys.stderr)
-        return 2
+        return fatal(f"input file not found: {args.pairs}")
+    # every check on the output before the model loads and before any work
+    try:
+        refuse_inputs([("--out", args.out)], [args.pairs])
+        check_writable_file("--out", args.out)
+        if args.out.exists() and not args.resume:
+            raise OutputPathError(f"--out {args.out} already exists; pass --resume to continue that run, "
+                                  "or choose a new path (results are never overwritten)")
+        lines = split_jsonl(args.pairs.read_bytes())
+        done = resume_point(args.out, lines) if args.resume and args.out.exists() else 0
+    except (OutputPathError, OSError) as exc:
+        return fatal(str(exc))
     try:
         est = PSMNetEstimator(
             args.checkpoint, device=args.device, manhattan_threshold_deg=args.manhattan_threshold_deg,
@@ -118,58 +214,76 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             pose_refinement=args.pose_refinement, two_way=args.two_way,
         )
     except (CheckpointError, FileNotFoundError, ValueError) as exc:
-        print(f"psmnet-infer: {exc}", file=sys.stderr)
-        return 2
+        return fatal(str(exc))
 
     base = args.pairs.resolve().parent
-    lines = args.pairs.read_text(encoding="utf-8").splitlines()
-    out: List[Optional[str]] = [None] * len(lines)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        with open(args.out, "ab") as f:
+            out = OrderedOutput(f, done)
+            try:
+                _answer(lines, done, base, est, out, args)
+            except KeyboardInterrupt:
+                print(f"\npsmnet-infer: interrupted; {out.next} of {len(lines)} line(s) are in {args.out} "
+                      "(valid JSON Lines); run the same command with --resume to finish", file=sys.stderr)
+                return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    n = len(lines) - done
+    print(f"psmnet-infer: {out.answered - out.failed} pair(s) estimated, {out.failed} error(s)"
+          + (f", {done} line(s) kept from the earlier run" if done else "") + f"; wrote {args.out}", file=sys.stderr)
+    if n > 0 and out.failed == n:
+        print("psmnet-infer: error: every pair failed (see the error lines)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _answer(lines: Sequence[bytes], start: int, base: Path, est: Any, out: OrderedOutput,
+            args: argparse.Namespace) -> None:
+    """Answer input lines ``start..`` into ``out``: parse and decode each, run the network in batches."""
     pending: List[Tuple[int, Any, Any, float]] = []  # (line index, id, prepared pair, decode ms)
-    failed: set = set()
 
-    def fail(idx: int, pid: Any, reason: str) -> None:
-        out[idx] = json.dumps({"id": pid, "error": reason})
-        failed.add(idx)
-
-    def flush() -> None:
-        if not pending:
+    def run(batch: List[Tuple[int, Any, Any, float]]) -> None:
+        try:
+            results = est.run_prepared([p for _, _, p, _ in batch])
+        except Exception as exc:  # noqa: BLE001 - one bad pair must not fail the others of its batch
+            if len(batch) > 1:
+                for item in batch:
+                    run([item])
+                return
+            idx, pid, _, _ = batch[0]
+            out.put(idx, error_line(pid, f"inference failed: {type(exc).__name__}: {exc}"), True)
             return
-        try:
-            results = est.run_prepared([p for _, _, p, _ in pending])
-        except Exception as exc:  # noqa: BLE001 - a failing batch must not stop the run
-            for idx, pid, _, _ in pending:
-                fail(idx, pid, f"inference failed: {type(exc).__name__}: {exc}")
-        else:
-            for (idx, pid, _, dec_ms), res in zip(pending, results):
-                res.timing_ms = {"decode_ms": dec_ms, **res.timing_ms, "total_ms": res.timing_ms["total_ms"] + dec_ms}
-                out[idx] = json.dumps(res.to_json(pid))
-        pending.clear()
+        for (idx, pid, _, dec_ms), res in zip(batch, results):
+            res.timing_ms = {"decode_ms": dec_ms, **res.timing_ms, "total_ms": res.timing_ms["total_ms"] + dec_ms}
+            out.put(idx, *result_line(pid, res))
 
-    for idx, text in enumerate(tqdm(lines, desc="psmnet-infer", unit="pair", disable=args.no_progress)):
-        pid = None
+    bar = tqdm(range(start, len(lines)), desc="psmnet-infer", unit="pair", disable=args.no_progress,
+               initial=start, total=len(lines))
+    for idx in bar:
+        raw = lines[idx]
+        pid = line_id(raw)
         try:
+            text = decode_line(raw)
             if not text.strip():
                 raise LineError("empty line")
-            try:
-                pid = json.loads(text).get("id")
-            except (json.JSONDecodeError, AttributeError):
-                pid = None
             pid, rec = parse_line(text, base)
             t0 = time.perf_counter()
-            a = _read_image(rec["paths"]["anchor_image"], "anchor_image")
-            b = _read_image(rec["paths"]["secondary_image"], "secondary_image")
+            a = read_image_file(rec["paths"]["anchor_image"], args.max_image_pixels, "anchor_image")
+            b = read_image_file(rec["paths"]["secondary_image"], args.max_image_pixels, "secondary_image")
             dec_ms = (time.perf_counter() - t0) * 1e3
             prepared = est.prepare(a, b, rec["pose"], rec["camera_height"])
-        except (LineError, ValueError) as exc:
-            fail(idx, pid, str(exc))
+        except (LineError, ImageDecodeError, ValueError) as exc:
+            out.put(idx, error_line(pid, str(exc)), True)
             continue
         pending.append((idx, pid, prepared, dec_ms))
         if len(pending) >= args.batch_size:
-            flush()
-    flush()
-    _write_atomic(args.out, [line for line in out if line is not None])
-    print(f"psmnet-infer: {len(lines) - len(failed)} pair(s) estimated, {len(failed)} error(s); wrote {args.out}", file=sys.stderr)
-    return 0
+            run(pending[:])
+            pending.clear()
+    if pending:
+        run(pending[:])
+    bar.close()
 
 
 if __name__ == "__main__":  # pragma: no cover
