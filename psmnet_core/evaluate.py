@@ -34,7 +34,11 @@ at one threshold can be checked against each method at its best.
 ``--oracle`` replaces both models by the ground truth (the joint layout and the true
 pose; the union of the true single-view layouts through the given pose) to check
 the pipeline: its 2D IoU with the true pose is 1. ``--pictures N`` draws the N pairs PSMNet
-scores worst with the noisy pose into ``worst_pairs.png`` (psmnet_core.eval_pictures).
+scores worst with the noisy pose into ``worst_pairs.png`` and one file each in ``worst_pairs/``, and
+writes every pair's layouts and poses to ``layouts.json`` (psmnet_core.eval_pictures).
+``--zind-half select|report|across`` evaluates one fixed part of a ZInD tour's pairs, split by room
+(psmnet_core.datasets.zind_split: choose on ``select``, report on ``report``); each pair keeps the
+noisy guess it gets in the whole tour.
 """
 from __future__ import annotations
 
@@ -59,6 +63,7 @@ from .viz import write_png
 from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
 from .datasets.augment import fixed_pose_noise, sample_pose_noise, units_per_metre_at
 from .datasets.common import batch_to_device, polygon_union
+from .datasets.zind_split import PARTS, part_indices
 from .geometry import pose2d
 from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner
 from .two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
@@ -70,7 +75,7 @@ log = logging.getLogger("psmnet.eval")
 GROUPS = ("overall", "high", "medium", "low")
 GROUP_TITLES = {"overall": "Overall", "high": "Overlap-High", "medium": "Overlap-Medium", "low": "Overlap-Low"}
 METHODS = ("mostly_manhattan", "douglas_peucker")
-MAX_PICTURES = 50  # rows of worst_pairs.png (each 768 x 1536 pixels at 128-row panoramas)
+MAX_PICTURES = 50  # rows of worst_pairs.png (each 1024 x 2048 pixels: eval_pictures.PANO_WIDTH)
 SWEEP_LEVELS = 11  # 0 .. 10 x (0.1 m, 4 deg)
 THRESHOLDS = (0.5, 0.6, 0.7, 0.8)  # the threshold table's columns (the shipped estimator uses 0.5)
 THRESHOLD_VARIANTS = {
@@ -293,6 +298,21 @@ def _median(vals: List[float]) -> float:
 # ---- the evaluation --------------------------------------------------------------------------------
 
 
+def base_positions(dataset) -> List[int]:
+    """Each item's position in the dataset under any nesting of ``torch.utils.data.Subset``."""
+    if isinstance(dataset, Subset):
+        inner = base_positions(dataset.dataset)
+        return [inner[int(i)] for i in dataset.indices]
+    return list(range(len(dataset)))
+
+
+def base_item(dataset, index: int) -> Tuple[Any, int]:
+    """The dataset under any nesting of ``Subset`` and the position there of item ``index``."""
+    while isinstance(dataset, Subset):
+        dataset, index = dataset.dataset, int(dataset.indices[index])
+    return dataset, index
+
+
 def evaluate(
     dataset,
     psmnet: Predictor,
@@ -329,6 +349,9 @@ def evaluate(
 
         bar = tqdm(total=len(dataset), desc="eval", dynamic_ncols=True, file=sys.stderr)
     index = 0
+    # the noise of a pair is seeded by its position in the full set, so a part of a set (--zind-half,
+    # --max-pairs) gives every pair the same guess as the whole set does
+    positions = base_positions(dataset)
     for batch in loader:
         n = batch["anchor"].shape[0]
         true = batch["pose_true"].double().numpy()
@@ -340,7 +363,7 @@ def evaluate(
             if cond == "gt":
                 guesses = true.copy()
             else:
-                guesses = np.stack([noisy_guess(true[i], heights[i], index + i, seed) for i in range(n)])
+                guesses = np.stack([noisy_guess(true[i], heights[i], positions[index + i], seed) for i in range(n)])
             batch["pose_guess"] = torch.as_tensor(guesses, dtype=torch.float32)
             for row_name, pred_fn, methods in (("psmnet", psmnet, METHODS), ("union", union, METHODS[:1])):
                 if pred_fn is None:
@@ -368,7 +391,7 @@ def evaluate(
                                         f"pose/{cond}/refined_t_m": tr * h, f"pose/{cond}/refined_r_deg": rr})
                         lay[i].update({f"pose_guess/{cond}": guesses[i], f"pose_refined/{cond}": np.asarray(p.pose)})
         for level in range(sweep_levels):
-            guesses = np.stack([sweep_guess(true[i], heights[i], index + i, seed, level) for i in range(n)])
+            guesses = np.stack([sweep_guess(true[i], heights[i], positions[index + i], seed, level) for i in range(n)])
             batch["pose_guess"] = torch.as_tensor(guesses, dtype=torch.float32)
             for row_name, pred_fn in (("psmnet", psmnet), ("union", union)):
                 if pred_fn is None:
@@ -531,6 +554,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--data", required=True, help="synthetic set, ZInD tour(s), pair-file folder or pair cache")
     p.add_argument("--zind-root", help="ZInD tours holding the panoramas of pair files (default: --data)")
     p.add_argument("--split", help="ZInD official split (train/val/test) when --data holds many tours")
+    p.add_argument("--zind-half", choices=PARTS,
+                   help="ZInD only: evaluate one fixed part of the tours' pairs, split by room "
+                        "(psmnet_core.datasets.zind_split): select (choose on it), report (report on it), "
+                        "or across (pairs with one panorama in each half); default: every pair")
     p.add_argument("--out", required=True, help="folder for results.md, results.json, noise_sweep.png (and worst_pairs.png)")
     p.add_argument("--max-pairs", type=int, default=0, help="evaluate only the first N pairs (0: all)")
     p.add_argument("--sweep-levels", type=int, default=SWEEP_LEVELS, help="noise levels of the sweep (0 to skip)")
@@ -600,6 +627,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.split:
             spec["split"] = args.split
         ds = build_dataset(spec, cfg.equi_height, cfg.grid, augment=None)
+        if args.zind_half:
+            if kind != "zind":
+                raise ValueError(f"--zind-half needs a ZInD tour or folder of tours, {args.data} holds {kind} data")
+            part = part_indices(ds.pairs, args.zind_half)
+            if not part:
+                raise ValueError(f"--zind-half {args.zind_half}: no pair of {args.data} falls in that part")
+            ds = Subset(ds, part)
         if args.max_pairs:
             ds = Subset(ds, range(min(args.max_pairs, len(ds))))
     except (FileNotFoundError, ValueError, TypeError, RuntimeError) as exc:
@@ -610,23 +644,21 @@ def main(argv: Optional[List[str]] = None) -> int:
                    psmnet_true=None if args.oracle or args.true_pose_refinement == args.pose_refinement else psm_true,
                    mask_threshold=args.mask_threshold, thresholds=thresholds, keep_layouts=args.pictures > 0)
     layouts = res.pop("layouts", None)
-    meta = {"data": str(args.data), "kind": kind, "pairs": res["pairs"], "oracle": bool(args.oracle), "pose_refinement": None if args.oracle else args.pose_refinement,
+    meta = {"data": str(args.data), "kind": kind, "zind_half": args.zind_half, "pairs": res["pairs"], "oracle": bool(args.oracle), "pose_refinement": None if args.oracle else args.pose_refinement,
             "true_pose_refinement": None if args.oracle else args.true_pose_refinement,
             "two_way": None if args.oracle else psm.two_way,
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "mask_threshold": args.mask_threshold, "seed": args.seed, "seconds": round(time.time() - t0, 1)}
     write_results(res, Path(args.out), args.title or f"Evaluation on {Path(args.data).name}", meta)
-    picture = Path(args.out) / "worst_pairs.png"
-    picture.unlink(missing_ok=True)  # a picture left by an earlier run would not belong to these tables
+    from .eval_pictures import clear_pictures, write_pictures
+
+    clear_pictures(Path(args.out))  # pictures left by an earlier run would not belong to these tables
     if layouts is not None:
         import cv2
 
-        from .eval_pictures import worst_pairs_picture
-        from .viz import write_png
-
         try:
-            write_png(picture, worst_pairs_picture(ds, {**res, "layouts": layouts}, args.pictures))
+            write_pictures(ds, {**res, "layouts": layouts}, args.pictures, Path(args.out), grid=cfg.grid)
         except (ValueError, OSError, MemoryError, cv2.error) as exc:  # the tables are written all the same
             log.warning("no worst_pairs.png: %s", exc)
     print(to_markdown(res, args.title or f"Evaluation on {Path(args.data).name}"))
