@@ -7,7 +7,7 @@ import math
 import cv2
 import numpy as np
 import pytest
-from shapely.geometry import Polygon
+from shapely.geometry import Point, Polygon
 
 from psmnet_core.synth import cli as synth_cli
 from psmnet_core import metrics
@@ -175,3 +175,28 @@ def test_pair_files_without_the_tour_json_use_the_joint_layout(tmp_path, synth_z
     broken.write_text(json.dumps({"joint_visible_layout": []}))
     with pytest.raises(ValueError, match="missing field"):
         ds.record(0)
+
+
+def test_sample_tour_doors_windows_openings_and_complete_room_in_the_anchor_frame(zind_index, zind_sample_dir):
+    from psmnet_core.datasets.zind import complete_layout, pair_wall_items
+
+    ds = ZindPairDataset(zind_sample_dir, 64, GRID)
+    counts = {"doors": 0, "windows": 0, "openings": 0}
+    for pair in zind_index.pairs:
+        g = pair_geometry(pair)
+        items = pair_wall_items(pair)
+        room = metrics.to_shape(complete_layout(pair))
+        # the complete room holds both visible layouts (CONVENTIONS 6: one room, one frame)
+        assert metrics.to_shape(g["joint_layout"]).difference(room).area < 1e-3 * room.area
+        for kind, entries in items.items():
+            counts[kind] += len(entries)
+            for p0, p1, (z0, z1) in entries:
+                # an item stands on the complete room's boundary, its heights ordered
+                assert room.exterior.distance(Point(*p0)) < 0.05 and room.exterior.distance(Point(*p1)) < 0.05
+                assert z0 < z1
+    assert min(counts.values()) > 0  # the tour has all three kinds
+    # pictures read the panoramas again at the size asked for, the same images as the model's input
+    a, b = ds.panoramas(0, 256)
+    assert a.shape == b.shape == (256, 512, 3) and a.dtype == np.uint8
+    small = cv2.resize(a, (128, 64), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    assert np.abs(small - ds[0]["anchor"].permute(1, 2, 0).numpy()).mean() < 0.03

@@ -36,8 +36,9 @@ def test_the_layouts_are_drawn_on_both_panoramas_through_the_true_pose(toy_set):
     assert np.allclose(lay[1]["joint"], item["joint_layout"]) and np.allclose(lay[1]["pose_true"], item["pose_true"])
     assert {"psmnet/gt", "psmnet/noisy", "union/gt", "union/noisy", "pose_refined/noisy", "pose_guess/noisy"} <= set(lay[1])
     img = eval_pictures.pair_picture(item, lay[1], res["per_pair"][1])
-    s = eval_pictures.PANO_SCALE
-    h, w = 128 * s, 256 * s
+    w = eval_pictures.PANO_WIDTH
+    h = w // 2
+    assert w >= 1024  # large enough to see the room
     assert img.shape == (2 * h, 2 * h + w, 3)
     # the oracle's noisy-pose layout is the truth, drawn last (magenta) over the ground truth:
     # a point on a wall's foot lands on its projection in A's panorama and, through the true pose, in B's
@@ -53,6 +54,32 @@ def test_the_layouts_are_drawn_on_both_panoramas_through_the_true_pose(toy_set):
     assert not _on(img[:h, 2 * h:], row_i, col_i, eval_pictures.MAGENTA)
     with pytest.raises(ValueError, match="keep_layouts"):
         eval_pictures.worst_pairs_picture(ds, {k: v for k, v in res.items() if k != "layouts"}, 2)
+    with pytest.raises(ValueError, match="panoramas must be"):
+        eval_pictures.pair_picture(item, lay[1], res["per_pair"][1], panoramas=(np.zeros((128, 256, 3), np.uint8),) * 2)
+
+
+def test_the_true_pose_layout_is_drawn_too_and_the_view_reach_when_the_room_passes_it(toy_set):
+    grid = TopDownGrid(128, 160.0)
+    ds = evaluate.build_dataset({"kind": "cache", "path": str(toy_set)}, 128, grid, augment=None)
+    res = evaluate.evaluate(ds, evaluate.oracle_psmnet, evaluate.oracle_union, grid, sweep_levels=0, delta=False,
+                            progress=False, thresholds=(), keep_layouts=True)
+    item, lay = ds[0], dict(res["layouts"][0])
+    w = eval_pictures.PANO_WIDTH
+    h = w // 2
+    # a true-pose layout of its own, a square of 0.8 camera heights around A, shows in blue where its wall foot projects
+    square = np.array([[0.8, 0.8], [-0.8, 0.8], [-0.8, -0.8], [0.8, -0.8]])
+    lay["psmnet/gt"] = square
+    blank = (np.zeros((h, w, 3), np.uint8), np.zeros((h, w, 3), np.uint8))
+    img = eval_pictures.pair_picture(item, lay, res["per_pair"][0], panoramas=blank)
+    col, row = equirect.floor_to_pixel(np.array([0.8, 0.0]), w, h, 1.0)
+    assert _on(img[:h, 2 * h:], row, col, eval_pictures.BLUE)
+    # the grey square of A's top-down view is drawn only when the truth reaches past it
+    def grey_pixels(pic):
+        return int((pic[:, : 2 * h] == np.array(eval_pictures.GREY, np.uint8)).all(-1).sum())
+    small = TopDownGrid(128, 2.0 * np.degrees(np.arctan(0.5 * np.abs(np.asarray(lay["joint"])).max())))
+    with_reach = eval_pictures.pair_picture(item, lay, res["per_pair"][0], panoramas=blank, grid=small)
+    without = eval_pictures.pair_picture(item, lay, res["per_pair"][0], panoramas=blank, grid=grid)
+    assert grey_pixels(with_reach) > grey_pixels(without) + 100
 
 
 def test_cli_writes_the_picture_and_keeps_layouts_out_of_the_json(toy_set, tmp_path, capsys):
@@ -62,12 +89,24 @@ def test_cli_writes_the_picture_and_keeps_layouts_out_of_the_json(toy_set, tmp_p
     import cv2
 
     img = cv2.imread(str(out / "worst_pairs.png"))
-    h = 128 * eval_pictures.PANO_SCALE
+    h = eval_pictures.PANO_WIDTH // 2
     assert img.shape == (2 * 2 * h, 2 * h + 2 * h, 3)  # two rows; each a square plot beside two stacked panoramas
-    assert "layouts" not in json.loads((out / "results.json").read_text())
-    # a rerun without pictures leaves no picture that belongs to the earlier tables
+    results = json.loads((out / "results.json").read_text())
+    assert "layouts" not in results
+    # one file per row, worst first, the same rows as the stacked picture
+    files = sorted((out / eval_pictures.PICTURE_DIR).glob("*.png"))
+    worst = eval_pictures.worst_pairs(results["per_pair"], 2)
+    assert [f.name[:3] for f in files] == ["01_", "02_"]
+    assert results["per_pair"][worst[0]]["id"] in files[0].name
+    assert (cv2.imread(str(files[0])) == img[: 2 * h]).all() and (cv2.imread(str(files[1])) == img[2 * h:]).all()
+    # every pair's layouts, by id, for scripts: the oracle's PSMNet layout is the truth
+    saved = json.loads((out / eval_pictures.LAYOUTS_FILE).read_text())
+    assert [r["id"] for r in saved] == [r["id"] for r in results["per_pair"]]
+    assert np.allclose(saved[0]["psmnet/gt"], saved[0]["joint"]) and len(saved[0]["pose_true"]) == 3
+    # a rerun without pictures leaves no picture (nor layouts) that belongs to the earlier tables
     assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(out), "--sweep-levels", "0", "--no-delta"]) == 0
-    assert not (out / "worst_pairs.png").exists()
+    assert not (out / "worst_pairs.png").exists() and not (out / eval_pictures.PICTURE_DIR).exists()
+    assert not (out / eval_pictures.LAYOUTS_FILE).exists()
     for bad in ("-1", str(evaluate.MAX_PICTURES + 1)):
         assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(tmp_path / "e2"), "--pictures", bad]) == 2
         assert "--pictures" in capsys.readouterr().err

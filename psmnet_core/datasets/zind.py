@@ -47,6 +47,9 @@ class ZindPano:
     layout_visible: Optional[np.ndarray]  # ZInD local frame (x, y), units; None when missing
     ceiling_height: float
     meters_per_coordinate: Optional[float]
+    layout_complete: Optional[np.ndarray] = None  # the complete room, ZInD local frame; None when missing
+    # doors, windows and openings of layout_visible: kind -> [(left xy, right xy, (z bottom, z top))], local frame
+    visible_items: Dict[str, list] = field(default_factory=dict)
 
     @property
     def stem(self) -> str:
@@ -84,6 +87,21 @@ def _load_json(path: Path) -> dict:
         raise ValueError(f"ZInD tour: {path} is not valid JSON ({exc})") from None
 
 
+WALL_ITEMS = ("doors", "windows", "openings")
+
+
+def _triplets(flat, where: str) -> list:
+    """ZInD's flat list [left xy, right xy, [z bottom, z top], ...] as (left, right, (z0, z1)) tuples."""
+    flat = list(flat or [])
+    if len(flat) % 3:
+        raise ValueError(f"{where}: {len(flat)} entries, not triplets of left, right and heights")
+    out = []
+    for k in range(0, len(flat), 3):
+        left, right, z = (np.asarray(flat[k + j], np.float64).reshape(2) for j in range(3))
+        out.append((left, right, (float(z[0]), float(z[1]))))
+    return out
+
+
 def _natural(key: str) -> list:
     """Sort key that orders pano_9 before pano_10."""
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", key)]
@@ -109,6 +127,8 @@ def parse_tour(tour_dir: Path) -> Tuple[List[ZindPano], List[str]]:
                         layout = None
                         if vis is not None and vis.get("vertices"):
                             layout = as_polygon_array(vis["vertices"], f"{where} layout_visible")
+                        comp = p.get("layout_complete") or {}
+                        complete = as_polygon_array(comp["vertices"], f"{where} layout_complete") if comp.get("vertices") else None
                         panos.append(
                             ZindPano(
                                 tour=tour_dir,
@@ -122,6 +142,9 @@ def parse_tour(tour_dir: Path) -> Tuple[List[ZindPano], List[str]]:
                                 layout_visible=layout,
                                 ceiling_height=float(p.get("ceiling_height", float("nan"))),
                                 meters_per_coordinate=scales.get(floor),
+                                layout_complete=complete,
+                                visible_items={k: _triplets((vis or {}).get(k), f"{where} layout_visible {k}")
+                                               for k in WALL_ITEMS},
                             )
                         )
                         if layout is None:
@@ -250,6 +273,28 @@ def pair_geometry(pair: ZindPair) -> dict:
     }
 
 
+def pair_wall_items(pair: ZindPair) -> Dict[str, List[Tuple[np.ndarray, np.ndarray, Tuple[float, float]]]]:
+    """The doors, windows and openings of both visible layouts of ``pair`` in A's pano frame (A's camera-height
+    units): kind -> [(end 1 (2,), end 2 (2,), (z bottom, z top))]; an item seen by both panoramas is listed twice."""
+    a, b = pair.a, pair.b
+    pose = zind_frames.zind_relative_pose(a.transform, b.transform)
+    ratio = float(b.transform["scale"]) / float(a.transform["scale"])
+    out: Dict[str, list] = {k: [] for k in WALL_ITEMS}
+    for pano, to_a in ((a, lambda q: q), (b, lambda q: pose2d.apply(pose, q * ratio))):
+        for kind in WALL_ITEMS:
+            for left, right, z in pano.visible_items.get(kind, []):
+                ends = to_a(zind_frames.zind_local_to_pano(np.stack([left, right])))
+                out[kind].append((ends[0], ends[1], z))
+    return out
+
+
+def complete_layout(pair: ZindPair) -> Optional[np.ndarray]:
+    """The complete room of ``pair`` (A's ``layout_complete``) in A's pano frame, counter-clockwise; None when missing."""
+    if pair.a.layout_complete is None:
+        return None
+    return ccw(zind_frames.zind_local_to_pano(pair.a.layout_complete))
+
+
 class ZindPairDataset(PairDataset):
     """Pairs of ZInD panoramas (anchor = first of the pair in the tour's sorted order)."""
 
@@ -274,6 +319,11 @@ class ZindPairDataset(PairDataset):
     @property
     def pairs(self) -> List[ZindPair]:
         return self.index.pairs
+
+    def panoramas(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
+        """Anchor and secondary panorama of pair ``index`` read from their files at ``height`` rows (RGB), for pictures."""
+        pair = self.index.pairs[index]
+        return load_pano_image(pair.a, height), load_pano_image(pair.b, height)
 
     def record(self, index: int) -> PairRecord:
         pair = self.index.pairs[index]
