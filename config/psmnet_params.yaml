@@ -20,3 +20,9 @@
     diagnostics_period: 1.0         # s between /diagnostics messages (read-only)
     warn_throttle: 5.0              # s between repeated warnings of the same kind
     autostart: true                 # configure + activate at start-up; false = wait for lifecycle commands
+    max_image_pixels: 33554432      # largest width x height accepted (8192 x 4096); larger images are refused
+                                    # from their header before anything is decoded or copied
+    min_image_rows: 64              # smallest panorama height; the model needs 64 rows
+    max_pose_translation_m: 100.0   # pose guesses farther than this from the anchor are refused (a wrong unit?)
+    max_future_stamp_s: 10.0        # inputs stamped further ahead of the node clock are refused; 0 = no check
+    partner_timeout_s: 3.0          # warn when one input arrives and a partner sent nothing for this long (s)

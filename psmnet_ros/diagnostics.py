@@ -53,6 +53,11 @@ class NodeStats:
         self.qos_incompatible = 0
         self.sync_resets = 0
         self.empty_layouts = 0
+        self.lost: Counter = Counter()  # input name -> messages the RMW reported lost in transport
+        self.lifecycle_refused = 0  # invalid change_state requests answered with an error
+        self.skipped_inactive = 0  # inputs that arrived while the node was not active
+        self.discarded_inactive = 0  # estimates finished after a deactivate/cleanup, not published
+        self.partner_missing_warnings = 0
 
     def input(self, name: str) -> None:
         with self._lock:
@@ -77,6 +82,12 @@ class NodeStats:
             if empty_layout:
                 self.empty_layouts += 1
 
+    def lost_messages(self, name: str, n: int) -> int:
+        """Add ``n`` lost messages of input ``name``; returns its total."""
+        with self._lock:
+            self.lost[name] += int(n)
+            return self.lost[name]
+
     def count(self, attr: str, n: int = 1) -> None:
         with self._lock:
             setattr(self, attr, getattr(self, attr) + n)
@@ -92,6 +103,8 @@ class NodeStats:
             for name in sorted(self.input_rates):
                 kv.append((f"input_rate_hz/{name}", f"{self.input_rates[name].rate():.3f}"))
                 kv.append((f"received/{name}", str(self.received[name])))
+            kv.append(("lost_total", str(sum(self.lost.values()))))
+            kv += [(f"lost/{k}", str(v)) for k, v in sorted(self.lost.items())]
             kv += [
                 ("pair_rate_hz", f"{self.pair_rate.rate():.3f}"),
                 ("output_rate_hz", f"{self.output_rate.rate():.3f}"),
@@ -109,6 +122,10 @@ class NodeStats:
                 ("empty_layouts", str(self.empty_layouts)),
                 ("qos_incompatible_events", str(self.qos_incompatible)),
                 ("sync_resets", str(self.sync_resets)),
+                ("lifecycle_refused", str(self.lifecycle_refused)),
+                ("skipped_inactive", str(self.skipped_inactive)),
+                ("discarded_inactive", str(self.discarded_inactive)),
+                ("partner_missing_warnings", str(self.partner_missing_warnings)),
             ]
         for k, v in (extra or {}).items():
             kv.append((k, str(v)))
@@ -120,6 +137,8 @@ def level_of(stats: NodeStats, model_loaded: bool) -> Tuple[int, str]:
         return ERROR, "model not loaded"
     if stats.estimator_errors:
         return WARN, f"{stats.estimator_errors} estimator errors"
+    if stats.lost:
+        return WARN, f"{sum(stats.lost.values())} input messages lost in transport"
     if stats.bad_input:
         return WARN, f"{sum(stats.bad_input.values())} bad inputs skipped"
     return OK, "running"

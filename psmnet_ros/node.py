@@ -24,12 +24,13 @@ import rclpy
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 from rclpy.clock import Clock, ClockType
-from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_policy_name_from_kind)
 
+from psmnet_core.image_decode import DEFAULT_MAX_PIXELS
 from psmnet_ros.diagnostics import NodeStats, level_of, make_diagnostic_array
 from psmnet_ros.estimator_factory import default_estimator_factory, resolve_device
 from psmnet_ros.estimator_worker import EstimatorWorker
@@ -41,6 +42,11 @@ from psmnet_ros.sync import ApproximateTimeSynchronizer, stamp_to_ns
 EstimatorFactory = Callable[[Optional[str], str, Dict[str, Any]], Any]
 
 INPUTS = ("anchor", "secondary", "pose_guess")
+# what to do about lost input messages, named in the warning
+LOSS_ADVICE = ("large messages over best-effort QoS are the usual cause (Fast DDS's default shared-memory "
+               "segment does not hold camera-size raw images); load config/fastdds_large_images.xml with "
+               "FASTRTPS_DEFAULT_PROFILES_FILE in this node's and the camera driver's processes, or use "
+               "image_transport:=compressed (docs/ros.md, 'Large images')")
 _DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?|mps)$")
 
 
@@ -99,6 +105,19 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "warn_throttle": (5.0, _descriptor("Seconds between repeated warnings of the same kind",
                                        float_range=(0.0, 3600.0))),
     "autostart": (True, _descriptor("Configure and activate at start-up", read_only=True)),
+    "max_image_pixels": (DEFAULT_MAX_PIXELS, _descriptor(
+        "Largest image (width x height pixels) accepted; a larger one is refused from its header (raw) or its "
+        "file header (compressed) before anything is decoded or copied", int_range=(1, 2 ** 31 - 1))),
+    "min_image_rows": (64, _descriptor("Smallest panorama height (rows) accepted; the model needs 64",
+                                       int_range=(1, 100000))),
+    "max_pose_translation_m": (100.0, _descriptor("Pose guesses farther than this (m) from the anchor are refused "
+                                                  "(a wrong unit or a broken odometry)", float_range=(0.01, 1.0e6))),
+    "max_future_stamp_s": (10.0, _descriptor(
+        "Inputs stamped more than this (s) ahead of the node clock are refused, so they cannot wait in the "
+        "synchroniser for a partner that never comes; 0 = no check (past stamps, as in replayed bags, are always "
+        "accepted)", float_range=(0.0, 1.0e9))),
+    "partner_timeout_s": (3.0, _descriptor("Warn when an input arrives but one of its partners has sent nothing for "
+                                           "this long (s)", float_range=(0.1, 3600.0))),
 }
 
 
@@ -147,7 +166,12 @@ class PsmnetNode(LifecycleNode):
         self._pubs: Dict[str, Any] = {}
         self._diag_timer: Any = None
         self._active = False
+        self._activated_at = 0.0  # time.monotonic() of the last activation
+        self._last_arrival: Dict[str, float] = {}  # input name -> time.monotonic() of its last message
+        self._pub_lock = threading.Lock()  # publishing vs. destroying the publishers (a transition mid-pair)
+        self.message_lost_supported: Optional[bool] = None  # None until the first subscription is made
         self.configure_error: Optional[str] = None
+        self._guard_change_state_service()
 
         for name, (default, desc) in PARAMETERS.items():
             self.declare_parameter(name, default, desc)
@@ -172,7 +196,9 @@ class PsmnetNode(LifecycleNode):
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
         for p in params:  # apply the run-time ones
-            if self._sync is not None and p.name == "sync_slop":
+            if p.name == "max_pose_translation_m" and hasattr(self._estimator, "max_pose_translation_m"):
+                self._estimator.max_pose_translation_m = float(p.value)  # the estimator checks guesses too
+            elif self._sync is not None and p.name == "sync_slop":
                 self._sync.configure(slop=float(p.value))
             elif self._sync is not None and p.name == "sync_queue_size":
                 self._sync.configure(queue_size=int(p.value))
@@ -195,13 +221,52 @@ class PsmnetNode(LifecycleNode):
         self._warn(kind, f"skipped input: {text}")
 
     # ------------------------------------------------------------------ lifecycle
+    def _guard_change_state_service(self) -> None:
+        """Refuse invalid ``change_state`` requests instead of letting rclpy raise inside the service.
+
+        rclpy's lifecycle service triggers the requested transition without checking it, and an id that is not
+        valid from the current state (activate while active, an unknown id) raises RCLError in the executor,
+        which ends the process: any peer on the graph could stop the node.
+        """
+        service = getattr(self, "_service_change_state", None)
+        if service is None:  # no communication interface: nothing a peer can call
+            return
+        inner = service.callback
+
+        def change_state(req: Any, resp: Any) -> Any:
+            current = self._state_machine.current_state
+            allowed = {t[0]: t[1] for t in self._state_machine.available_transitions}
+            wanted = int(req.transition.id)
+            if req.transition.label:
+                by_label = {label: tid for tid, label in allowed.items()}
+                if req.transition.label not in by_label:
+                    return self._refuse_transition(resp, f"label {req.transition.label!r}", current, allowed)
+                wanted = by_label[req.transition.label]
+            if wanted not in allowed:
+                return self._refuse_transition(resp, f"id {wanted}", current, allowed)
+            try:
+                return inner(req, resp)
+            except Exception as exc:  # noqa: BLE001 - a failed transition is an error response, not a crash
+                return self._refuse_transition(resp, f"id {wanted} ({type(exc).__name__}: {exc})", current, allowed)
+
+        service.callback = change_state
+
+    def _refuse_transition(self, resp: Any, what: str, current: Tuple[int, str], allowed: Dict[int, str]) -> Any:
+        self._stats.count("lifecycle_refused")
+        valid = ", ".join(f"{label} ({tid})" for tid, label in sorted(allowed.items())) or "none"
+        self._warn("lifecycle_refused", f"change_state refused: transition {what} is not valid from state "
+                                        f"{current[1]!r}; valid: {valid}")
+        resp.success = False
+        return resp
+
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         checkpoint = self._p("checkpoint") or None
         device, warning = resolve_device(self._p("device"))
         if warning:
             self._warn("device", warning)
         try:
-            options = {"manhattan_threshold_deg": float(self._p("manhattan_threshold_deg"))}
+            options = {"manhattan_threshold_deg": float(self._p("manhattan_threshold_deg")),
+                       "max_pose_translation_m": float(self._p("max_pose_translation_m"))}
             if self._p("pose_refinement"):
                 options["pose_refinement"] = str(self._p("pose_refinement"))
             if self._p("two_way"):
@@ -246,12 +311,30 @@ class PsmnetNode(LifecycleNode):
         topics = [("anchor/image" + suffix, image_type), ("secondary/image" + suffix, image_type),
                   ("pose_guess", self._types["geometry_msgs/msg/PoseStamped"])]
         for index, (topic, msgtype) in enumerate(topics):
-            self._subs.append(self.create_subscription(
-                msgtype, topic, self._input_cb(index), qos,
-                event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._qos_cb("subscription", topic))))
+            self._subs.append(self._subscribe(index, topic, msgtype, qos))
+        self._last_arrival = {}
+        self._activated_at = time.monotonic()
         self._active = True
         self.get_logger().info("active: subscribed to " + ", ".join(s.topic_name for s in self._subs))
         return super().on_activate(state)
+
+    def _subscribe(self, index: int, topic: str, msgtype: Any, qos: QoSProfile) -> Any:
+        """A subscription with QoS-incompatibility and, where the RMW reports it, message-lost events."""
+        incompatible = self._qos_cb("subscription", topic)
+        if self.message_lost_supported is not False:
+            try:
+                sub = self.create_subscription(msgtype, topic, self._input_cb(index), qos,
+                                               event_callbacks=SubscriptionEventCallbacks(
+                                                   incompatible_qos=incompatible,
+                                                   message_lost=self._lost_cb(INPUTS[index], topic)))
+                self.message_lost_supported = True
+                return sub
+            except UnsupportedEventTypeError:
+                self.message_lost_supported = False
+                self._warn("message_lost_unsupported", "this RMW does not report lost messages: losses in "
+                                                       "transport cannot be counted")
+        return self.create_subscription(msgtype, topic, self._input_cb(index), qos,
+                                        event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible))
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._release_subscriptions()
@@ -281,9 +364,10 @@ class PsmnetNode(LifecycleNode):
         if self._diag_timer is not None:
             self.destroy_timer(self._diag_timer)
             self._diag_timer = None
-        for pub in self._pubs.values():
-            self.destroy_publisher(pub)
-        self._pubs = {}
+        with self._pub_lock:  # a pair still in the estimator publishes before this, or not at all
+            pubs, self._pubs = self._pubs, {}
+            for pub in pubs.values():
+                self.destroy_publisher(pub)
         self._sync = None
         self._estimator = None
 
@@ -298,19 +382,43 @@ class PsmnetNode(LifecycleNode):
                                            f"(policy {policy}); no messages will flow between them")
         return callback
 
+    def _lost_cb(self, name: str, topic: str) -> Callable[[Any], None]:
+        def callback(event: Any) -> None:
+            n = max(1, int(event.total_count_change))
+            total = self._stats.lost_messages(name, n)
+            resolved = self.resolve_topic_name(topic)
+            self._warn(f"message_lost/{name}", f"{n} message(s) lost in transport on {resolved} ({total} so far): "
+                                               + LOSS_ADVICE)
+        return callback
+
     # ------------------------------------------------------------------ data path
     def _input_cb(self, index: int) -> Callable[[Any], None]:
         name = INPUTS[index]
 
         def callback(msg: Any) -> None:
             self._stats.input(name)
+            self._last_arrival[name] = time.monotonic()
             sync = self._sync
             if sync is None or not self._active:
+                self._stats.count("skipped_inactive")  # between deactivate and the subscription's end
                 return
-            if sync.note_time(self.get_clock().now().nanoseconds):
+            now_ns = self.get_clock().now().nanoseconds
+            if sync.note_time(now_ns):
                 self._stats.count("sync_resets")
                 self._warn("clock_jump", "the clock jumped backwards (looped bag?): synchroniser reset")
-            sync.add(index, stamp_to_ns(msg.header.stamp), msg)
+            stamp_ns = stamp_to_ns(msg.header.stamp)
+            ahead_s = (stamp_ns - now_ns) / 1e9
+            limit = float(self._p("max_future_stamp_s"))
+            # a clock at 0 is sim time before the first /clock message: nothing to compare with yet
+            if limit > 0.0 and now_ns > 0 and ahead_s > limit:
+                self._bad("future_stamp", f"{name} message stamped {ahead_s:.3g} s ahead of the node clock "
+                                          f"(limit max_future_stamp_s = {limit:g} s); is the sender's clock set?")
+                return
+            replaced = sync.replaced
+            sync.add(index, stamp_ns, msg)
+            if sync.replaced != replaced:
+                self._bad("duplicate_stamp", f"{name} message with the stamp {stamp_ns} ns of one still waiting "
+                                             "for its partners: the earlier one is dropped")
         return callback
 
     def _on_triple(self, anchor_msg: Any, secondary_msg: Any, pose_msg: Any) -> None:
@@ -318,9 +426,15 @@ class PsmnetNode(LifecycleNode):
         self._stats.pair()
         completed_at = time.monotonic()
         try:
-            pair = prepare_pair(anchor_msg, secondary_msg, pose_msg, max_tilt_deg=float(self._p("max_tilt_deg")))
+            pair = prepare_pair(anchor_msg, secondary_msg, pose_msg, max_tilt_deg=float(self._p("max_tilt_deg")),
+                                max_image_pixels=int(self._p("max_image_pixels")),
+                                min_image_rows=int(self._p("min_image_rows")),
+                                max_translation_m=float(self._p("max_pose_translation_m")))
         except BadInput as exc:
             self._bad(exc.kind, str(exc))
+            return
+        except Exception as exc:  # noqa: BLE001 - an exception here would end the executor, and the node with it
+            self._bad("unexpected", f"{type(exc).__name__}: {exc}")
             return
         if pair.ignored and not self._ignored_logged:
             self._ignored_logged = True
@@ -343,13 +457,15 @@ class PsmnetNode(LifecycleNode):
             c = [float(v) for v in self._p("marker_color")]
             marker = MarkerStyle(color=(c[0], c[1], c[2], c[3]), width=float(self._p("marker_width")))
         out = build_outputs(self._types, est, job.pair.stamp_ns, job.pair.frame_id, camera_height, marker)
-        pubs = self._pubs
-        if not pubs or not self._active:
-            return
-        pubs["refined_pose"].publish(out.refined_pose)
-        pubs["layout"].publish(out.layout)
-        if out.marker is not None:
-            pubs["layout_marker"].publish(out.marker)
+        with self._pub_lock:
+            pubs = self._pubs
+            if not pubs or not self._active:  # deactivated or cleaned up while the estimator ran
+                self._stats.count("discarded_inactive")
+                return
+            pubs["refined_pose"].publish(out.refined_pose)
+            pubs["layout"].publish(out.layout)
+            if out.marker is not None:
+                pubs["layout_marker"].publish(out.marker)
         layout_empty = len(out.layout.polygon.points) == 0
         if layout_empty:
             self._warn("empty_layout", f"no layout for the pair at {job.pair.stamp_ns} ns: "
@@ -378,9 +494,40 @@ class PsmnetNode(LifecycleNode):
         if self._sync is not None:
             extra["sync_queue_lengths"] = ",".join(str(n) for n in self._sync.queue_lengths())
             extra["sync_evicted"] = self._sync.evicted
+            for name, n in zip(INPUTS, self._sync.evicted_by_input):
+                extra[f"sync_evicted/{name}"] = n
+        extra["message_lost_supported"] = {None: "unknown", True: "yes", False: "no"}[self.message_lost_supported]
+        extra["waiting_for"] = ",".join(self.missing_partners()) or "none"
         return self._stats.snapshot(extra)
 
+    def missing_partners(self, now: Optional[float] = None) -> List[str]:
+        """Inputs that sent nothing for ``partner_timeout_s`` while another input did (empty when idle)."""
+        if not self._active:
+            return []
+        now = time.monotonic() if now is None else now
+        timeout = float(self._p("partner_timeout_s"))
+        last = dict(self._last_arrival)
+        if not any(now - t <= timeout for t in last.values()):
+            return []  # nothing arrives at all: idle, not a missing partner
+        return [name for name in INPUTS
+                if now - last.get(name, self._activated_at) > timeout and now - self._activated_at > timeout]
+
+    def _check_partners(self) -> None:
+        missing = self.missing_partners()
+        if not missing:
+            return
+        timeout = float(self._p("partner_timeout_s"))
+        now = time.monotonic()
+        arriving = [n for n in INPUTS if n not in missing and now - self._last_arrival.get(n, -1e18) <= timeout]
+        lost = {n: self._stats.lost[n] for n in missing if self._stats.lost[n]}
+        self._stats.count("partner_missing_warnings")
+        self._warn("partner_missing", f"{', '.join(arriving)} arriving but nothing from {', '.join(missing)} for more "
+                                      f"than partner_timeout_s = {timeout:g} s: no pair can be matched. "
+                                      + (f"Messages were lost in transport ({lost}): " + LOSS_ADVICE if lost else
+                                         "Check the remapping of the topics and that their publishers run"))
+
     def publish_diagnostics(self) -> None:
+        self._check_partners()
         pub = self._pubs.get("diagnostics")
         if pub is None:
             return

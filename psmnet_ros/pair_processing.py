@@ -10,6 +10,7 @@ from typing import Any, List, Optional, Tuple
 import numpy as np
 
 from psmnet_core.estimate import PairEstimate
+from psmnet_core.image_decode import DEFAULT_MAX_PIXELS
 from psmnet_ros.image_conversion import (ImageConversionError, check_pair_shapes, compressed_msg_to_rgb,
                                          image_msg_to_rgb)
 from psmnet_ros.msg_types import MsgTypes
@@ -42,17 +43,23 @@ class MarkerStyle:
     width: float = 0.03
 
 
-def image_to_rgb(msg: Any) -> np.ndarray:
-    """Image or CompressedImage (told apart by their fields) -> (H, W, 3) uint8 RGB."""
+def image_to_rgb(msg: Any, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Image or CompressedImage (told apart by their fields) -> (H, W, 3) uint8 RGB.
+
+    Images of more than ``max_pixels`` are refused from their header, before anything is decoded."""
     if hasattr(msg, "encoding"):
-        return image_msg_to_rgb(msg)
-    return compressed_msg_to_rgb(msg)
+        return image_msg_to_rgb(msg, max_pixels=max_pixels)
+    return compressed_msg_to_rgb(msg, max_pixels=max_pixels)
 
 
-def prepare_pair(anchor_msg: Any, secondary_msg: Any, pose_msg: Any, max_tilt_deg: float = 5.0) -> PairInput:
+def prepare_pair(anchor_msg: Any, secondary_msg: Any, pose_msg: Any, max_tilt_deg: float = 5.0,
+                 max_image_pixels: int = DEFAULT_MAX_PIXELS, min_image_rows: int = 1,
+                 max_translation_m: Optional[float] = None) -> PairInput:
     """Decode and check one synchronised (anchor image, secondary image, PoseStamped guess) triple.
 
-    Raises :class:`BadInput` naming what is wrong (its ``kind`` for the counters).
+    Raises :class:`BadInput` naming what is wrong (its ``kind`` for the counters): images above
+    ``max_image_pixels`` or below ``min_image_rows``, guesses farther than ``max_translation_m``
+    (None: no limit here) and everything the conversions refuse.
     """
     frame = str(anchor_msg.header.frame_id)
     pose_frame = str(pose_msg.header.frame_id)
@@ -60,15 +67,18 @@ def prepare_pair(anchor_msg: Any, secondary_msg: Any, pose_msg: Any, max_tilt_de
         raise BadInput("frame_mismatch", f"pose_guess is in frame {pose_frame!r} but the anchor image is in "
                                          f"{frame!r}; the guess must be expressed in the anchor's pano frame")
     try:
-        planar = pose_msg_to_xyyaw(pose_msg.pose, max_tilt_deg=max_tilt_deg)
+        planar = pose_msg_to_xyyaw(pose_msg.pose, max_tilt_deg=max_tilt_deg, max_translation_m=max_translation_m)
     except PoseConversionError as exc:
         raise BadInput(exc.kind, f"pose_guess: {exc}") from exc
     images = []
     for which, msg in (("anchor", anchor_msg), ("secondary", secondary_msg)):
         try:
-            images.append(image_to_rgb(msg))
+            images.append(image_to_rgb(msg, max_pixels=max_image_pixels))
         except ImageConversionError as exc:
             raise BadInput(exc.kind, f"{which} image: {exc}") from exc
+        if images[-1].shape[0] < min_image_rows:
+            h, w = images[-1].shape[:2]
+            raise BadInput("too_small", f"{which} image is {w}x{h}: panoramas need at least {min_image_rows} rows")
     try:
         check_pair_shapes(images[0], images[1])
     except ImageConversionError as exc:

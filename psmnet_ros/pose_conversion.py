@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, List, Sequence, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -36,18 +36,27 @@ class PlanarPose:
     ignored: List[str] = field(default_factory=list)  # e.g. ["z=0.1 m"], for a once-only log line
 
 
-def pose_msg_to_xyyaw(pose: Any, max_tilt_deg: float = 5.0, ignore_tol: float = 1e-6) -> PlanarPose:
+def pose_msg_to_xyyaw(pose: Any, max_tilt_deg: float = 5.0, ignore_tol: float = 1e-6,
+                      max_translation_m: Optional[float] = None) -> PlanarPose:
     """``geometry_msgs/Pose`` (of a PoseStamped) -> planar (x, y, yaw).
 
     z, roll and pitch are ignored (reported in ``ignored`` when not zero); a tilt above
-    ``max_tilt_deg`` means the pose is not planar and is refused, as are NaN / inf values
-    and quaternions without a rotation.
+    ``max_tilt_deg`` means the pose is not planar and is refused, as are NaN / inf values,
+    quaternions without a rotation (a non-normalised one is normalised) and, when
+    ``max_translation_m`` is given, guesses farther than that from the anchor.
     """
     p, q = pose.position, pose.orientation
     values = [p.x, p.y, p.z, q.x, q.y, q.z, q.w]
     if not all(math.isfinite(float(v)) for v in values):
         raise PoseConversionError("nan_pose", f"pose has non-finite values: position ({p.x}, {p.y}, {p.z}), "
                                               f"orientation ({q.x}, {q.y}, {q.z}, {q.w})")
+    if max_translation_m is not None:
+        dist = math.hypot(float(p.x), float(p.y))
+        if not dist <= max_translation_m:  # hypot overflows to inf for 1e300: refused too
+            raise PoseConversionError(
+                "pose_out_of_range",
+                f"pose guess (x, y) = ({float(p.x):.6g}, {float(p.y):.6g}) m is {dist:.6g} m from the anchor, beyond "
+                f"max_pose_translation_m = {max_translation_m:g} m (a wrong unit?)")
     try:
         yaw, roll, pitch = pose2d.quaternion_to_yaw_roll_pitch(float(q.x), float(q.y), float(q.z), float(q.w))
     except ValueError as exc:

@@ -4,15 +4,20 @@ A port of the policy of message_filters' Python ``ApproximateTimeSynchronizer``
 (ROS 2 Jazzy), written without ROS so it can be tested alone and shared by the
 node and the bag replay:
 
-- each input keeps a dict ``stamp -> message``, bounded by ``queue_size``
-  (the oldest stamp is dropped first);
+- each input keeps a dict ``stamp -> message``, bounded by ``queue_size``;
 - a new message is the pivot: for every other input, the stamps within
   ``slop`` of the pivot are candidates, nearest first;
 - the first combination (in that order) whose spread ``max - min`` is strictly
   below ``slop`` is emitted, and its entries are deleted from their queues.
 
 Unlike the original, the callback runs after the lock is released, so a slow
-consumer never blocks the inputs (or deadlocks when it feeds messages back).
+consumer never blocks the inputs (or deadlocks when it feeds messages back), and a
+full queue drops its earliest *arrival*, not its oldest stamp: with oldest-stamp
+eviction a few messages stamped far in the future, sent once, stay queued for good
+and each new (older-stamped) good message is the one evicted, so nothing ever
+matches again. For streams that arrive in stamp order (live cameras, replayed
+bags) the two rules drop the same message. A second message with a stamp already
+queued on its input replaces the first (counted in ``replaced``).
 Stamps are integer nanoseconds so that equality is exact.
 """
 from __future__ import annotations
@@ -58,6 +63,9 @@ class ApproximateTimeSynchronizer:
         self.matched = 0
         self.resets = 0
         self.evicted = 0
+        self.evicted_by_input = [0] * n_inputs
+        self.replaced = 0
+        self.replaced_by_input = [0] * n_inputs
 
     @property
     def slop(self) -> float:
@@ -78,8 +86,8 @@ class ApproximateTimeSynchronizer:
                 if queue_size < 1:
                     raise ValueError(f"queue_size must be >= 1, got {queue_size}")
                 self._queue_size = int(queue_size)
-                for q in self._queues:
-                    self._trim(q)
+                for i in range(len(self._queues)):
+                    self._trim(i)
 
     def queue_lengths(self) -> List[int]:
         with self._lock:
@@ -103,10 +111,12 @@ class ApproximateTimeSynchronizer:
                 self.resets += 1
         return jumped
 
-    def _trim(self, queue: Dict[int, Any]) -> None:
+    def _trim(self, index: int) -> None:
+        queue = self._queues[index]
         while len(queue) > self._queue_size:
-            del queue[min(queue)]
+            del queue[next(iter(queue))]  # dicts keep insertion order: the earliest arrival
             self.evicted += 1
+            self.evicted_by_input[index] += 1
 
     def add(self, index: int, stamp_ns: int, msg: Any) -> bool:
         """Add ``msg`` with stamp ``stamp_ns`` (int nanoseconds) to input ``index``.
@@ -119,10 +129,13 @@ class ApproximateTimeSynchronizer:
         matched: Optional[Sequence[Any]] = None
         with self._lock:
             mine = self._queues[index]
+            if stamp_ns in mine:  # re-inserted below, so it counts as the newest arrival
+                self.replaced += 1
+                self.replaced_by_input[index] += 1
+                del mine[stamp_ns]
             mine[stamp_ns] = msg
-            self._trim(mine)
-            if stamp_ns in mine:  # it may have been the oldest and evicted at once
-                matched = self._match(index, stamp_ns)
+            self._trim(index)
+            matched = self._match(index, stamp_ns)
             if matched is not None:
                 self.matched += 1
         if matched is None:

@@ -85,7 +85,8 @@ class Rig:
         self.ns = f"/rig{Rig.count}"
         self.estimator = estimator if estimator is not None else GuessPlusDelta()
         overrides = {"qos_reliability": "reliable", "camera_height": CAMERA_HEIGHT, "warn_throttle": 0.0,
-                     "image_transport": "compressed" if compressed else "raw", "diagnostics_period": 0.2}
+                     "image_transport": "compressed" if compressed else "raw", "diagnostics_period": 0.2,
+                     "min_image_rows": 8}  # the test panoramas are small
         overrides.update(params)
         self.node = PsmnetNode(
             namespace=self.ns, context=ctx,
@@ -392,7 +393,7 @@ def test_two_way_parameter_reaches_the_estimator(ros_context):
                       estimator_factory=lambda c, d, o: made.append(o) or GuessPlusDelta())
     try:
         node.trigger_configure()
-        assert made == [{"manhattan_threshold_deg": 10.0, "two_way": True}]
+        assert made == [{"manhattan_threshold_deg": 10.0, "max_pose_translation_m": 100.0, "two_way": True}]
         assert node.describe_parameter("two_way").read_only
     finally:
         node.destroy_node()
@@ -407,7 +408,8 @@ def test_lifecycle_transitions(ros_context):
     try:
         assert node._estimator is None and not node._subs and not made
         node.trigger_configure()
-        assert made == [(None, "cpu", {"manhattan_threshold_deg": 10.0, "pose_refinement": "sp2"})]
+        assert made == [(None, "cpu", {"manhattan_threshold_deg": 10.0, "max_pose_translation_m": 100.0,
+                                       "pose_refinement": "sp2"})]
         assert node._estimator is not None and not node._subs
         node.trigger_activate()
         assert len(node._subs) == 3 and node._active
@@ -591,7 +593,7 @@ def polygon_of(msg) -> np.ndarray:
 def test_sim_time_jump_backwards_resets_the_synchroniser(ros_context):
     from rosgraph_msgs.msg import Clock
 
-    rig = Rig(ros_context, use_sim_time=True)
+    rig = Rig(ros_context, use_sim_time=True, max_future_stamp_s=0.0)  # the looped stamps lead the clock
     try:
         clock_pub = rig.peer.create_publisher(Clock, "/clock", RELIABLE)
         assert wait_for(lambda: clock_pub.get_subscription_count() > 0)

@@ -152,3 +152,38 @@ def test_worker_survives_a_failing_job():
         assert (worker.processed, worker.failed) == (1, 1)
     finally:
         worker.stop()
+
+
+def test_far_future_stamps_cannot_squat_in_a_full_queue():
+    """Ten anchors stamped decades ahead fill the anchor queue; good pairs sent afterwards must still match
+    (the oldest-stamp-first eviction of message_filters would evict each new good message instead)."""
+    sync, out = _collect(n=3, slop=0.05, queue_size=10)
+    year_2038 = 2_145_000_000 * NS_PER_S
+    for i in range(10):
+        sync.add(0, year_2038 + i * NS_PER_S, f"squatter{i}")
+    for k in range(3):
+        t = (100 + k) * NS_PER_S
+        sync.add(0, t, f"a{k}")
+        sync.add(1, t, f"b{k}")
+        sync.add(2, t, f"p{k}")
+    assert out == [(f"a{k}", f"b{k}", f"p{k}") for k in range(3)]
+    assert sync.evicted == 1 and sync.evicted_by_input == [1, 0, 0]  # one squatter made room
+
+
+def test_eviction_is_by_arrival_so_old_bags_still_replay():
+    # past stamps (a replayed bag) arriving in order behave as before: the earliest arrival goes first
+    sync, out = _collect(n=2, slop=0.01, queue_size=2)
+    for i in range(3):
+        sync.add(0, (10 + i) * NS_PER_S, f"a{i}")
+    assert sync.queue_lengths() == [2, 0] and sync.evicted == 1
+    sync.add(1, 12 * NS_PER_S, "b2")
+    assert out == [("a2", "b2")]
+
+
+def test_duplicate_stamps_are_counted_and_the_newest_kept():
+    sync, out = _collect(n=2, slop=0.01, queue_size=3)
+    sync.add(0, 5 * NS_PER_S, "first")
+    sync.add(0, 5 * NS_PER_S, "second")
+    assert sync.replaced == 1 and sync.replaced_by_input == [1, 0]
+    sync.add(1, 5 * NS_PER_S, "b")
+    assert out == [("second", "b")]
