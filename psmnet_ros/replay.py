@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -21,7 +22,9 @@ import numpy as np
 from tqdm import tqdm
 
 from psmnet_core.estimate import PairEstimate
-from psmnet_core.atomic_io import atomic_write_text
+from psmnet_core.atomic_io import atomic_write_text, current_umask
+from psmnet_core.cli_io import (OutputPathError, check_writable_dir, check_writable_file, dumps_strict, float_in,
+                                int_in, refuse_inputs)
 from psmnet_ros.msg_types import typestore_types
 from psmnet_ros.pair_processing import BadInput, MarkerStyle, PairInput, build_outputs, prepare_pair
 from psmnet_ros.sync import ApproximateTimeSynchronizer, stamp_to_ns
@@ -82,6 +85,8 @@ class ReplayResult:
     camera_height: float
     ground_truth: Optional[Dict[str, Any]]
     messages_read: int = 0
+    skipped_messages: Dict[str, int] = field(default_factory=dict)  # kind -> count, messages never paired
+    read_error: Optional[str] = None  # the bag could not be read past some point; what came before was replayed
 
 
 def _typestore():
@@ -121,7 +126,40 @@ def _pick_topic(role: str, given: Optional[str], topics: Dict[str, Any], wanted_
 
 
 def _write_jsonl_atomic(path: Path, lines: List[Dict[str, Any]]) -> None:
-    atomic_write_text(path, "".join(json.dumps(line) + "\n" for line in lines))
+    atomic_write_text(path, "".join(_strict_line(line) + "\n" for line in lines))
+
+
+def _strict_line(line: Dict[str, Any]) -> str:
+    try:
+        return dumps_strict(line)
+    except ValueError:  # a non-finite number in an estimate: the pair becomes an error line
+        keep = {k: line[k] for k in ("id", "stamp_ns", "frame_id") if k in line}
+        return dumps_strict({**keep, "error": "the estimate holds a non-finite number (NaN or infinity)",
+                             "error_kind": "estimator"})
+
+
+def _stamp_ns_checked(stamp: Any) -> int:
+    """A header stamp in nanoseconds; ValueError for one no ROS clock makes (nanosec outside [0, 1e9), sec < 0),
+    which would come back as a different stamp on the outputs."""
+    sec, nanosec = int(stamp.sec), int(stamp.nanosec)
+    if not 0 <= nanosec < 1_000_000_000 or sec < 0:
+        raise ValueError(f"header stamp sec={sec} nanosec={nanosec} is not a valid time "
+                         "(nanosec must be in [0, 999999999], sec >= 0)")
+    return stamp_to_ns(stamp)
+
+
+def remove_stale_staging(output_bag: Path) -> List[Path]:
+    """Remove the hidden partial bags that killed runs (SIGKILL, power loss) left beside ``output_bag``."""
+    removed = []
+    parent = output_bag.parent if str(output_bag.parent) else Path(".")
+    if not parent.is_dir():
+        return removed
+    for cand in parent.glob(f".{output_bag.name}.*"):
+        # only what replay_bag makes: a folder holding nothing but a partial bag of that name
+        if cand.is_dir() and {c.name for c in cand.iterdir()} <= {output_bag.name}:
+            shutil.rmtree(cand, ignore_errors=True)
+            removed.append(cand)
+    return removed
 
 
 def record_to_json(rec: PairRecord) -> Dict[str, Any]:
@@ -199,6 +237,10 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
         Path(options.pictures).mkdir(parents=True, exist_ok=True)
 
     staging: Optional[Path] = None
+    skipped: Dict[str, int] = {}
+    read_error: Optional[str] = None
+    for stale in remove_stale_staging(output_bag):
+        print(f"psmnet-replay: removed the partial output {stale} of an earlier run that was killed", file=sys.stderr)
     try:
         reader_cm = AnyReader([input_bag], default_typestore=ts)
         reader = reader_cm.__enter__()
@@ -231,17 +273,41 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
                 result_conns["layout_marker"] = writer.add_connection(f"{ns}/layout_marker",
                                                                       "visualization_msgs/msg/Marker", typestore=ts)
             n_read = 0
-            bar = tqdm(reader.messages(), total=reader.message_count, desc="replay", unit="msg",
-                       disable=not options.progress)
-            for conn, timestamp, raw in bar:
+            bar = tqdm(total=reader.message_count, desc="replay", unit="msg", disable=not options.progress)
+            messages = iter(reader.messages())
+            while True:
+                try:
+                    conn, timestamp, raw = next(messages)
+                except StopIteration:
+                    break
+                except Exception as exc:  # noqa: BLE001 - a damaged chunk ends the reading, not the replay
+                    read_error = (f"the bag cannot be read past message {n_read} "
+                                  f"({type(exc).__name__}: {exc}); the pairs before it were replayed")
+                    tqdm.write(f"psmnet-replay: error: {read_error}", file=sys.stderr)
+                    break
                 n_read += 1
-                writer.write(out_conns[conn.topic], timestamp, raw)
+                bar.update(1)
                 index = index_of.get(conn.topic)
                 if index is None:
+                    writer.write(out_conns[conn.topic], timestamp, raw)
                     continue
-                msg = reader.deserialize(raw, conn.msgtype)
+                try:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                except Exception as exc:  # noqa: BLE001 - one bad message costs that message
+                    # not copied either: a reader of the output bag would fail on it as this one did
+                    skipped["undecodable"] = skipped.get("undecodable", 0) + 1
+                    tqdm.write(f"message {n_read} on {conn.topic} skipped (undecodable, not copied): "
+                               f"{type(exc).__name__}: {exc}", file=sys.stderr)
+                    continue
+                writer.write(out_conns[conn.topic], timestamp, raw)
+                try:
+                    stamp_ns = _stamp_ns_checked(msg.header.stamp)
+                except ValueError as exc:
+                    skipped["bad_stamp"] = skipped.get("bad_stamp", 0) + 1
+                    tqdm.write(f"message {n_read} on {conn.topic} skipped (bad_stamp): {exc}", file=sys.stderr)
+                    continue
                 sync.note_time(timestamp)
-                sync.add(index, stamp_to_ns(msg.header.stamp), msg)
+                sync.add(index, stamp_ns, msg)
                 while matched:
                     triple = matched.pop(0)
                     rec = _process(len(records), triple, estimator, types, camera_height, options)
@@ -264,6 +330,8 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
                                            file=sys.stderr)
                     bar.set_postfix(pairs=len(records))
             bar.close()
+        # the bag folder is made by the writer inside a 0700 temporary folder: give it what mkdir would
+        os.chmod(partial, 0o777 & ~current_umask())
         os.replace(partial, output_bag)
     finally:
         reader_cm.__exit__(None, None, None)
@@ -273,7 +341,8 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
     if options.jsonl is not None:
         _write_jsonl_atomic(Path(options.jsonl), [record_to_json(r) for r in records])
     return ReplayResult(pairs=records, output_bag=output_bag, topics=chosen, camera_height=camera_height,
-                        ground_truth=ground_truth, messages_read=n_read)
+                        ground_truth=ground_truth, messages_read=n_read, skipped_messages=skipped,
+                        read_error=read_error)
 
 
 def _process(index: int, triple: tuple, estimator: Any, types: Any, camera_height: float,
@@ -323,9 +392,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-refinement", help="sp2, sp2+align or none (default: the estimator's default)")
     p.add_argument("--two-way", action="store_true",
                    help="a second network pass with B as the anchor; layouts may reach past A's top-down view")
-    p.add_argument("--camera-height", type=float, help="metres (default: from ground_truth.json, else 1.6)")
-    p.add_argument("--slop", type=float, default=0.05, help="synchroniser slop in seconds (default 0.05)")
-    p.add_argument("--queue-size", type=int, default=10, help="synchroniser queue size (default 10)")
+    p.add_argument("--camera-height", type=float_in(0.0, 10.0, lo_open=True),
+                   help="metres, in (0, 10] (default: from ground_truth.json, else 1.6)")
+    p.add_argument("--slop", type=float_in(0.0, 60.0, lo_open=True), default=0.05,
+                   help="synchroniser slop in seconds, in (0, 60] (default 0.05)")
+    p.add_argument("--queue-size", type=int_in(1, 100000), default=10, help="synchroniser queue size (default 10)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output bag storage")
     p.add_argument("--no-marker", action="store_true", help="do not write the layout marker topic")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -350,6 +421,30 @@ def estimator_options(args: argparse.Namespace) -> Dict[str, Any]:
     return out
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: the partial output bag is removed on the way out."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated()
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Every output checked before the model loads: none is or lies in an input, each can be written."""
+    inputs = [args.input_bag] + ([args.checkpoint] if args.checkpoint else [])
+    outputs = [("--out", args.out), ("--jsonl", args.jsonl), ("--pictures", args.pictures)]
+    refuse_inputs(outputs, inputs)
+    # the output bag folder appears whole at the end: nothing else may be written inside it
+    refuse_inputs([("--jsonl", args.jsonl), ("--pictures", args.pictures)], [args.out])
+    if args.out.exists():
+        raise OutputPathError(f"output bag {args.out} already exists; choose a new path (bags are never overwritten)")
+    check_writable_dir("--out", args.out.parent if str(args.out.parent) else Path("."))
+    if args.jsonl is not None:
+        check_writable_file("--jsonl", args.jsonl)
+    if args.pictures is not None:
+        check_writable_dir("--pictures", args.pictures)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     from psmnet_ros.estimator_factory import default_estimator_factory, resolve_device
@@ -357,22 +452,41 @@ def main(argv: Optional[List[str]] = None) -> int:
     device, warning = resolve_device(args.device)
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         options = options_from_args(args)
+        check_outputs(args)
         check_bag(args.input_bag, options)  # before the model loads: a wrong bag fails fast
-        if args.out.exists():
-            raise ReplayError(f"output bag {args.out} already exists; choose a new path")
-        estimator = default_estimator_factory(args.checkpoint, device, estimator_options(args))
+        try:
+            estimator = default_estimator_factory(args.checkpoint, device, estimator_options(args))
+        except Exception as exc:  # noqa: BLE001 - a corrupt checkpoint raises many kinds; say which file
+            raise ReplayError(f"cannot load the model ({args.checkpoint or 'the shipped default'}): "
+                              f"{type(exc).__name__}: {exc}") from exc
         result = replay_bag(args.input_bag, args.out, estimator, options)
-    except (ReplayError, FileNotFoundError, ImportError, ValueError) as exc:
+    except (ReplayError, OutputPathError, FileNotFoundError, ImportError, ValueError) as exc:
         print(f"psmnet-replay: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\npsmnet-replay: interrupted; no output bag was written (the partial one was removed)",
+              file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     ok = sum(r.estimate is not None for r in result.pairs)
+    skipped = "".join(f", {n} {kind} message(s) skipped" for kind, n in sorted(result.skipped_messages.items()))
     print(f"{len(result.pairs)} pairs ({ok} estimated, {len(result.pairs) - ok} skipped) from "
-          f"{result.messages_read} messages; wrote {result.output_bag}"
+          f"{result.messages_read} messages{skipped}; wrote {result.output_bag}"
           + (f" and {args.jsonl}" if args.jsonl else "") + (f"; pictures in {args.pictures}" if args.pictures else ""))
+    if result.read_error:
+        print(f"psmnet-replay: error: {result.read_error}", file=sys.stderr)
+        return 1
     if not result.pairs:
-        print("psmnet-replay: warning: no synchronised pairs found (check the topics and --slop)", file=sys.stderr)
+        print("psmnet-replay: error: no synchronised pairs found (check the topics and --slop)", file=sys.stderr)
+        return 1
+    if ok == 0:
+        print("psmnet-replay: error: every pair failed (see the messages above and the JSONL's error lines)",
+              file=sys.stderr)
+        return 1
     return 0
 
 
