@@ -58,11 +58,14 @@ def float_in(lo: Optional[float] = None, hi: Optional[float] = None, lo_open: bo
 
 
 def _range_text(lo: Any, hi: Any, lo_open: bool = False, hi_open: bool = False) -> str:
+    def num(v: Any) -> str:
+        return str(v) if isinstance(v, int) else f"{v:g}"
+
     if lo is not None and hi is not None:
-        return f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        return f"in {'(' if lo_open else '['}{num(lo)}, {num(hi)}{')' if hi_open else ']'}"
     if lo is not None:
-        return f"{'>' if lo_open else '>='} {lo:g}"
-    return f"{'<' if hi_open else '<='} {hi:g}"
+        return f"{'>' if lo_open else '>='} {num(lo)}"
+    return f"{'<' if hi_open else '<='} {num(hi)}"
 
 
 # -------------------------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ import math
 
 import cv2
 import numpy as np
+import pytest
 from shapely.geometry import Polygon
 
 from psmnet_core.geometry import pose2d, zind_frames
@@ -84,8 +85,9 @@ def test_pose_guess_noise_is_uniform_in_magnitude():
 
 
 def test_cli_rejects_bad_arguments(tmp_path, capsys):
-    assert main(["--out", str(tmp_path), "--pairs", "0"]) == 2
-    assert "--pairs" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # argparse checks the range
+        main(["--out", str(tmp_path), "--pairs", "0"])
+    assert exc.value.code == 2 and "--pairs" in capsys.readouterr().err
     assert main(["--out", str(tmp_path), "--pairs", "1", "--width", "63"]) == 2
     bad = tmp_path / "bad.yaml"
     bad.write_text("no_such_field: 1\n")
