@@ -59,6 +59,7 @@ from torch.utils.data import DataLoader, Subset
 from . import metrics
 from .curves import line_chart
 from .atomic_io import atomic_write_text
+from .cli_io import OutputPathError, check_writable_dir, float_in, int_in, refuse_inputs
 from .viz import write_png
 from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
 from .datasets.augment import fixed_pose_noise, sample_pose_noise, units_per_metre_at
@@ -559,13 +560,14 @@ def main(argv: Optional[List[str]] = None) -> int:
                         "(psmnet_core.datasets.zind_split): select (choose on it), report (report on it), "
                         "or across (pairs with one panorama in each half); default: every pair")
     p.add_argument("--out", required=True, help="folder for results.md, results.json, noise_sweep.png (and worst_pairs.png)")
-    p.add_argument("--max-pairs", type=int, default=0, help="evaluate only the first N pairs (0: all)")
-    p.add_argument("--sweep-levels", type=int, default=SWEEP_LEVELS, help="noise levels of the sweep (0 to skip)")
+    p.add_argument("--max-pairs", type=int_in(0), default=0, help="evaluate only the first N pairs (0: all)")
+    p.add_argument("--sweep-levels", type=int_in(0, 1000), default=SWEEP_LEVELS,
+                   help="noise levels of the sweep (0 to skip)")
     p.add_argument("--no-delta", action="store_true", help="skip delta_1 (faster)")
     p.add_argument("--oracle", action="store_true", help="ground truth in place of both models (pipeline check)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0, help="seed of the noisy poses")
+    p.add_argument("--batch-size", type=int_in(1, 1024), default=4)
+    p.add_argument("--seed", type=int_in(0, 2 ** 63 - 1), default=0, help="seed of the noisy poses")
     p.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default=DEFAULT_POSE_REFINEMENT,
                    help=f"PSMNet's pose with the noisy guess: sp2 (the network), sp2+align (then the boundary registration; default {DEFAULT_POSE_REFINEMENT}) or none")
     p.add_argument("--true-pose-refinement", choices=POSE_REFINEMENTS, default="none",
@@ -573,15 +575,25 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--two-way", choices=("on", "off"), default="off",
                    help="PSMNet also run with B as the anchor, layouts from a canvas twice as wide as A's view, the "
                         "union merged on it too (psmnet_core.two_way; default off, as in the estimator)")
-    p.add_argument("--mask-threshold", type=float, default=0.5,
+    p.add_argument("--mask-threshold", type=float, default=0.5,  # range checked below, naming only this option
                    help="probability above which a top-down pixel is floor, both rows (default 0.5, as the estimator)")
     p.add_argument("--threshold-table", default=",".join(f"{t:g}" for t in THRESHOLDS),
                    help="comma-separated thresholds of the threshold table (empty: skip it)")
-    p.add_argument("--pictures", type=int, default=0,
+    p.add_argument("--pictures", type=int_in(0, MAX_PICTURES), default=0,
                    help="draw the N pairs PSMNet scores worst with the noisy pose into OUT/worst_pairs.png (0: none)")
-    p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: default)")
+    p.add_argument("--threads", type=int_in(0, 1024), default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--title", help="heading of results.md")
-    args = p.parse_args(argv)
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as exc:  # a range error of argparse, already printed: an exit code, as for other errors
+        return int(exc.code or 0)
+    try:  # before any model loads: the results never land in an input, and the folder can be written
+        inputs = [args.data, args.checkpoint, args.single_view_checkpoint, args.zind_root]
+        refuse_inputs([("--out", args.out)], [i for i in inputs if i])
+        check_writable_dir("--out", args.out)
+    except OutputPathError as exc:
+        print(f"psmnet-eval: error: {exc}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -57,6 +57,8 @@ class PSMNetConfig:
                 raise ValueError(f"{name} must be 5 positive channel counts (1/16 .. 1/1), got {chans}")
         if self.sp2_layer not in (2, 3):
             raise ValueError(f"sp2_layer must be 2 (1/8) or 3 (1/16), got {self.sp2_layer}")
+        if self.transformer_heads < 1:
+            raise ValueError(f"transformer_heads must be >= 1, got {self.transformer_heads}")
         if self.transformer_dim % self.transformer_heads or self.transformer_dim % 4:
             raise ValueError(
                 f"transformer_dim ({self.transformer_dim}) must be divisible by 4 and by transformer_heads ({self.transformer_heads})"
