@@ -121,7 +121,8 @@ def pair_picture(item: Mapping[str, Any], layouts: Mapping[str, Any], scores: Ma
     ]
     if grid is not None and len(gt) and np.abs(gt).max() > grid.half_extent:
         e = grid.half_extent * h_m
-        layers.append(("A's top-down view (its reach)", np.array([[e, e], [-e, e], [-e, -e], [e, -e]]), GREY))
+        # first, so that the layouts' fills are laid over its own
+        layers.insert(0, ("A's top-down view (its reach)", np.array([[e, e], [-e, e], [-e, -e], [e, -e]]), GREY))
     t_err, r_err = scores.get("pose/noisy/refined_t_m", float("nan")), scores.get("pose/noisy/refined_r_deg", float("nan"))
     title = f"overlap {float(scores.get('overlap', float('nan'))):.2f}; noisy pose refined to {t_err:.2f} m, {r_err:.1f} deg off"
     top = plot_topdown(None, layers, cams, size=a.shape[0] + b.shape[0], title=title)

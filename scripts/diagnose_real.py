@@ -16,7 +16,9 @@ The rule. For a prediction P and the truth T (the joint visible layout), 1 - IoU
   room neither camera sees, which ZInD's visible layouts leave out);
 - true floor missed (T \\ P): outside A's top-down view, which no one-pass prediction reaches ("outside
   the top-down view"); in thin parts of the truth (what an opening of T by 0.25 m removes: the wedges a
-  visible layout has past door frames, "thin wedges"); the rest ("missed floor").
+  visible layout has past door frames, "thin wedges"); the rest, where only B sees it (outside A's visible
+  layout: the floor the merge with B has to add, "missed, only B sees it") or where A sees it too
+  ("missed, A sees it").
 
 With the noisy pose the lost IoU adds the pose's part, IoU(true pose) - IoU(noisy pose) per pair
 ("pose error"; negative where the noisy run happens to do better). Shares are of the lost IoU summed
@@ -43,31 +45,49 @@ from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.ops import unary_union
 
 from psmnet_core import metrics
-from psmnet_core.datasets.zind import complete_layout, index_tours, pair_wall_items, tour_dirs
+from psmnet_core.datasets.zind import complete_layout, index_tours, pair_geometry, pair_wall_items, tour_dirs
 from psmnet_core.datasets.zind_split import split_pairs
 from psmnet_core.viz import write_png
 
 EXCESS = ("through doors", "through openings", "beyond windows", "beyond walls", "unseen floor of the room")
-MISSED = ("outside the top-down view", "thin wedges", "missed floor")
+MISSED = ("outside the top-down view", "thin wedges", "missed, only B sees it", "missed, A sees it")
 PARTS = EXCESS + MISSED
 THIN_M = 0.25  # metres: the truth's parts narrower than twice this are its thin wedges
 SHADOW_REACH = 60.0  # camera heights: how far a door's shadow (the region seen through it) is drawn
 DEFAULT_HALF_EXTENT = math.tan(math.radians(80.0))  # the shipped models' 160-degree top-down view
 
-# What the pictures (psmnet-eval --pictures, runs/eval_zind/worst_pairs/) show, per pair: the visual
-# cause of most of its lost IoU with the true pose, and a note. Causes, fixed: see CAUSES.
+# What the pictures show (psmnet-eval --pictures 50 for the 50 worst pairs, each --zind-half with --pictures
+# for every pair, and this script's top-down tiles): the visual cause of most of a pair's lost IoU with the
+# true pose, by the pair's short id (short_id). A pair not listed scores at least 80 % with the true pose
+# ("fine"). The pose's own part is measured, not looked at.
 CAUSES = {
-    "doorways": "floor called through open doors / doorways into the next room",
-    "wedges": "long thin visible wedges (hallway, past door frames) the mask cannot hold",
-    "windows": "floor-wall boundary lost at windows or glass reaching the floor, or blown-out light",
-    "glare": "sunlit or reflective floor patch called wall, or dark floor",
-    "wall_height": "walls placed at the wrong distance all round (horizon / wall height / scale)",
-    "furniture": "furniture or clutter taken for wall, floor missed behind it",
-    "reach": "room cut by the top-down view's edge",
-    "pose": "the noisy pose left wrong (the true-pose layout is good)",
-    "fine": "no large error (small, spread boundary error)",
+    "doorways": "floor called through open doors into the next room (hallway, bedrooms)",
+    "merge": "one camera's floor dropped: the layout keeps what one view sees and loses the other's "
+             "(pairs far apart across the open-plan room, mostly hallway with dining room)",
+    "wedges": "long visible wedges and narrow arms of the truth cut off (past door frames, across the open plan)",
+    "windows": "floor called past windows and glass doors (bright light, glass to the floor)",
+    "mirror": "mirrored wardrobe doors: the reflected room taken for floor",
+    "sun": "sunlit carpet patches taken for wall: the floor under them missed",
+    "cabinets": "kitchen cabinets: walls placed behind the base cabinets, where the layout stops",
+    "boundary": "boundary a little off all round, no single cause",
+    "fine": "at least 80 % with the true pose",
 }
-LOOKED: Dict[str, Tuple[str, str]] = {}
+_LABELS = """doorways: r10 p17 / r10 p22, r6 p12 / r10 p22, r10 p17 / r17 p7, r6 p12 / r10 p17, r6 p11 / r10 p22, r6 p11 / r10 p17,
+ r6 p12 / r10 p16, r10 p22 / r17 p7, r10 p16 / r10 p22, r6 p10 / r10 p17, r19 p27 / r19 p28, r10 p17 / r12 p3, r9 p6 / r10 p22,
+ r9 p6 / r10 p17, r9 p5 / r10 p17, r9 p4 / r10 p17, r9 p5 / r10 p22, r9 p4 / r10 p22
+merge: r10 p22 / r17 p8, r10 p17 / r17 p8, r6 p11 / r17 p8, r6 p10 / r17 p8, r10 p16 / r17 p8, r10 p22 / r12 p3, r6 p10 / r10 p22,
+ r9 p2 / r10 p17, r6 p12 / r17 p8, r9 p2 / r10 p22, r10 p16 / r12 p3
+wedges: r10 p16 / r10 p17, r9 p4 / r17 p8, r9 p6 / r17 p8, r9 p2 / r9 p4, r9 p4 / r9 p5, r9 p4 / r12 p3, r9 p4 / r17 p7
+windows: r7 p18 / r7 p19, r1 p14 / r1 p15, r6 p10 / r6 p11, r12 p3 / r17 p7, r9 p2 / r9 p5, r9 p5 / r12 p3
+mirror: r11 p24 / r11 p25
+sun: r9 p2 / r17 p8, r12 p3 / r17 p8, r9 p2 / r9 p6, r9 p2 / r12 p3, r17 p7 / r17 p8
+cabinets: r6 p11 / r6 p12, r6 p10 / r6 p12
+boundary: r9 p6 / r10 p16, r6 p10 / r10 p16, r6 p12 / r9 p6, r9 p5 / r10 p16, r9 p2 / r10 p16, r9 p2 / r17 p7, r6 p11 / r10 p16,
+ r9 p6 / r17 p7, r6 p12 / r17 p7, r6 p10 / r17 p7, r6 p10 / r9 p4, r9 p5 / r17 p8, r6 p10 / r9 p2, r6 p10 / r12 p3, r9 p6 / r12 p3,
+ r10 p16 / r17 p7"""
+LOOKED_TOUR = "zind_sample_000"  # the tour LOOKED describes
+LOOKED: Dict[str, str] = {pair.strip(): cause for line in _LABELS.replace("\n ", " ").splitlines()
+                          for cause, pairs in [line.split(":", 1)] for pair in pairs.split(",")}
 
 
 def _shape(poly) -> Polygon:
@@ -93,7 +113,7 @@ def thin_part(truth: Polygon, r: float) -> Polygon:
 
 
 def lost_parts(pred, truth, room, cameras: Sequence[np.ndarray], items: Mapping[str, list], half_extent: float,
-               metres_per_unit: float) -> Dict[str, float]:
+               metres_per_unit: float, seen_by_a) -> Dict[str, float]:
     """The lost IoU of one prediction split into PARTS (they sum to 1 - IoU), and ``iou`` itself."""
     p, t = _shape(pred), _shape(truth)
     c = _shape(room) if room is not None else t
@@ -118,7 +138,10 @@ def lost_parts(pred, truth, room, cameras: Sequence[np.ndarray], items: Mapping[
     inside = missed.difference(outside)
     thin = inside.intersection(thin_part(t, THIN_M / metres_per_unit))
     out["thin wedges"] = thin.area / union
-    out["missed floor"] = inside.difference(thin).area / union
+    other = inside.difference(thin)
+    only_b = other.difference(_shape(seen_by_a))
+    out["missed, only B sees it"] = only_b.area / union
+    out["missed, A sees it"] = other.difference(only_b).area / union
     return out
 
 
@@ -143,17 +166,31 @@ def diagnose(eval_dir: Path, data: Path, half_extent: float = DEFAULT_HALF_EXTEN
         truth = np.asarray(lay["joint"])
         cams = [np.zeros(2), np.asarray(lay["pose_true"], np.float64)[:2]]
         mpu = float(r["camera_height_m"])
-        known = lost_parts(lay["psmnet/gt"], truth, room, cams, items, half_extent, mpu)
-        noisy = lost_parts(lay["psmnet/noisy"], truth, room, cams, items, half_extent, mpu)
+        seen_by_a = pair_geometry(pair)["layout_anchor"]
+        known = lost_parts(lay["psmnet/gt"], truth, room, cams, items, half_extent, mpu, seen_by_a)
+        noisy = lost_parts(lay["psmnet/noisy"], truth, room, cams, items, half_extent, mpu, seen_by_a)
         for name, mine in (("gt", known["iou"]), ("noisy", noisy["iou"])):
             theirs = float(r[f"psmnet/{name}/mostly_manhattan/iou"])
             if abs(mine - theirs) > 1e-6:
                 raise ValueError(f"pair {pid}: IoU {mine:.6f} here against {theirs:.6f} in results.json ({name} pose)")
         rows.append({"id": pid, "part": part_of[pid], "overlap": float(r["overlap"]), "known": known, "noisy": noisy,
-                     "pose": known["iou"] - noisy["iou"], "cause": LOOKED.get(pid, ("", ""))[0],
-                     "note": LOOKED.get(pid, ("", ""))[1], "camera_height_m": mpu,
+                     "pose": known["iou"] - noisy["iou"], "cause": cause_of(pid, known["iou"]), "camera_height_m": mpu,
                      "room": room, "items": items, "layouts": lay})
+    ids = {short_id(r["id"]) for r in rows if r["id"].startswith(LOOKED_TOUR + "_")}
+    if ids and len(rows) == len(pairs) and set(LOOKED) - ids:  # the whole sample tour: every label names a pair
+        raise ValueError(f"LOOKED names pairs the tour does not have: {sorted(set(LOOKED) - ids)}")
     return rows
+
+
+def cause_of(pid: str, iou_true_pose: float) -> str:
+    """The looked-at cause of a pair of the sample tour (LOOKED; "fine" when unlisted and at 80 % or more with the
+    true pose); "" for a pair not looked at (other tours)."""
+    if not pid.startswith(LOOKED_TOUR + "_"):
+        return "fine" if iou_true_pose >= 0.8 else ""
+    cause = LOOKED.get(short_id(pid), "fine" if iou_true_pose >= 0.8 else "")
+    if cause and cause not in CAUSES:
+        raise ValueError(f"LOOKED: unknown cause {cause!r} for {short_id(pid)}")
+    return cause
 
 
 def primary(parts: Mapping[str, float]) -> str:
@@ -267,6 +304,10 @@ def tile(row: Mapping[str, object], size: int, half_extent: float) -> np.ndarray
     k = row["known"]
     text = [f"{short_id(row['id'])}  ({row['part']})", f"IoU true {100 * k['iou']:.0f}%  noisy {100 * row['noisy']['iou']:.0f}%",
             f"largest: {primary(k)}" + (f"; seen: {row['cause']}" if row["cause"] else "")]
+    width = max(cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, 0.48, 1)[0][0] for t in text) + 10
+    panel = img.copy()
+    cv2.rectangle(panel, (2, 2), (min(size - 2, width), 8 + 18 * len(text)), (255, 255, 255), -1)
+    img[:] = cv2.addWeighted(panel, 0.8, img, 0.2, 0.0)  # the text stays readable over the drawing
     for j, t in enumerate(text):
         cv2.putText(img, t, (6, 18 + 18 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.48, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.line(img, (size - 10 - int(scale), size - 12), (size - 10, size - 12), (0, 0, 0), 2)

@@ -110,3 +110,42 @@ def test_cli_writes_the_picture_and_keeps_layouts_out_of_the_json(toy_set, tmp_p
     for bad in ("-1", str(evaluate.MAX_PICTURES + 1)):
         assert evaluate.main(["--oracle", "--data", str(toy_set), "--out", str(tmp_path / "e2"), "--pictures", bad]) == 2
         assert "--pictures" in capsys.readouterr().err
+
+
+def _diagnose_real():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "diagnose_real.py"
+    spec = importlib.util.spec_from_file_location("diagnose_real", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_real_room_diagnosis_splits_the_lost_iou_into_parts_that_sum_to_it():
+    d = _diagnose_real()
+    # a 4 x 4 room (camera heights) around A, the truth its left half; a door in the room's far wall (x = 2)
+    room = np.array([[2.0, 2.0], [-2.0, 2.0], [-2.0, -2.0], [2.0, -2.0]])
+    truth = np.array([[2.0, 2.0], [-2.0, 2.0], [-2.0, 0.0], [2.0, 0.0]])
+    door = (np.array([2.0, 0.5]), np.array([2.0, 1.5]), (-1.0, 1.0))
+    items = {"doors": [door], "windows": [], "openings": []}
+    cams = [np.zeros(2), np.array([-1.0, 1.0])]
+    # the prediction: the truth, less a strip along the left wall (missed, A sees it), plus a tongue through the
+    # door (x 2..3, y 0.75..1.25), plus a strip inside the room's right half (unseen floor of the room)
+    pred = np.array([[2.0, 1.8], [2.0, 1.25], [3.0, 1.25], [3.0, 0.75], [2.0, 0.75], [2.0, -0.5],
+                     [-2.0, -0.5], [-2.0, 1.8]])
+    parts = d.lost_parts(pred, truth, room, cams, items, half_extent=10.0, metres_per_unit=1.0, seen_by_a=truth)
+    union = 8.0 + 0.5 + 2.0  # truth 8, tongue 0.5, strip in the right half 2 (4 x 0.5)
+    assert parts["iou"] == pytest.approx((8.0 - 0.8) / union)
+    assert parts["through doors"] == pytest.approx(0.5 / union)
+    assert parts["unseen floor of the room"] == pytest.approx(2.0 / union)
+    assert parts["missed, A sees it"] == pytest.approx(0.8 / union)
+    assert sum(parts[k] for k in d.PARTS) == pytest.approx(1.0 - parts["iou"])
+    # without the door the tongue is floor beyond a solid wall; a small top-down view turns missed floor into reach
+    no_door = d.lost_parts(pred, truth, room, cams, {"doors": [], "windows": [], "openings": []}, 10.0, 1.0, truth)
+    assert no_door["beyond walls"] == pytest.approx(0.5 / union) and no_door["through doors"] == 0.0
+    small = d.lost_parts(pred, truth, room, cams, items, half_extent=1.5, metres_per_unit=1.0, seen_by_a=truth)
+    assert small["outside the top-down view"] == pytest.approx(0.8 / union)  # the missed strip lies past y = 1.5
+    assert small["missed, A sees it"] == 0.0
+    assert sum(small[k] for k in d.PARTS) == pytest.approx(1.0 - small["iou"])
