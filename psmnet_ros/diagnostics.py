@@ -57,7 +57,7 @@ class NodeStats:
         self.lifecycle_refused = 0  # invalid change_state requests answered with an error
         self.skipped_inactive = 0  # inputs that arrived while the node was not active
         self.discarded_inactive = 0  # estimates finished after a deactivate/cleanup, not published
-        self.partner_missing_warnings = 0
+        self.partner_missing_episodes = 0
 
     def input(self, name: str) -> None:
         with self._lock:
@@ -125,7 +125,7 @@ class NodeStats:
                 ("lifecycle_refused", str(self.lifecycle_refused)),
                 ("skipped_inactive", str(self.skipped_inactive)),
                 ("discarded_inactive", str(self.discarded_inactive)),
-                ("partner_missing_warnings", str(self.partner_missing_warnings)),
+                ("partner_missing_episodes", str(self.partner_missing_episodes)),
             ]
         for k, v in (extra or {}).items():
             kv.append((k, str(v)))

@@ -168,6 +168,7 @@ class PsmnetNode(LifecycleNode):
         self._active = False
         self._activated_at = 0.0  # time.monotonic() of the last activation
         self._last_arrival: Dict[str, float] = {}  # input name -> time.monotonic() of its last message
+        self._was_missing = False  # a partner was missing at the last check (counts episodes, not checks)
         self._pub_lock = threading.Lock()  # publishing vs. destroying the publishers (a transition mid-pair)
         self.message_lost_supported: Optional[bool] = None  # None until the first subscription is made
         self.configure_error: Optional[str] = None
@@ -514,13 +515,15 @@ class PsmnetNode(LifecycleNode):
 
     def _check_partners(self) -> None:
         missing = self.missing_partners()
+        was_missing, self._was_missing = self._was_missing, bool(missing)
         if not missing:
             return
+        if not was_missing:
+            self._stats.count("partner_missing_episodes")
         timeout = float(self._p("partner_timeout_s"))
         now = time.monotonic()
         arriving = [n for n in INPUTS if n not in missing and now - self._last_arrival.get(n, -1e18) <= timeout]
         lost = {n: self._stats.lost[n] for n in missing if self._stats.lost[n]}
-        self._stats.count("partner_missing_warnings")
         self._warn("partner_missing", f"{', '.join(arriving)} arriving but nothing from {', '.join(missing)} for more "
                                       f"than partner_timeout_s = {timeout:g} s: no pair can be matched. "
                                       + (f"Messages were lost in transport ({lost}): " + LOSS_ADVICE if lost else

@@ -10,11 +10,27 @@ the last output received; overhead = end-to-end - the estimator's own time (meas
 estimate call). Reports medians and 90th percentiles over the pairs (the first two are warm-up).
 --checkpoint none (default when no shipped model exists) uses an instant estimator, which isolates
 conversion, synchronisation, hand-off and transport.
+
+Two processes, as a robot runs it (the node in one, a camera-side client in another):
+
+    python scripts/bench_node.py serve --transport raw --reliability best_effort --domain 42
+    python scripts/bench_node.py client --width 2048 --transport raw --reliability best_effort --pairs 5 --domain 42
+    python scripts/bench_node.py matrix [--pairs 5] [--widths 1024 2048]
+
+``serve`` runs psmnet_node with the instant estimator; ``client`` publishes pairs of width x width/2 panoramas
+(rgb8, or JPEG with --transport compressed) at --rate pairs per second with the given reliability, then prints
+one JSON line: pairs answered, latencies, and the node's last /diagnostics figures (received, lost, ...).
+``matrix`` runs both for every width, reliability, transport and Fast DDS profile (the default one, and
+config/fastdds_large_images.xml loaded in both processes with FASTRTPS_DEFAULT_PROFILES_FILE) and prints
+a Markdown table.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import signal
+import subprocess
 import sys
 import threading
 import time
@@ -28,6 +44,7 @@ import rclpy  # noqa: E402
 from geometry_msgs.msg import PolygonStamped, PoseStamped, PoseWithCovarianceStamped  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import CompressedImage, Image  # noqa: E402
 from visualization_msgs.msg import Marker  # noqa: E402
@@ -161,7 +178,252 @@ def run(transport: str, estimator, pairs: int, panos, domain: int) -> dict:
     return {"n": len(e2e), "e2e": stats(e2e), "estimator": stats(est), "overhead": stats(overhead)}
 
 
+ROOT = Path(__file__).resolve().parents[1]
+PROFILE = ROOT / "config" / "fastdds_large_images.xml"
+
+
+def _rss_mb(pid: int) -> float:
+    """Resident memory of process ``pid`` in MB (Linux), NaN when it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def serve(args) -> int:
+    """psmnet_node with the instant estimator, until SIGTERM/SIGINT or --seconds."""
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=args.domain)
+    estimator = Instant() if args.estimator_ms <= 0 else Sleepy(args.estimator_ms / 1000.0)
+    node = PsmnetNode(context=ctx, estimator_factory=lambda *a: estimator, parameter_overrides=[
+        Parameter("image_transport", value=args.transport), Parameter("qos_reliability", value=args.reliability),
+        Parameter("diagnostics_period", value=0.5), Parameter("warn_throttle", value=2.0)])
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    end = time.monotonic() + args.seconds
+    print("ready", flush=True)
+    try:
+        while not stop.is_set() and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.1)
+    except KeyboardInterrupt:
+        pass
+    node._release_all()
+    node.destroy_node()
+    rclpy.shutdown(context=ctx)
+    return 0
+
+
+class Sleepy(Instant):
+    """The instant answer after a fixed time: a model of known speed for the soak."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+
+    def estimate(self, *args):
+        time.sleep(self.seconds)
+        return super().estimate(*args)
+
+
+def _client_panoramas(width: int, count: int = 4):
+    """Smooth random panoramas with some texture (JPEG sizes like a camera's, not like noise)."""
+    import cv2
+
+    rng = np.random.default_rng(width)
+    out = []
+    for _ in range(count):
+        small = rng.integers(0, 256, (16, 32, 3), dtype=np.uint8)
+        img = cv2.resize(small, (width, width // 2), interpolation=cv2.INTER_CUBIC)
+        img = np.clip(img.astype(np.int16) + rng.integers(-6, 7, img.shape), 0, 255).astype(np.uint8)
+        out.append(img)
+    return out
+
+
+def client(args) -> dict:
+    """Publish --pairs pairs at --rate, collect answers and the node's diagnostics; returns the summary."""
+    import cv2
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=args.domain)
+    peer = rclpy.create_node("camera_client", context=ctx)
+    rel = ReliabilityPolicy.RELIABLE if args.reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    qos_in = QoSProfile(depth=5, reliability=rel)
+    compressed = args.transport == "compressed"
+    suffix = "/compressed" if compressed else ""
+    img_type = CompressedImage if compressed else Image
+    pub_a = peer.create_publisher(img_type, "anchor/image" + suffix, qos_in)
+    pub_b = peer.create_publisher(img_type, "secondary/image" + suffix, qos_in)
+    pub_p = peer.create_publisher(PoseStamped, "pose_guess", qos_in)
+    sent_at, answered, diag = {}, {}, {}
+    lock = threading.Lock()
+
+    def on_layout(msg):
+        with lock:
+            answered[stamp_to_ns(msg.header.stamp)] = time.perf_counter()
+
+    def on_diag(msg):
+        for status in msg.status:
+            if status.name.startswith("psmnet:"):
+                with lock:
+                    diag.clear()
+                    diag.update({kv.key: kv.value for kv in status.values})
+
+    peer.create_subscription(PolygonStamped, "psmnet/layout", on_layout, QOS)
+    peer.create_subscription(DiagnosticArray, "/diagnostics", on_diag, QoSProfile(depth=10))
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(peer)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not (all(p.get_subscription_count() for p in (pub_a, pub_b, pub_p))
+                                               and peer.count_publishers("psmnet/layout") > 0):
+        time.sleep(0.05)
+    time.sleep(0.5)
+    panos = _client_panoramas(args.width)
+    encoded = [cv2.imencode(".jpg", p[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])[1].reshape(-1) for p in panos]
+    samples = []  # (seconds since start, node RSS MB, latency ms of the newest answer)
+    t_start = time.perf_counter()
+    last_sample = -1e9
+    for i in range(args.pairs):
+        target = t_start + i / args.rate
+        while time.perf_counter() < target:
+            time.sleep(0.001)
+        stamp = time.time_ns()
+        msgs = []
+        for k, frame in ((i % len(panos), "pano_a"), ((i + 1) % len(panos), "pano_b")):
+            if compressed:
+                m = CompressedImage(format="jpeg", data=encoded[k].tobytes())
+            else:
+                m = Image(**rgb_to_image_fields(panos[k], "rgb8"))
+            m.header = make_header(TYPES, stamp, frame)
+            msgs.append(m)
+        with lock:
+            sent_at[stamp] = time.perf_counter()
+        pub_a.publish(msgs[0])
+        pub_b.publish(msgs[1])
+        pub_p.publish(make_pose_stamped(TYPES, stamp, "pano_a", (1.0, 0.5, 0.1)))
+        if args.node_pid and time.perf_counter() - last_sample >= args.sample_s:
+            last_sample = time.perf_counter()
+            with lock:
+                lat = [(answered[s] - sent_at[s]) * 1e3 for s in answered if s in sent_at]
+                recent = sorted(answered)[-5:]
+                lat_recent = [(answered[s] - sent_at[s]) * 1e3 for s in recent]
+            samples.append((last_sample - t_start, _rss_mb(args.node_pid),
+                            float(np.median(lat_recent)) if lat_recent else float("nan"), len(lat)))
+    end = time.monotonic() + args.wait
+    while time.monotonic() < end:
+        with lock:
+            if len(answered) >= len(sent_at):
+                break
+        time.sleep(0.05)
+    time.sleep(0.7)  # one more /diagnostics period (0.5 s) after the last answer
+    with lock:
+        lat = [(answered[s] - sent_at[s]) * 1e3 for s in answered if s in sent_at]
+        result = {"width": args.width, "transport": args.transport, "reliability": args.reliability,
+                  "profile": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", ""), "sent": len(sent_at),
+                  "answered": len([s for s in answered if s in sent_at]),
+                  "latency_ms_median": float(np.median(lat)) if lat else None,
+                  "latency_ms_p95": float(np.percentile(lat, 95)) if lat else None,
+                  "diagnostics": dict(diag), "samples": samples}
+    executor.shutdown(timeout_sec=2)
+    peer.destroy_node()
+    rclpy.shutdown(context=ctx)
+    return result
+
+
+def run_two_processes(width: int, transport: str, reliability: str, pairs: int, profile: bool, domain: int,
+                      rate: float = 2.0, wait: float = 10.0, extra_client: tuple = (), estimator_ms: float = 0.0,
+                      timeout: float = 600.0) -> dict:
+    """Start ``serve`` and ``client`` as two processes (both with or both without the profile); the summary."""
+    env = dict(os.environ)
+    env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+    if profile:
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(PROFILE)
+    script = str(Path(__file__).resolve())
+    common = ["--transport", transport, "--reliability", reliability, "--domain", str(domain)]
+    node = subprocess.Popen([sys.executable, script, "serve", *common, "--estimator-ms", str(estimator_ms)],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = None
+    try:  # the client starts at once: it waits for the node's subscriptions itself
+        proc = subprocess.run([sys.executable, script, "client", *common, "--width", str(width), "--pairs", str(pairs),
+                               "--rate", str(rate), "--wait", str(wait), "--node-pid", str(node.pid),
+                               *extra_client], env=env, capture_output=True, text=True, timeout=timeout)
+    finally:
+        node.send_signal(signal.SIGTERM)
+        try:
+            _, node_err = node.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            node.kill()
+            _, node_err = node.communicate()
+    if proc is None or proc.returncode != 0:
+        raise RuntimeError(f"client failed: {proc.stderr[-2000:] if proc else ''}\nnode: {node_err[-2000:]}")
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    result["node_warnings"] = [line for line in node_err.splitlines() if "WARN" in line][-20:]
+    return result
+
+
+def matrix(args) -> int:
+    rows = []
+    print("| size | transport | QoS (both sides) | Fast DDS profile | pairs answered | received anchor / secondary | "
+          "lost (reported) | latency median ms |")
+    print("|---|---|---|---|---|---|---|---|")
+    for width in args.widths:
+        for transport in ("raw", "compressed"):
+            for reliability in ("best_effort", "reliable"):
+                for profile in (False, True):
+                    r = run_two_processes(width, transport, reliability, args.pairs, profile,
+                                          domain=120 + (os.getpid() + len(rows)) % 60, rate=args.rate)
+                    d = r["diagnostics"]
+                    lat = r["latency_ms_median"]
+                    row = (f"| {width}x{width // 2} | {transport} | {reliability} | "
+                           f"{'fastdds_large_images.xml' if profile else 'default'} | {r['answered']} of {r['sent']} | "
+                           f"{d.get('received/anchor', '?')} / {d.get('received/secondary', '?')} | "
+                           f"{d.get('lost_total', '?')} | {'-' if lat is None else f'{lat:.0f}'} |")
+                    rows.append(row)
+                    print(row, flush=True)
+    return 0
+
+
+def _sub_main(argv) -> int:
+    p = argparse.ArgumentParser(description="two-process runs of psmnet_node")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    for name in ("serve", "client"):
+        q = sub.add_parser(name)
+        q.add_argument("--transport", choices=("raw", "compressed"), default="raw")
+        q.add_argument("--reliability", choices=("best_effort", "reliable"), default="best_effort")
+        q.add_argument("--domain", type=int, default=42)
+        if name == "serve":
+            q.add_argument("--seconds", type=float, default=3600.0)
+            q.add_argument("--estimator-ms", type=float, default=0.0, help="0 = instant")
+        else:
+            q.add_argument("--width", type=int, default=2048)
+            q.add_argument("--pairs", type=int, default=5)
+            q.add_argument("--rate", type=float, default=2.0, help="pairs per second")
+            q.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the last answers")
+            q.add_argument("--node-pid", type=int, default=0, help="sample this process's RSS while publishing")
+            q.add_argument("--sample-s", type=float, default=5.0)
+    m = sub.add_parser("matrix")
+    m.add_argument("--pairs", type=int, default=5)
+    m.add_argument("--rate", type=float, default=2.0)
+    m.add_argument("--widths", type=int, nargs="+", default=[1024, 2048])
+    args = p.parse_args(argv)
+    if args.cmd == "serve":
+        return serve(args)
+    if args.cmd == "client":
+        print(json.dumps(client(args)))
+        return 0
+    return matrix(args)
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in ("serve", "client", "matrix"):
+        return _sub_main(argv)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--pairs", type=int, default=30, help="timed pairs per transport (>= 20)")
     p.add_argument("--transport", choices=("raw", "compressed", "both"), default="both")

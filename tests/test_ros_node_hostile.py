@@ -402,6 +402,6 @@ def test_a_missing_partner_stream_is_warned_about(rig_of):
     text = [t for k, t in rig.node.recent_warnings if k == "partner_missing"][-1]
     assert "nothing from secondary" in text and "anchor" in text, text
     assert dict(rig.node.diagnostic_values())["waiting_for"] == "secondary"
-    assert rig.node.stats.partner_missing_warnings >= 1
+    assert rig.node.stats.partner_missing_episodes >= 1
     assert rig.node.message_lost_supported is not None
     _good(rig, stamps)
