@@ -56,10 +56,10 @@ THIN_M = 0.25  # metres: the truth's parts narrower than twice this are its thin
 SHADOW_REACH = 60.0  # camera heights: how far a door's shadow (the region seen through it) is drawn
 DEFAULT_HALF_EXTENT = math.tan(math.radians(80.0))  # the shipped models' 160-degree top-down view
 
-# What the pictures show (psmnet-eval --pictures 50 for the 50 worst pairs, each --zind-half with --pictures
-# for every pair, and this script's top-down tiles): the visual cause of most of a pair's lost IoU with the
-# true pose, by the pair's short id (short_id). A pair not listed scores at least 80 % with the true pose
-# ("fine"). The pose's own part is measured, not looked at.
+# What the pictures show (the full psmnet-eval pictures of 41 pairs, the 31 worst among them, and this
+# script's top-down tiles of all 83): the visual cause of most of a pair's lost IoU with the true pose, by
+# the pair's short id (short_id); where two causes looked about equal, the one with the larger measured part.
+# A pair not listed scores at least 80 % with the true pose ("fine"). The pose's own part is measured.
 CAUSES = {
     "doorways": "floor called through open doors into the next room (hallway, bedrooms)",
     "merge": "one camera's floor dropped: the layout keeps what one view sees and loses the other's "
@@ -72,17 +72,17 @@ CAUSES = {
     "boundary": "boundary a little off all round, no single cause",
     "fine": "at least 80 % with the true pose",
 }
-_LABELS = """doorways: r10 p17 / r10 p22, r6 p12 / r10 p22, r10 p17 / r17 p7, r6 p12 / r10 p17, r6 p11 / r10 p22, r6 p11 / r10 p17,
+_LABELS = """doorways: r10 p17 / r10 p22, r6 p12 / r10 p22, r10 p17 / r17 p7, r6 p12 / r10 p17, r6 p11 / r10 p22,
  r6 p12 / r10 p16, r10 p22 / r17 p7, r10 p16 / r10 p22, r6 p10 / r10 p17, r19 p27 / r19 p28, r10 p17 / r12 p3, r9 p6 / r10 p22,
  r9 p6 / r10 p17, r9 p5 / r10 p17, r9 p4 / r10 p17, r9 p5 / r10 p22, r9 p4 / r10 p22
 merge: r10 p22 / r17 p8, r10 p17 / r17 p8, r6 p11 / r17 p8, r6 p10 / r17 p8, r10 p16 / r17 p8, r10 p22 / r12 p3, r6 p10 / r10 p22,
- r9 p2 / r10 p17, r6 p12 / r17 p8, r9 p2 / r10 p22, r10 p16 / r12 p3
+ r9 p2 / r10 p17, r6 p12 / r17 p8, r9 p2 / r10 p22, r10 p16 / r12 p3, r6 p11 / r10 p17
 wedges: r10 p16 / r10 p17, r9 p4 / r17 p8, r9 p6 / r17 p8, r9 p2 / r9 p4, r9 p4 / r9 p5, r9 p4 / r12 p3, r9 p4 / r17 p7
 windows: r7 p18 / r7 p19, r1 p14 / r1 p15, r6 p10 / r6 p11, r12 p3 / r17 p7, r9 p2 / r9 p5, r9 p5 / r12 p3
 mirror: r11 p24 / r11 p25
-sun: r9 p2 / r17 p8, r12 p3 / r17 p8, r9 p2 / r9 p6, r9 p2 / r12 p3, r17 p7 / r17 p8
-cabinets: r6 p11 / r6 p12, r6 p10 / r6 p12
-boundary: r9 p6 / r10 p16, r6 p10 / r10 p16, r6 p12 / r9 p6, r9 p5 / r10 p16, r9 p2 / r10 p16, r9 p2 / r17 p7, r6 p11 / r10 p16,
+sun: r9 p2 / r17 p8, r12 p3 / r17 p8, r9 p2 / r9 p6, r9 p2 / r12 p3, r17 p7 / r17 p8, r9 p2 / r10 p16
+cabinets: r6 p11 / r6 p12
+boundary: r9 p6 / r10 p16, r6 p10 / r10 p16, r6 p12 / r9 p6, r9 p5 / r10 p16, r6 p10 / r6 p12, r9 p2 / r17 p7, r6 p11 / r10 p16,
  r9 p6 / r17 p7, r6 p12 / r17 p7, r6 p10 / r17 p7, r6 p10 / r9 p4, r9 p5 / r17 p8, r6 p10 / r9 p2, r6 p10 / r12 p3, r9 p6 / r12 p3,
  r10 p16 / r17 p7"""
 LOOKED_TOUR = "zind_sample_000"  # the tour LOOKED describes
@@ -224,7 +224,7 @@ def summary_markdown(rows: Sequence[Mapping[str, object]]) -> str:
     lines.append(f"| all | {100 * lost_t / n:.2f} (100 %) | {100 * lost_n / n:.2f} (100 %) | {n} |")
     looked = [r for r in rows if r["cause"]]
     if looked:
-        lines += ["", f"By the cause the pictures show ({len(looked)} of {n} pairs looked at; lost IoU summed over the "
+        lines += ["", f"By the cause the pictures show ({len(looked)} of {n} pairs with a cause; lost IoU summed over the "
                   "pairs of each cause, as points of the tour's mean and as a share of all the lost IoU):", "",
                   "| cause (looked at) | pairs | lost IoU, true pose: points (share) | lost IoU, noisy pose: points (share) |",
                   "|---|---|---|---|"]
