@@ -37,9 +37,11 @@ class RateMeter:
 class NodeStats:
     """Thread-safe statistics shared by the subscription callbacks and the worker thread."""
 
-    def __init__(self, window_s: float = 10.0, latency_samples: int = 200) -> None:
+    def __init__(self, window_s: float = 10.0, latency_samples: int = 200, inputs: Tuple[str, ...] = ()) -> None:
         self._lock = threading.Lock()
-        self.input_rates: Dict[str, RateMeter] = {}
+        # the named inputs are listed from the start, so "received 0" and "lost 0" are visible too
+        self.input_rates: Dict[str, RateMeter] = {name: RateMeter(window_s) for name in inputs}
+        self._inputs = tuple(inputs)
         self.output_rate = RateMeter(window_s)
         self.pair_rate = RateMeter(window_s)
         self._window = window_s
@@ -104,7 +106,7 @@ class NodeStats:
                 kv.append((f"input_rate_hz/{name}", f"{self.input_rates[name].rate():.3f}"))
                 kv.append((f"received/{name}", str(self.received[name])))
             kv.append(("lost_total", str(sum(self.lost.values()))))
-            kv += [(f"lost/{k}", str(v)) for k, v in sorted(self.lost.items())]
+            kv += [(f"lost/{k}", str(self.lost[k])) for k in sorted(set(self.lost) | set(self._inputs))]
             kv += [
                 ("pair_rate_hz", f"{self.pair_rate.rate():.3f}"),
                 ("output_rate_hz", f"{self.output_rate.rate():.3f}"),

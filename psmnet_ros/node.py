@@ -152,7 +152,7 @@ class PsmnetNode(LifecycleNode):
         super().__init__(node_name, **kwargs)
         self._estimator_factory = estimator_factory or default_estimator_factory
         self._types = rclpy_types()
-        self._stats = NodeStats()
+        self._stats = NodeStats(inputs=INPUTS)
         self._warn_lock = threading.Lock()
         self._last_warn: Dict[str, float] = {}
         self.recent_warnings: Deque[Tuple[str, str]] = deque(maxlen=200)  # (kind, text), newest last

@@ -166,3 +166,46 @@ def test_output_messages_serialise_with_rosbags():
     assert len(marker.points) == 5 and marker.points[0] == marker.points[-1] and marker.type == 4
     assert marker.color.a > 0 and marker.pose.orientation.w == 1.0 and marker.scale.x > 0
     assert make_layout_marker(TYPES, 0, "a", np.zeros((0, 2)), 1.0).action == 2  # DELETE when empty
+
+
+def test_pose_guesses_beyond_the_range_are_refused():
+    def pose(x, y):
+        return SimpleNamespace(position=SimpleNamespace(x=x, y=y, z=0.0),
+                               orientation=SimpleNamespace(x=0.0, y=0.0, z=0.0, w=1.0))
+
+    assert pose_msg_to_xyyaw(pose(1e30, 0.0)).xyyaw[0] == 1e30  # no range given: no check here
+    for x, y in ((1e30, 0.0), (1e300, 1e300), (71.0, 71.0)):
+        with pytest.raises(PoseConversionError, match="max_pose_translation_m") as err:
+            pose_msg_to_xyyaw(pose(x, y), max_translation_m=100.0)
+        assert err.value.kind == "pose_out_of_range"
+    np.testing.assert_allclose(pose_msg_to_xyyaw(pose(60.0, -79.0), max_translation_m=100.0).xyyaw, [60, -79, 0])
+
+
+def test_image_limits_of_prepare_pair():
+    import cv2
+
+    from psmnet_ros.pair_processing import BadInput, prepare_pair
+
+    def header(frame):
+        return SimpleNamespace(frame_id=frame, stamp=SimpleNamespace(sec=1, nanosec=0))
+
+    def raw(rgb, frame):
+        return _img(header=header(frame), **rgb_to_image_fields(rgb, "rgb8"))
+
+    guess = SimpleNamespace(header=header("a"), pose=SimpleNamespace(
+        position=SimpleNamespace(x=1.0, y=0.0, z=0.0), orientation=SimpleNamespace(x=0.0, y=0.0, z=0.0, w=1.0)))
+    small = _rgb(h=8, w=16)
+    assert prepare_pair(raw(small, "a"), raw(small, "b"), guess).anchor_rgb.shape == (8, 16, 3)
+    with pytest.raises(BadInput, match="at least 64 rows") as err:
+        prepare_pair(raw(small, "a"), raw(small, "b"), guess, min_image_rows=64)
+    assert err.value.kind == "too_small"
+    with pytest.raises(BadInput, match="above the limit of 100") as err:
+        prepare_pair(raw(small, "a"), raw(small, "b"), guess, max_image_pixels=100)
+    assert err.value.kind == "too_large"
+    png = SimpleNamespace(header=header("a"), format="png", data=cv2.imencode(".png", small)[1].tobytes())
+    with pytest.raises(BadInput, match="above the limit of 100") as err:
+        prepare_pair(png, png, guess, max_image_pixels=100)
+    assert err.value.kind == "too_large"
+    with pytest.raises(BadInput, match="max_pose_translation_m = 0.5") as err:
+        prepare_pair(raw(small, "a"), raw(small, "b"), guess, max_translation_m=0.5)
+    assert err.value.kind == "pose_out_of_range"
