@@ -31,10 +31,11 @@ from typing import List, Optional, Sequence
 
 import cv2
 import numpy as np
-from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.geometry import Polygon, box
 from shapely.geometry.polygon import orient
 from shapely.validation import make_valid
 
+from .geometry.polygons import largest_polygon, signed_area  # noqa: F401 - signed_area: part of this interface
 from .geometry.topdown import TopDownGrid
 
 METHODS = ("mostly_manhattan", "douglas_peucker")
@@ -64,15 +65,6 @@ def _empty(reason: str, n_components: int = 0) -> PolygonResult:
 
 
 # ----------------------------------------------------------------------------- small polygon helpers
-
-
-def signed_area(poly: np.ndarray) -> float:
-    """Shoelace area of a ring (N, 2); positive when counter-clockwise (x right, y up)."""
-    p = np.asarray(poly, dtype=np.float64).reshape(-1, 2)
-    if len(p) < 3:
-        return 0.0
-    x, y = p[:, 0], p[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
 
 
 def clean_ring(poly: np.ndarray, tol: float = 1e-9, colinear_deg: float = 1.0) -> np.ndarray:
@@ -111,24 +103,6 @@ def clean_ring(poly: np.ndarray, tol: float = 1e-9, colinear_deg: float = 1.0) -
     return p
 
 
-def _largest_polygon(geom) -> Optional[Polygon]:
-    if geom is None or geom.is_empty:
-        return None
-    if isinstance(geom, Polygon):
-        return geom
-    polys: List[Polygon] = []
-    if isinstance(geom, MultiPolygon):
-        polys = list(geom.geoms)
-    elif hasattr(geom, "geoms"):
-        for g in geom.geoms:
-            if isinstance(g, Polygon):
-                polys.append(g)
-            elif isinstance(g, MultiPolygon):
-                polys.extend(g.geoms)
-    polys = [g for g in polys if g.area > 0]
-    return max(polys, key=lambda g: g.area) if polys else None
-
-
 def finalize_ring(poly: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """A simple CCW ring without repeated vertices: cleaned, made valid (largest part), oriented."""
     p = clean_ring(poly, tol)
@@ -136,7 +110,7 @@ def finalize_ring(poly: np.ndarray, tol: float = 1e-9) -> np.ndarray:
         return np.zeros((0, 2), np.float64)
     shape = Polygon(p)
     if not shape.is_valid:
-        shape = _largest_polygon(make_valid(shape))
+        shape = largest_polygon(make_valid(shape))
         if shape is None:
             return np.zeros((0, 2), np.float64)
         p = clean_ring(np.asarray(shape.exterior.coords), tol)
@@ -153,7 +127,7 @@ def offset_ring(poly: np.ndarray, distance: float) -> np.ndarray:
     """Push every edge of a ring outwards by ``distance`` (mitred corners), via shapely."""
     if distance == 0 or len(poly) < 3:
         return np.asarray(poly, dtype=np.float64)
-    grown = _largest_polygon(Polygon(poly).buffer(distance, join_style="mitre", mitre_limit=10.0))
+    grown = largest_polygon(Polygon(poly).buffer(distance, join_style="mitre", mitre_limit=10.0))
     if grown is None:
         return np.asarray(poly, dtype=np.float64)
     return np.asarray(orient(grown, 1.0).exterior.coords)[:-1]
@@ -628,7 +602,7 @@ def mask_to_polygon(
         # the view's edge bounds what the mask can say: corners snapped or offset past it are cut back
         e = grid.half_extent
         if np.abs(poly).max() > e * (1.0 + 1e-9):
-            clipped = _largest_polygon(Polygon(poly).intersection(box(-e, -e, e, e)))
+            clipped = largest_polygon(Polygon(poly).intersection(box(-e, -e, e, e)))
             poly = finalize_ring(np.asarray(clipped.exterior.coords)[:-1], tol=1e-6 * px) if clipped is not None else poly[:0]
     if len(poly) < 3:
         return _empty("floor contour degenerates to a polygon without area", n_comp)

@@ -18,11 +18,12 @@ import cv2
 import numpy as np
 import shapely
 import torch
-from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry import Polygon
 
 from ..geometry import equirect
 from ..geometry.topdown import TopDownGrid
-from ..postprocess import signed_area  # noqa: F401 - also part of this module's interface
+# the polygon helpers live in geometry.polygons; these names stay importable from here
+from ..geometry.polygons import as_polygon_array, ccw, polygon_union, signed_area  # noqa: F401
 
 # metadata keys kept out of default tensor stacking (lists in the collated batch)
 META_KEYS = (
@@ -77,52 +78,6 @@ class PairRecord:
             pose_guess=None if self.pose_guess is None else np.array(self.pose_guess, dtype=np.float64),
             extra=dict(self.extra),
         )
-
-
-def as_polygon_array(points: Any, what: str = "polygon") -> np.ndarray:
-    """(N, 2) float64 array, the closing vertex dropped when repeated; raises ValueError on bad shapes."""
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.size == 0:
-        return np.zeros((0, 2))
-    if arr.ndim != 2 or arr.shape[1] != 2:
-        raise ValueError(f"{what}: expected a list of [x, y] vertices, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{what}: vertices must be finite")
-    if len(arr) > 1 and np.allclose(arr[0], arr[-1]):
-        arr = arr[:-1]
-    return arr
-
-
-def ccw(poly: np.ndarray) -> np.ndarray:
-    """The polygon with counter-clockwise vertex order (sources differ: ZInD visible layouts are CW)."""
-    poly = as_polygon_array(poly)
-    if len(poly) >= 3 and signed_area(poly) < 0:
-        return poly[::-1].copy()
-    return poly
-
-
-def _largest_polygon(geom) -> Optional[Polygon]:
-    if geom.is_empty:
-        return None
-    if isinstance(geom, Polygon):
-        return geom
-    polys = [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
-    for g in getattr(geom, "geoms", []):
-        if isinstance(g, MultiPolygon):
-            polys.extend(g.geoms)
-    return max(polys, key=lambda p: p.area) if polys else None
-
-
-def polygon_union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Union of two polygons as one CCW polygon (the largest part when they do not touch; holes dropped)."""
-    pa, pb = Polygon(a).buffer(0), Polygon(b).buffer(0)
-    poly = _largest_polygon(pa.union(pb))
-    if poly is not None:
-        # unions of (near-)identical outlines carry repeated and collinear vertices
-        poly = _largest_polygon(poly.simplify(1e-6, preserve_topology=True))
-    if poly is None:
-        return np.zeros((0, 2))
-    return ccw(np.asarray(poly.exterior.coords)[:-1])
 
 
 def equirect_floor_mask(polygon: np.ndarray, height: int, camera_height: float = 1.0) -> np.ndarray:
