@@ -25,7 +25,9 @@ count):
 3. A pair belongs to the half holding both its panoramas, else to ``across``.
 
 On the sample tour this gives 21 ``select`` pairs, 20 ``report`` pairs and 42 ``across`` pairs
-(:data:`SAMPLE_TOUR_ROOMS` lists the partial rooms; a test checks that the rule still gives them).
+(:data:`SAMPLE_TOUR_ROOMS` lists the partial rooms; a test checks that the rule still gives them). The
+halves of one home are not alike: ``select`` is open-plan living and dining room only, ``report`` holds the
+kitchen, the hallway and every small room, so a change chosen on ``select`` is tested on other kinds of room.
 """
 from __future__ import annotations
 
