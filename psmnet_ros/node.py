@@ -43,10 +43,11 @@ EstimatorFactory = Callable[[Optional[str], str, Dict[str, Any]], Any]
 
 INPUTS = ("anchor", "secondary", "pose_guess")
 # what to do about lost input messages, named in the warning
-LOSS_ADVICE = ("large messages over best-effort QoS are the usual cause (Fast DDS's default shared-memory "
-               "segment does not hold camera-size raw images); load config/fastdds_large_images.xml with "
-               "FASTRTPS_DEFAULT_PROFILES_FILE in this node's and the camera driver's processes, or use "
-               "image_transport:=compressed (docs/ros.md, 'Large images')")
+LOSS_ADVICE = ("large messages over best-effort QoS are the usual cause (Fast DDS's default 512 KB shared-memory "
+               "segment holds neither a camera-size raw image nor two large JPEGs at once); load "
+               "config/fastdds_large_images.xml with FASTRTPS_DEFAULT_PROFILES_FILE in this node's and the camera "
+               "driver's processes, or send smaller compressed images (image_transport:=compressed), or use "
+               "reliable QoS on both sides (docs/ros.md, 'Large images')")
 _DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?|mps)$")
 
 
@@ -441,13 +442,21 @@ class PsmnetNode(LifecycleNode):
             self._ignored_logged = True
             self.get_logger().info("pose_guess: ignoring " + "; ".join(pair.ignored) + " (planar model; logged once)")
         worker = self._worker
-        if worker is not None and worker.submit(_Job(pair, completed_at)):
+        try:
+            replaced = worker is not None and worker.submit(_Job(pair, completed_at))
+        except RuntimeError:  # the worker stopped (cleanup from another thread) after it was read above
+            worker = None
+            replaced = False
+        if worker is None:
+            self._stats.count("discarded_inactive")
+        elif replaced:
             self._warn("dropped", "estimator busy: an older pending pair was dropped (latest-only)")
 
     def _process(self, job: _Job) -> None:
         """Worker thread: run the estimator and publish the three outputs."""
         estimator = self._estimator
-        if estimator is None:
+        if estimator is None:  # cleaned up meanwhile
+            self._stats.count("discarded_inactive")
             return
         camera_height = float(self._p("camera_height"))
         t0 = time.perf_counter()
@@ -531,14 +540,14 @@ class PsmnetNode(LifecycleNode):
 
     def publish_diagnostics(self) -> None:
         self._check_partners()
-        pub = self._pubs.get("diagnostics")
-        if pub is None:
-            return
         level, message = level_of(self._stats, self._estimator is not None)
         msg = make_diagnostic_array(self._types, self.get_clock().now().nanoseconds,
                                     f"{self.get_name()}: psmnet", self._device, level, message,
                                     self.diagnostic_values())
-        pub.publish(msg)
+        with self._pub_lock:  # not on a publisher that a cleanup in another thread is destroying
+            pub = self._pubs.get("diagnostics")
+            if pub is not None:
+                pub.publish(msg)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -327,6 +327,7 @@ def client(args) -> dict:
         result = {"width": args.width, "transport": args.transport, "reliability": args.reliability,
                   "profile": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", ""), "sent": len(sent_at),
                   "answered": len([s for s in answered if s in sent_at]),
+                  "image_bytes": int(np.mean([e.size for e in encoded]) if compressed else panos[0].nbytes),
                   "latency_ms_median": float(np.median(lat)) if lat else None,
                   "latency_ms_p95": float(np.percentile(lat, 95)) if lat else None,
                   "diagnostics": dict(diag), "samples": samples}
@@ -369,8 +370,8 @@ def run_two_processes(width: int, transport: str, reliability: str, pairs: int, 
 
 def matrix(args) -> int:
     rows = []
-    print("| size | transport | QoS (both sides) | Fast DDS profile | pairs answered | received anchor / secondary | "
-          "lost (reported) | latency median ms |")
+    print("| size | transport (bytes an image) | QoS (both sides) | Fast DDS profile | pairs answered | "
+          "received anchor / secondary | lost (reported) | latency median ms |")
     print("|---|---|---|---|---|---|---|---|")
     for width in args.widths:
         for transport in ("raw", "compressed"):
@@ -380,7 +381,8 @@ def matrix(args) -> int:
                                           domain=120 + (os.getpid() + len(rows)) % 60, rate=args.rate)
                     d = r["diagnostics"]
                     lat = r["latency_ms_median"]
-                    row = (f"| {width}x{width // 2} | {transport} | {reliability} | "
+                    size = r.get("image_bytes", 0)
+                    row = (f"| {width}x{width // 2} | {transport} ({size / 1e6:.2f} MB) | {reliability} | "
                            f"{'fastdds_large_images.xml' if profile else 'default'} | {r['answered']} of {r['sent']} | "
                            f"{d.get('received/anchor', '?')} / {d.get('received/secondary', '?')} | "
                            f"{d.get('lost_total', '?')} | {'-' if lat is None else f'{lat:.0f}'} |")
