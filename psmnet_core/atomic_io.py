@@ -17,7 +17,15 @@ _umask_lock = threading.Lock()
 
 
 def current_umask() -> int:
-    """The process umask (reading it means setting it: done under a lock and restored at once)."""
+    """The process umask: from /proc on Linux; elsewhere by setting it and restoring it at once (under a
+    lock), which another thread creating a file at that instant could see."""
+    try:
+        with open("/proc/self/status", "rb") as f:
+            for line in f:
+                if line.startswith(b"Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
     with _umask_lock:
         mask = os.umask(0o022)
         os.umask(mask)

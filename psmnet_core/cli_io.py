@@ -11,7 +11,7 @@ import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Iterable, List, Optional, Tuple, Union
 
 PathLike = Union[str, os.PathLike]
 
@@ -168,14 +168,3 @@ def loads_line(text: str) -> Any:
 def dumps_strict(obj: Any) -> str:
     """One line of strict JSON (ASCII, no NaN or Infinity): ValueError when ``obj`` holds a non-finite number."""
     return json.dumps(obj, allow_nan=False, ensure_ascii=True)
-
-
-def iter_ids(lines: Sequence[bytes]) -> Iterator[Any]:
-    """The ``id`` of each line, or None where the line has none or cannot be read."""
-    for raw in lines:
-        try:
-            rec = loads_line(decode_line(raw))
-        except ValueError:
-            yield None
-            continue
-        yield rec.get("id") if isinstance(rec, dict) else None

@@ -100,7 +100,8 @@ def _decode_capturing_warnings(buf: np.ndarray) -> Tuple[Union[np.ndarray, None]
         saved = os.dup(2)
         try:
             os.dup2(cap.fileno(), 2)
-            bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            # the header's size is the stored one: EXIF rotation would swap it (and panoramas are never rotated)
+            bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         finally:
             os.dup2(saved, 2)
             os.close(saved)
@@ -116,19 +117,21 @@ def decode_image(data: Union[bytes, bytearray, memoryview, np.ndarray], max_pixe
     if buf.size == 0:
         raise ImageDecodeError("corrupt_compressed", f"{what} has no data")
     try:
-        fmt, w, h = image_header(buf[:65536].tobytes())
+        # the whole buffer: metadata segments (EXIF, XMP, ICC) can put a JPEG's frame header past 64 KiB
+        fmt, w, h = image_header(buf.tobytes())
     except ImageDecodeError as exc:
         raise ImageDecodeError(exc.kind, f"{what} ({buf.size} bytes) could not be decoded: {exc}") from None
     check_image_size(w, h, max_pixels, what)
     bgr, printed = _decode_capturing_warnings(buf)
     if bgr is None:
         raise ImageDecodeError("corrupt_compressed", f"{what} ({fmt}, {buf.size} bytes) could not be decoded")
-    low = printed.lower()
-    if any(word in low for word in _DAMAGE_WORDS):
-        reason = printed.decode("utf-8", "replace").strip().splitlines()[0]
+    damage = [line for line in printed.splitlines() if any(word in line.lower() for word in _DAMAGE_WORDS)]
+    other = b"".join(line + b"\n" for line in printed.splitlines() if line not in damage)
+    if other:  # what another thread printed meanwhile: pass it on
+        os.write(2, other)
+    if damage:
+        reason = damage[0].decode("utf-8", "replace").strip()
         raise ImageDecodeError("damaged", f"{what} ({fmt}, {buf.size} bytes) is damaged: {reason}")
-    if printed:  # unrelated output of another thread: pass it on
-        os.write(2, printed)
     if bgr.shape[:2] != (h, w):
         raise ImageDecodeError(
             "corrupt_compressed", f"{what} decoded to {bgr.shape[1]}x{bgr.shape[0]}, its header says {w}x{h}"

@@ -80,12 +80,18 @@ def parse_line(text: str, base: Path) -> Tuple[Any, Dict[str, Any]]:
 
 
 def line_id(raw: bytes) -> Any:
-    """The ``id`` of an input line as its output line will carry it (None when the line has none)."""
+    """The ``id`` of an input line as its output line will carry it (None when the line has none, or an id
+    that strict JSON cannot hold, such as NaN)."""
     try:
         rec = loads_line(decode_line(raw))
     except ValueError:
         return None
-    return rec.get("id") if isinstance(rec, dict) else None
+    pid = rec.get("id") if isinstance(rec, dict) else None
+    try:
+        dumps_strict(pid)
+    except (ValueError, RecursionError):
+        return None
+    return pid
 
 
 def error_line(pid: Any, reason: str) -> str:
@@ -125,15 +131,13 @@ class OrderedOutput:
 
 
 def resume_point(out: Path, lines: Sequence[bytes]) -> int:
-    """How many input lines ``out`` already answers. A last line cut by a hard kill is removed; an output
-    that does not answer this input line by line is refused (OutputPathError)."""
+    """How many input lines ``out`` already answers. Every complete line is checked first; only then is a
+    last line cut by a hard kill removed (and only when it is the start of a result line). An output that
+    does not answer this input line by line is refused (OutputPathError) and left as it is."""
     data = out.read_bytes()
-    if data and not data.endswith(b"\n"):
-        cut = data.rfind(b"\n") + 1
-        with open(out, "r+b") as f:
-            f.truncate(cut)
-        data = data[:cut]
-    done = split_jsonl(data)
+    cut = data.rfind(b"\n") + 1
+    tail = data[cut:]
+    done = split_jsonl(data[:cut])
     if len(done) > len(lines):
         raise OutputPathError(f"--out {out} has {len(done)} lines but the input has {len(lines)}; it answers another "
                               "input and cannot be resumed")
@@ -146,6 +150,12 @@ def resume_point(out: Path, lines: Sequence[bytes]) -> int:
             got = rec.get("id") if isinstance(rec, dict) else rec
             raise OutputPathError(f"--out {out} line {k + 1} has id {_short(got)} but input line {k + 1} has id "
                                   f"{_short(line_id(lines[k]))}; it answers another input and cannot be resumed")
+    if tail:
+        if not tail.startswith(b'{"id": ') or len(done) >= len(lines):
+            raise OutputPathError(f"--out {out} ends in {len(tail)} bytes that are not the start of a result line; "
+                                  "cannot resume")
+        with open(out, "r+b") as f:  # the line a hard kill cut short: answered again below
+            f.truncate(cut)
     return len(done)
 
 
@@ -198,13 +208,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return fatal(f"input file not found: {args.pairs}")
     # every check on the output before the model loads and before any work
     try:
-        refuse_inputs([("--out", args.out)], [args.pairs])
+        refuse_inputs([("--out", args.out)], [args.pairs] + ([args.checkpoint] if args.checkpoint else []))
         check_writable_file("--out", args.out)
         if args.out.exists() and not args.resume:
             raise OutputPathError(f"--out {args.out} already exists; pass --resume to continue that run, "
                                   "or choose a new path (results are never overwritten)")
         lines = split_jsonl(args.pairs.read_bytes())
-        done = resume_point(args.out, lines) if args.resume and args.out.exists() else 0
+        done = 0
+        if args.resume and args.out.exists():
+            with open(args.out, "ab"):  # an existing output must be appendable, found before the model loads
+                pass
+            done = resume_point(args.out, lines)
     except (OutputPathError, OSError) as exc:
         return fatal(str(exc))
     try:

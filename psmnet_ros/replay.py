@@ -148,15 +148,37 @@ def _stamp_ns_checked(stamp: Any) -> int:
     return stamp_to_ns(stamp)
 
 
+STAGING_MARKER = ".psmnet-replay-staging"  # in each staging folder: the PID of the replay writing it
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
 def remove_stale_staging(output_bag: Path) -> List[Path]:
-    """Remove the hidden partial bags that killed runs (SIGKILL, power loss) left beside ``output_bag``."""
+    """Remove the hidden partial bags that killed runs (SIGKILL, power loss) left beside ``output_bag``:
+    only folders replay made (they hold its marker) whose process is gone."""
     removed = []
-    parent = output_bag.parent if str(output_bag.parent) else Path(".")
+    parent = output_bag.parent
     if not parent.is_dir():
         return removed
-    for cand in parent.glob(f".{output_bag.name}.*"):
-        # only what replay_bag makes: a folder holding nothing but a partial bag of that name
-        if cand.is_dir() and {c.name for c in cand.iterdir()} <= {output_bag.name}:
+    prefix = f".{output_bag.name}."
+    for name in os.listdir(parent):  # no glob: the bag's name may hold glob characters
+        cand = parent / name
+        marker = cand / STAGING_MARKER
+        if not name.startswith(prefix) or not cand.is_dir() or not marker.is_file():
+            continue
+        try:
+            pid = int(marker.read_text().strip())
+        except (OSError, ValueError):
+            continue
+        if not _pid_alive(pid) and {c.name for c in cand.iterdir()} <= {STAGING_MARKER, output_bag.name}:
             shutil.rmtree(cand, ignore_errors=True)
             removed.append(cand)
     return removed
@@ -253,6 +275,7 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
         # write into a fresh folder beside the output, renamed into place once complete
         output_bag.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(dir=output_bag.parent, prefix=f".{output_bag.name}."))
+        (staging / STAGING_MARKER).write_text(str(os.getpid()))
         partial = staging / output_bag.name
         with Writer(partial, version=9, storage_plugin=storage) as writer:
             out_conns = {}

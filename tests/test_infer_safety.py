@@ -315,3 +315,43 @@ def test_output_file_mode_follows_the_umask(work):
 
 def test_lines_are_split_on_newline_only():
     assert split_jsonl(b"a\xe2\x80\xa8b\nc\x1cd\r\n\ne\n") == [b"a\xe2\x80\xa8b", b"c\x1cd", b"", b"e"]
+
+
+@pytest.mark.parametrize("target", ["tiny.pt", "b.jpg", "notes.json"])
+def test_resume_onto_a_file_that_is_no_result_leaves_it_untouched(work, monkeypatch, capsys, target):
+    (work / "notes.json").write_bytes(b'{"my": "notes"}')  # no final newline
+    path = work / target
+    before = path.read_bytes()
+    (work / "pairs.jsonl").write_text(_line("p") + "\n")
+    argv = [str(work / "pairs.jsonl"), "--out", str(path), "--resume", "--checkpoint", str(work / "tiny.pt")]
+    _no_model(monkeypatch)
+    assert main(argv) == 2
+    assert path.read_bytes() == before, capsys.readouterr().err
+
+
+def test_resume_repairs_a_line_cut_by_a_hard_kill_and_handles_nan_ids(work):
+    lines = [_line("a"), _line("x").replace('"id": "x"', '"id": NaN'), _line("b"), _line("c")]
+    rc, out = _run(work, lines)
+    assert rc == 0
+    full = out.read_text().splitlines()
+    assert _strict(full[1])["id"] is None  # NaN cannot be written back
+    cut = "\n".join(full[:2]) + "\n" + full[2][:25]  # a kill in the middle of line 3
+    out.write_text(cut)
+    assert main([str(work / "pairs.jsonl"), "--out", str(out), "--resume", "--checkpoint", str(work / "tiny.pt"),
+                 "--no-progress"]) == 0
+    assert _strip_timing(out.read_text().splitlines()) == _strip_timing(full)
+    # resuming a finished run answers nothing and changes nothing
+    before = out.read_bytes()
+    assert main([str(work / "pairs.jsonl"), "--out", str(out), "--resume", "--checkpoint", str(work / "tiny.pt"),
+                 "--no-progress"]) == 0
+    assert out.read_bytes() == before
+
+
+def test_jpeg_with_large_metadata_before_its_frame_header_is_read(work):
+    from psmnet_core.image_decode import decode_image
+
+    jpg = (work / "b.jpg").read_bytes()
+    app = b"".join(b"\xff\xe1" + (65000).to_bytes(2, "big") + bytes(64998) for _ in range(2))  # 130 KB of APP1
+    big = jpg[:2] + app + jpg[2:]
+    assert big.index(b"\xff\xc0") > 65536
+    np.testing.assert_array_equal(decode_image(big), decode_image(jpg))

@@ -222,11 +222,18 @@ def test_sigterm_leaves_no_partial_bag_and_a_stale_one_is_removed(tmp_path, bag)
     assert "interrupted" in proc.stderr.read()
     assert not list(tmp_path.glob(".out*")) and not (tmp_path / "out").exists()
     # a run killed hard leaves its staging folder; the next run (replay_bag) removes it, and only it
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
     stale = tmp_path / ".out.abcd1234"
     (stale / "out").mkdir(parents=True)
     (stale / "out" / "x.mcap").write_bytes(b"partial")
-    keep = tmp_path / ".out.notours"
-    keep.mkdir()
-    (keep / "other").write_text("not a partial bag")
+    (stale / replay.STAGING_MARKER).write_text(dead)
+    live = tmp_path / ".out.live5678"
+    (live / "out").mkdir(parents=True)
+    (live / replay.STAGING_MARKER).write_text(str(os.getpid()))  # a replay still writing
+    kept = [tmp_path / ".out.backup" / "out", tmp_path / ".out.empty", tmp_path / ".out.notours"]
+    for k in kept:
+        k.mkdir(parents=True)
+    (tmp_path / ".out.notours" / "other").write_text("not a partial bag")
     assert replay.remove_stale_staging(tmp_path / "out") == [stale]
-    assert keep.exists() and not stale.exists()
+    assert not stale.exists() and live.exists() and all(k.exists() for k in kept)
