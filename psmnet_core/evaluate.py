@@ -59,14 +59,14 @@ from torch.utils.data import DataLoader, Subset
 from . import metrics
 from .curves import line_chart
 from .atomic_io import atomic_write_text
-from .cli_io import OutputPathError, check_writable_dir, float_in, int_in, refuse_inputs
+from .cli_io import OutputPathError, check_writable_dir, int_in, refuse_inputs
 from .viz import write_png
 from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
 from .datasets.augment import fixed_pose_noise, sample_pose_noise, units_per_metre_at
 from .datasets.common import batch_to_device, polygon_union
 from .datasets.zind_split import PARTS, part_indices
 from .geometry import pose2d
-from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, make_pose_refiner
+from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, run_stages
 from .two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
 from .geometry.topdown import TopDownGrid
 from .postprocess import mask_to_polygon, polygon_to_mostly_manhattan
@@ -138,8 +138,7 @@ class PSMNetPredictor:
     @torch.no_grad()
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
         b = batch_to_device(batch, self.device)
-        refiner = make_pose_refiner(self.pose_refinement, b["pose_guess"])
-        out = self.model(b["anchor"], b["secondary"], b["pose_guess"], pose_refiner=refiner)
+        out, _ = run_stages(self.model, b["anchor"], b["secondary"], b["pose_guess"], self.pose_refinement)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
         if self.two_way:

@@ -37,15 +37,34 @@ POSE_REFINEMENTS = ("none", "sp2", "sp2+align")
 DEFAULT_POSE_REFINEMENT = "sp2+align"  # docs/pose_align.md: measured better than "sp2" with the current model
 
 
-def make_pose_refiner(pose_refinement: str, pose_guess: torch.Tensor, align_config: Optional[Any] = None):
-    """The ``pose_refiner`` PSMNet.forward takes for a refinement mode (None for "sp2")."""
+def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose_guess: torch.Tensor,
+               pose_refinement: str, align_config: Optional[Any] = None) -> Tuple[dict, list]:
+    """The network as the estimator and the evaluation run it: pose stage -> refinement -> layout stage.
+
+    ``pose_refinement``: "none" (the layout through the guess, taken as exact), "sp2" (through SP2's pose)
+    or "sp2+align" (SP2's pose registered by the floor boundaries of both views where that is reliable,
+    psmnet_core.pose_align). Returns the output dict (``pose`` is the pose the layout used) and, for
+    "sp2+align", the (AlignResult, milliseconds) of each pair."""
     if pose_refinement not in POSE_REFINEMENTS:
         raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
-    if pose_refinement == "sp2+align":
-        return BoundaryPoseRefiner(align_config)
+    stage = model.pose_stage(anchor, secondary, pose_guess)
+    align: list = []
     if pose_refinement == "none":
-        return lambda pose, *_: pose_guess.to(pose.dtype)
-    return None
+        pose = pose_guess.to(stage.pose.dtype)
+    elif pose_refinement == "sp2":
+        pose = stage.pose
+    else:
+        refiner = BoundaryPoseRefiner(align_config)
+        pose = refiner(stage.pose.detach(), stage.equi_logits_anchor, stage.equi_logits_secondary)
+        align = refiner.results
+    out = {
+        "equi_logits_anchor": stage.equi_logits_anchor,
+        "equi_logits_secondary": stage.equi_logits_secondary,
+        "topdown_logits": model.layout_stage(stage, secondary, pose),
+        "pose": pose,
+        "pose_log_scale": stage.pose_log_scale,
+    }
+    return out, align
 
 
 def resolve_device(device: Union[str, torch.device]) -> torch.device:
@@ -251,10 +270,9 @@ class PSMNetEstimator:
         a = torch.stack([p.anchor for p in pairs]).to(self.device)
         b = torch.stack([p.secondary for p in pairs]).to(self.device)
         guess = torch.as_tensor(np.stack([p.pose_units for p in pairs]), dtype=torch.float32, device=self.device)
-        # the alignment runs between SP2 and the layout branch, so the layout uses the aligned pose
-        refiner = make_pose_refiner(self.pose_refinement, guess, self.align_config)
         with torch.inference_mode():
-            out = self.model(a, b, guess, pose_refiner=refiner)
+            # the alignment runs between SP2 and the layout branch, so the layout uses the aligned pose
+            out, align = run_stages(self.model, a, b, guess, self.pose_refinement, self.align_config)
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
@@ -262,7 +280,6 @@ class PSMNetEstimator:
             if self.two_way:
                 layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)
         self._sync()
-        align = refiner.results if isinstance(refiner, BoundaryPoseRefiner) else []
         model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs)
         results = []
         for k, p in enumerate(pairs):

@@ -409,7 +409,7 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
 
 
 class BoundaryPoseRefiner:
-    """Test-time pose refinement for ``PSMNet.forward(..., pose_refiner=...)``.
+    """Test-time pose refinement between PSMNet's pose stage and its layout stage (inference.run_stages).
 
     Called with SP2's pose and the equirectangular floor logits of both views, it registers
     each pair's floor boundaries from that pose and returns the aligned pose where the

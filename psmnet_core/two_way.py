@@ -15,7 +15,7 @@ pose that is already right and doubles the network time, so it is off by default
 """
 from __future__ import annotations
 
-from typing import Callable, Optional, Tuple
+from typing import Optional, Tuple
 
 import cv2
 import numpy as np
@@ -83,9 +83,9 @@ def reverse_pass_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: 
     """PSMNet run with B as the anchor through the inverse of ``pose`` (kept as given): (N, S, S) probabilities
     in B's grid."""
     inv = pose2d.invert(pose.detach().to(torch.float64)).to(anchor.dtype)
-    keep: Callable = lambda p, *_: inv.to(p.dtype)  # noqa: E731  (no refinement of a pose taken as right)
-    out = model(secondary, anchor, inv, pose_refiner=keep)
-    return torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
+    stage = model.pose_stage(secondary, anchor, inv)
+    logits = model.layout_stage(stage, anchor, inv)  # through the inverse as given: no refinement of it
+    return torch.sigmoid(logits.float())[:, 0].cpu().numpy()
 
 
 def two_way_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose: torch.Tensor,

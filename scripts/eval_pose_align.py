@@ -141,11 +141,11 @@ def _run_model(model, rgb_a, rgb_b, init_u):
     hgt = model.cfg.equi_height
     a = prepare_panorama(rgb_a, hgt)[None]
     b = prepare_panorama(rgb_b, hgt)[None]
-    with torch.inference_mode():
-        out = model(a, b, torch.tensor(init_u[None], dtype=torch.float32))
-    pa = torch.sigmoid(out["equi_logits_anchor"][0, 0]).numpy()
-    pb = torch.sigmoid(out["equi_logits_secondary"][0, 0]).numpy()
-    return pa, pb, out["pose"][0].double().numpy()
+    with torch.inference_mode():  # the registration needs only the pose stage's floor maps and SP2's pose
+        stage = model.pose_stage(a, b, torch.tensor(init_u[None], dtype=torch.float32))
+    pa = torch.sigmoid(stage.equi_logits_anchor[0, 0]).numpy()
+    pb = torch.sigmoid(stage.equi_logits_secondary[0, 0]).numpy()
+    return pa, pb, stage.pose[0].double().numpy()
 
 
 def run_synth_model(args, cfg: AlignConfig) -> None:

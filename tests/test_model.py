@@ -268,25 +268,22 @@ def test_linear_attention_stays_finite_in_half_precision():
     assert torch.allclose(out.float(), ref, rtol=2e-2, atol=2e-2)
 
 
-def test_pose_refiner_sets_the_pose_the_layout_branch_uses():
+def test_the_layout_stage_uses_the_pose_it_is_handed():
     torch.manual_seed(0)
     m = PSMNet(PSMNetConfig.tiny()).eval()
     a, b, p = _inputs(2, 64)
     fixed = torch.tensor([[0.9, 0.2, -0.4], [0.1, -0.6, 0.2]])
-    seen = {}
-
-    def refiner(pose, equi_a, equi_b):
-        seen["shapes"] = (tuple(pose.shape), tuple(equi_a.shape), tuple(equi_b.shape))
-        return fixed
-
     with torch.no_grad():
         plain = m(a, b, p)
-        refined = m(a, b, p, pose_refiner=refiner)
-    assert seen["shapes"] == ((2, 3), tuple(plain["equi_logits_anchor"].shape), tuple(plain["equi_logits_secondary"].shape))
-    assert torch.equal(refined["pose"], fixed)
-    # the secondary is re-rendered through the refiner's pose, so the layout changes with it
-    assert not torch.allclose(refined["topdown_logits"], plain["topdown_logits"])
-    assert torch.equal(refined["equi_logits_anchor"], plain["equi_logits_anchor"])
+        stage = m.pose_stage(a, b, p)
+        through_sp2 = m.layout_stage(stage, b, stage.pose)
+        through_fixed = m.layout_stage(stage, b, fixed)
+    # the two stages in a row are the forward
+    assert torch.equal(stage.pose, plain["pose"]) and torch.equal(stage.equi_logits_anchor, plain["equi_logits_anchor"])
+    assert torch.allclose(through_sp2, plain["topdown_logits"], atol=1e-6)
+    assert stage.equi_logits_secondary.shape == plain["equi_logits_secondary"].shape
+    # the secondary is re-rendered through the handed pose, so the layout changes with it
+    assert not torch.allclose(through_fixed, plain["topdown_logits"])
 
 
 def test_layout_pose_steers_only_the_layout_and_keeps_sp2_pose_for_the_loss():
@@ -296,10 +293,10 @@ def test_layout_pose_steers_only_the_layout_and_keeps_sp2_pose_for_the_loss():
     fixed = torch.tensor([[0.9, 0.2, -0.4], [0.1, -0.6, 0.2]])
     with torch.no_grad():
         plain = m(a, b, p)
-        via_refiner = m(a, b, p, pose_refiner=lambda *_: fixed)
+        via_stages = m.layout_stage(m.pose_stage(a, b, p), b, fixed)
         via_layout = m(a, b, p, layout_pose=fixed)
-    # the layout is the one the refiner's pose gives, the reported pose stays SP2's
-    assert torch.allclose(via_layout["topdown_logits"], via_refiner["topdown_logits"], atol=1e-6)
+    # the layout is the one the stages give through that pose, the reported pose stays SP2's
+    assert torch.allclose(via_layout["topdown_logits"], via_stages, atol=1e-6)
     assert torch.equal(via_layout["pose"], plain["pose"])
     assert not torch.allclose(via_layout["topdown_logits"], plain["topdown_logits"])
     with pytest.raises(ValueError, match="layout_pose"):

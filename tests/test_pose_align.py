@@ -1,6 +1,7 @@
 """Geometric pose refinement (psmnet_core.pose_align) and the estimator's "sp2+align" option."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -117,14 +118,14 @@ class _MaskModel(torch.nn.Module):
         self.logit_a = torch.from_numpy(np.where(mask_a, 8.0, -8.0).astype(np.float32))[None, None]
         self.logit_b = torch.from_numpy(np.where(mask_b, 8.0, -8.0).astype(np.float32))[None, None]
 
-    def forward(self, a, b, guess, pose_refiner=None):
-        out = dict(self.net(a, b, guess))
-        out["equi_logits_anchor"] = self.logit_a.expand(len(a), -1, -1, -1)
-        out["equi_logits_secondary"] = self.logit_b.expand(len(a), -1, -1, -1)
-        out["pose"] = guess  # an SP2 that changes nothing
-        if pose_refiner is not None:
-            out["pose"] = pose_refiner(guess, out["equi_logits_anchor"], out["equi_logits_secondary"])
-        return out
+    def pose_stage(self, a, b, guess):
+        return dataclasses.replace(self.net.pose_stage(a, b, guess),
+                                   equi_logits_anchor=self.logit_a.expand(len(a), -1, -1, -1),
+                                   equi_logits_secondary=self.logit_b.expand(len(a), -1, -1, -1),
+                                   pose=guess)  # an SP2 that changes nothing
+
+    def layout_stage(self, stage, b, pose):
+        return self.net.layout_stage(stage, b, pose)
 
 
 def test_estimator_sp2_align_end_to_end(tiny_ckpt):

@@ -1,6 +1,8 @@
 """Two-way fusion: B's top-down map reaches A's grid (and the wider canvas) through the pose; the reverse pass swaps the views."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -78,10 +80,13 @@ class _Recorder(torch.nn.Module):
         super().__init__()
         self.calls = []
 
-    def forward(self, anchor, secondary, guess, pose_refiner=None):
-        pose = pose_refiner(guess + 0.3, None, None) if pose_refiner is not None else guess + 0.3
-        self.calls.append((anchor, secondary, guess, pose))
-        return {"topdown_logits": torch.zeros(len(anchor), 1, 8, 8), "pose": pose}
+    def pose_stage(self, anchor, secondary, guess):
+        self.calls.append([anchor, secondary, guess])
+        return SimpleNamespace(pose=guess + 0.3)  # an SP2 that moves the pose
+
+    def layout_stage(self, stage, secondary, pose):
+        self.calls[-1].append(pose)
+        return torch.zeros(len(secondary), 1, 8, 8)
 
 
 def test_reverse_pass_swaps_the_views_and_keeps_the_inverse_pose():

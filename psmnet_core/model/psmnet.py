@@ -17,7 +17,8 @@ one panorama in, its own visible layout out.
 """
 from __future__ import annotations
 
-from typing import Callable, Dict, List, Optional
+from dataclasses import dataclass
+from typing import Dict, List, Optional
 
 import torch
 import torch.nn as nn
@@ -30,6 +31,23 @@ from .equi_branch import EquiDecoder
 from .pose_head import INITIAL_LOG_SCALE, PoseHead
 from .resnet import ResNet18Encoder
 from .topdown_branch import TopDownDecoder
+
+
+@dataclass
+class PoseStageOutput:
+    """What the pose stage hands the layout stage: SP2's pose, both views' floor logits, and the features
+    the layout branch reuses (so the layout stage never runs the panorama encoder again)."""
+
+    equi_logits_anchor: torch.Tensor  # (N, 1, H, W)
+    equi_logits_secondary: torch.Tensor  # (N, 1, H, W)
+    pose: torch.Tensor  # (N, 3) SP2's refined pose (the guess when SP2 is off), camera heights
+    pose_log_scale: torch.Tensor  # (N, 3) log Laplace scale of the pose
+    pose_guess: torch.Tensor  # (N, 3) the guess the secondary's top-down view was rendered through
+    equi_features: List[torch.Tensor]  # equirect decoder features, anchor then secondary along the batch (2N)
+    anchor_topdown: torch.Tensor  # (N, 3, S, S) E2P of the anchor
+    anchor_topdown_features: List[torch.Tensor]  # its encoder features
+    secondary_topdown_guess: torch.Tensor  # (N, 3, S, S) CP2 of the secondary through the guess (E2P without CP2)
+    secondary_topdown_guess_features: List[torch.Tensor]
 
 
 class PSMNet(nn.Module):
@@ -69,22 +87,44 @@ class PSMNet(nn.Module):
         """E2P when ``pose`` is None, else CP2 through ``pose``."""
         return e2p(feature, grid) if pose is None else cp2(feature, pose, grid)
 
-    def forward(
-        self, anchor: torch.Tensor, secondary: Optional[torch.Tensor] = None, pose_guess: Optional[torch.Tensor] = None,
-        pose_refiner: Optional[Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]] = None,
-        layout_pose: Optional[torch.Tensor] = None,
-    ) -> Dict[str, torch.Tensor]:
-        """``pose_refiner`` (inference only): called as ``pose_refiner(pose, equi_logits_anchor,
-        equi_logits_secondary)`` after SP2, it returns the pose the layout branch uses and the output
-        reports (e.g. :class:`psmnet_core.pose_align.BoundaryPoseRefiner`).
-        ``layout_pose`` (N, 3) (training, ``train.layout_pose``): the pose the layout branch uses in place
-        of the refined one, always detached; the output's ``pose`` stays SP2's, so the pose loss is unchanged."""
-        cfg = self.cfg
-        self._check("anchor", anchor)
-        if cfg.single_view:
+    def forward(self, anchor: torch.Tensor, secondary: Optional[torch.Tensor] = None,
+                pose_guess: Optional[torch.Tensor] = None, layout_pose: Optional[torch.Tensor] = None
+                ) -> Dict[str, torch.Tensor]:
+        """Pose stage, then layout stage through SP2's pose (training, and a plain forward).
+
+        ``layout_pose`` (N, 3) (training, ``train.layout_pose``): the pose the layout branch uses in place of
+        SP2's, always detached; the output's ``pose`` stays SP2's, so the pose loss is unchanged. At test
+        time the estimator runs the two stages itself with a refinement between them
+        (psmnet_core.inference.run_stages)."""
+        if self.cfg.single_view:
+            self._check("anchor", anchor)
             if secondary is not None or pose_guess is not None:
                 raise ValueError("a single-view model takes one panorama (anchor) only")
             return self._forward_single(anchor)
+        stage = self.pose_stage(anchor, secondary, pose_guess)
+        n = anchor.shape[0]
+        if layout_pose is not None:
+            if layout_pose.shape != (n, 3):
+                raise ValueError(f"layout_pose must have shape ({n}, 3), got {tuple(layout_pose.shape)}")
+            layout_pose = layout_pose.detach().to(anchor.dtype)
+        else:
+            layout_pose = stage.pose.detach() if self.cfg.detach_refined_pose else stage.pose
+        return {
+            "equi_logits_anchor": stage.equi_logits_anchor,
+            "equi_logits_secondary": stage.equi_logits_secondary,
+            "topdown_logits": self.layout_stage(stage, secondary, layout_pose),
+            "pose": stage.pose,
+            "pose_log_scale": stage.pose_log_scale,
+        }
+
+    def pose_stage(self, anchor: torch.Tensor, secondary: Optional[torch.Tensor],
+                   pose_guess: Optional[torch.Tensor]) -> PoseStageOutput:
+        """Both panoramas through the encoder and the equirect decoder, and SP2's pose from the top-down
+        views rendered through the guess."""
+        cfg = self.cfg
+        if cfg.single_view:
+            raise ValueError("a single-view model has no pose stage")
+        self._check("anchor", anchor)
         if secondary is None or pose_guess is None:
             raise ValueError("a two-view model needs anchor, secondary and pose_guess")
         self._check("secondary", secondary)
@@ -96,46 +136,37 @@ class PSMNet(nn.Module):
         pose_guess = pose_guess.to(anchor.dtype)
         full = self.grids[-1]
 
-        feats = self.encoder(torch.cat([anchor, secondary], 0))
-        equi_logits, multi = self.equi_decoder(feats, torch.cat([anchor, secondary], 0))
-
+        both = torch.cat([anchor, secondary], 0)
+        equi_logits, multi = self.equi_decoder(self.encoder(both), both)
         td_a = e2p(anchor, full)
         td_b_guess = self._warp(secondary, full, pose_guess if cfg.use_cp2 else None)
         td_feats = self.encoder(torch.cat([td_a, td_b_guess], 0))
         ta = [f[:n] for f in td_feats]
         tb = [f[n:] for f in td_feats]
-
         if self.pose_head is not None:
             delta, log_scale = self.pose_head(ta[cfg.sp2_layer], tb[cfg.sp2_layer])
             pose = pose2d.add_delta(pose_guess, delta)
         else:
             pose = pose_guess
             log_scale = self.log_scale[None].expand(n, 3)
-        if pose_refiner is not None:
-            pose = pose_refiner(pose.detach(), equi_logits[:n], equi_logits[n:])
-        if layout_pose is not None:
-            if layout_pose.shape != (n, 3):
-                raise ValueError(f"layout_pose must have shape ({n}, 3), got {tuple(layout_pose.shape)}")
-            layout_pose = layout_pose.detach().to(anchor.dtype)
-        else:
-            layout_pose = pose.detach() if cfg.detach_refined_pose else pose
+        return PoseStageOutput(equi_logits[:n], equi_logits[n:], pose, log_scale, pose_guess, multi, td_a, ta,
+                               td_b_guess, tb)
 
-        td_b = td_b_guess
+    def layout_stage(self, stage: PoseStageOutput, secondary: torch.Tensor, layout_pose: torch.Tensor) -> torch.Tensor:
+        """Top-down floor logits (N, 1, S, S): the secondary's image and features warped through
+        ``layout_pose`` (N, 3) and fused with the anchor's."""
+        cfg = self.cfg
+        n = secondary.shape[0]
+        full = self.grids[-1]
+        td_b, tb = stage.secondary_topdown_guess, stage.secondary_topdown_guess_features
         if cfg.use_cp2 and self.pose_head is not None:
-            # re-render the secondary view through the refined pose for the layout
+            # re-render the secondary view through the layout's pose
             td_b = cp2(secondary, layout_pose, full)
             tb = self.encoder(td_b)
         warp_pose = layout_pose if cfg.use_cp2 else None
-        proj_a = [e2p(m[:n], g) for m, g in zip(multi, self.grids)]
-        proj_b = [self._warp(m[n:], g, warp_pose) for m, g in zip(multi, self.grids)]
-        topdown_logits = self.topdown_decoder([ta, tb], [proj_a, proj_b], [td_a, td_b])
-        return {
-            "equi_logits_anchor": equi_logits[:n],
-            "equi_logits_secondary": equi_logits[n:],
-            "topdown_logits": topdown_logits,
-            "pose": pose,
-            "pose_log_scale": log_scale,
-        }
+        proj_a = [e2p(m[:n], g) for m, g in zip(stage.equi_features, self.grids)]
+        proj_b = [self._warp(m[n:], g, warp_pose) for m, g in zip(stage.equi_features, self.grids)]
+        return self.topdown_decoder([stage.anchor_topdown_features, tb], [proj_a, proj_b], [stage.anchor_topdown, td_b])
 
     def _forward_single(self, anchor: torch.Tensor) -> Dict[str, torch.Tensor]:
         full = self.grids[-1]
