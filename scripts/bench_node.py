@@ -27,6 +27,7 @@ a Markdown table.
 from __future__ import annotations
 
 import argparse
+import array
 import json
 import os
 import signal
@@ -286,6 +287,13 @@ def client(args) -> dict:
     time.sleep(0.5)
     panos = _client_panoramas(args.width)
     encoded = [cv2.imencode(".jpg", p[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])[1].reshape(-1) for p in panos]
+    # messages built once, as a driver's buffers are: rclpy copies a numpy array element by element
+    # (0.5 s for a 6 MB image), an array.array in one go
+    if compressed:
+        prebuilt = [CompressedImage(format="jpeg", data=array.array("B", e.tobytes())) for e in encoded]
+    else:
+        prebuilt = [Image(height=p.shape[0], width=p.shape[1], encoding="rgb8", step=3 * p.shape[1],
+                          data=array.array("B", p.tobytes())) for p in panos]
     samples = []  # (seconds since start, node RSS MB, latency ms of the newest answer)
     t_start = time.perf_counter()
     last_sample = -1e9
@@ -296,10 +304,7 @@ def client(args) -> dict:
         stamp = time.time_ns()
         msgs = []
         for k, frame in ((i % len(panos), "pano_a"), ((i + 1) % len(panos), "pano_b")):
-            if compressed:
-                m = CompressedImage(format="jpeg", data=encoded[k].tobytes())
-            else:
-                m = Image(**rgb_to_image_fields(panos[k], "rgb8"))
+            m = prebuilt[k]  # serialised at publish: reusing it with a new header is safe
             m.header = make_header(TYPES, stamp, frame)
             msgs.append(m)
         with lock:
