@@ -36,6 +36,7 @@ setup(
             "psmnet-demo = psmnet_ros.demo_replay:main",
             "psmnet-synth = psmnet_core.synth.cli:main",
             "psmnet-infer = psmnet_core.infer_cli:main",
+            "psmnet-export = psmnet_core.onnx_export:main",
             "psmnet-train = psmnet_core.train:main",
             "psmnet-eval = psmnet_core.evaluate:main",
             "psmnet-replay = psmnet_ros.replay:main",

@@ -24,7 +24,7 @@ from tqdm import tqdm
 from .cli_io import (OutputPathError, check_writable_file, decode_line, dumps_strict, float_in, int_in, loads_line,
                      refuse_inputs, split_jsonl)
 from .image_decode import DEFAULT_MAX_PIXELS, ImageDecodeError, read_image_file
-from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS
+from .inference import BACKENDS, DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS
 
 REQUIRED = ("id", "anchor_image", "secondary_image", "pose_guess", "camera_height")
 
@@ -180,6 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--two-way", action="store_true",
                     help="a second network pass with B as the anchor; the layout comes from a top-down view twice "
                          "as wide, so big rooms are not cut at its edge (twice the network time)")
+    ap.add_argument("--backend", choices=BACKENDS, default="torch",
+                    help="torch (eager PyTorch) or onnxruntime (the exported graphs; --num-threads sets ORT's threads)")
+    ap.add_argument("--onnx", type=Path, default=None,
+                    help="folder made by psmnet-export (default with --backend onnxruntime: the checkpoint exported "
+                         "once into ~/.cache/psmnet-ros/onnx)")
     ap.add_argument("--max-image-pixels", type=int_in(1), default=DEFAULT_MAX_PIXELS,
                     help=f"refuse images with more pixels, read from the file header before decoding "
                          f"(default {DEFAULT_MAX_PIXELS})")
@@ -208,7 +213,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return fatal(f"input file not found: {args.pairs}")
     # every check on the output before the model loads and before any work
     try:
-        refuse_inputs([("--out", args.out)], [args.pairs] + ([args.checkpoint] if args.checkpoint else []))
+        refuse_inputs([("--out", args.out)], [args.pairs] + [p for p in (args.checkpoint, args.onnx) if p])
         check_writable_file("--out", args.out)
         if args.out.exists() and not args.resume:
             raise OutputPathError(f"--out {args.out} already exists; pass --resume to continue that run, "
@@ -225,9 +230,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         est = PSMNetEstimator(
             args.checkpoint, device=args.device, manhattan_threshold_deg=args.manhattan_threshold_deg,
             mask_threshold=args.mask_threshold, polygon_method=args.method, num_threads=args.num_threads,
-            pose_refinement=args.pose_refinement, two_way=args.two_way,
+            pose_refinement=args.pose_refinement, two_way=args.two_way, backend=args.backend, onnx_dir=args.onnx,
         )
-    except (CheckpointError, FileNotFoundError, ValueError) as exc:
+    except (CheckpointError, FileNotFoundError, ValueError, RuntimeError) as exc:  # RuntimeError: ONNX files
         return fatal(str(exc))
 
     base = args.pairs.resolve().parent

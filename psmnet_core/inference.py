@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import torch
 
-from .checkpoint import Checkpoint, build_model_from_checkpoint, load_checkpoint
+from .checkpoint import Checkpoint, CheckpointError, build_model_from_checkpoint, load_checkpoint
 from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
 from .pose_align import BoundaryPoseRefiner
@@ -34,7 +34,27 @@ POLYGON_METHODS = ("mostly_manhattan", "douglas_peucker")
 # "sp2": the network's pose; "sp2+align": then register the two predicted floor boundaries
 # (psmnet_core.pose_align), starting from the network's pose, keeping it when the registration is unreliable
 POSE_REFINEMENTS = ("none", "sp2", "sp2+align")
+BACKENDS = ("torch", "onnxruntime")
 DEFAULT_POSE_REFINEMENT = "sp2+align"  # docs/pose_align.md: measured better than "sp2" with the current model
+
+
+def exported_onnx_dir(ckpt: Checkpoint) -> Path:
+    """The ONNX export of a checkpoint, made once into a cache folder keyed by the file's content
+    (``$PSMNET_ONNX_CACHE``, default ~/.cache/psmnet-ros/onnx)."""
+    import hashlib
+
+    from .onnx_export import export_onnx
+
+    digest = hashlib.sha256(Path(ckpt.path).read_bytes()).hexdigest()[:16]
+    root = Path(os.environ.get("PSMNET_ONNX_CACHE", Path.home() / ".cache" / "psmnet-ros" / "onnx"))
+    folder = root / digest
+    if not folder.is_dir():
+        try:
+            export_onnx(ckpt.path, folder)
+        except Exception:
+            if not folder.is_dir():  # another process may have exported it meanwhile
+                raise
+    return folder
 
 
 def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose_guess: torch.Tensor,
@@ -179,6 +199,9 @@ class PSMNetEstimator:
                   predicted floor boundaries, psmnet_core.pose_align; its covariance is reported when it is
                   reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
                   "none" keeps the given pose (for a pose known exactly; the covariance is the network's).
+    backend:      "torch" (eager PyTorch) or "onnxruntime" (the exported graphs, psmnet_core.onnx_export, on
+                  the CPU with ``num_threads`` intra-op threads); ``onnx_dir`` is the export's folder, by
+                  default the checkpoint exported once into a cache folder (exported_onnx_dir).
     max_pose_translation_m: pose guesses farther than this from the anchor are refused (a wrong unit or
                   a corrupt message, not a pair of one room).
     two_way:      also run the network with the secondary view as the anchor and take the layout from a
@@ -200,6 +223,8 @@ class PSMNetEstimator:
         align_config: Optional[Any] = None,
         two_way: bool = False,
         max_pose_translation_m: float = MAX_POSE_TRANSLATION_M,
+        backend: str = "torch",
+        onnx_dir: Union[str, os.PathLike, None] = None,
     ) -> None:
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
@@ -213,9 +238,14 @@ class PSMNetEstimator:
             raise ValueError(f"max_pose_translation_m must be a positive number of metres, got {max_pose_translation_m}")
         if num_threads is not None and int(num_threads) < 1:
             raise ValueError(f"num_threads must be >= 1, got {num_threads}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "onnxruntime" and model is not None:
+            raise ValueError("backend='onnxruntime' runs exported graphs; pass a checkpoint or onnx_dir, not a model")
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
         self.device = resolve_device(device)
+        self.backend = backend
         self.metadata: dict = {}
         if model is None:
             if checkpoint is None:
@@ -228,7 +258,18 @@ class PSMNetEstimator:
             ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
             self.metadata = dict(ckpt.metadata)
             self.checkpoint_path = ckpt.path
-            model = build_model_from_checkpoint(ckpt)
+            if backend == "onnxruntime":
+                from .model import PSMNetConfig
+                from .onnx_export import OnnxPSMNet
+
+                folder = onnx_dir if onnx_dir is not None else exported_onnx_dir(ckpt)
+                try:  # compared with its defaults filled in, as the export wrote it
+                    expect = PSMNetConfig.from_dict(ckpt.config).to_dict()
+                except (TypeError, ValueError) as exc:
+                    raise CheckpointError(f"checkpoint {ckpt.path}: its config does not build a model: {exc}") from exc
+                model = OnnxPSMNet(folder, expect_config=expect, num_threads=num_threads)
+            else:
+                model = build_model_from_checkpoint(ckpt)
         else:
             self.checkpoint_path = None
         self.model = model.to(self.device).eval()

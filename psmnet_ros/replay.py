@@ -415,6 +415,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-refinement", help="sp2, sp2+align or none (default: the estimator's default)")
     p.add_argument("--two-way", action="store_true",
                    help="a second network pass with B as the anchor; layouts may reach past A's top-down view")
+    p.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch",
+                   help="torch (eager PyTorch) or onnxruntime (the exported graphs, psmnet-export)")
+    p.add_argument("--onnx", type=Path, help="folder made by psmnet-export (default: the checkpoint exported once "
+                                             "into ~/.cache/psmnet-ros/onnx)")
     p.add_argument("--camera-height", type=float_in(0.0, 10.0, lo_open=True),
                    help="metres, in (0, 10] (default: from ground_truth.json, else 1.6)")
     p.add_argument("--slop", type=float_in(0.0, 60.0, lo_open=True), default=0.05,
@@ -441,6 +445,10 @@ def estimator_options(args: argparse.Namespace) -> Dict[str, Any]:
         out["pose_refinement"] = args.pose_refinement
     if getattr(args, "two_way", False):
         out["two_way"] = True
+    if getattr(args, "backend", "torch") != "torch":
+        out["backend"] = args.backend
+    if getattr(args, "onnx", None) is not None:
+        out["onnx_dir"] = args.onnx
     return out
 
 
@@ -454,7 +462,7 @@ def _raise_terminated(signum: int, frame: Any) -> None:
 
 def check_outputs(args: argparse.Namespace) -> None:
     """Every output checked before the model loads: none is or lies in an input, each can be written."""
-    inputs = [args.input_bag] + ([args.checkpoint] if args.checkpoint else [])
+    inputs = [args.input_bag] + [p for p in (args.checkpoint, getattr(args, "onnx", None)) if p]
     outputs = [("--out", args.out), ("--jsonl", args.jsonl), ("--pictures", args.pictures)]
     refuse_inputs(outputs, inputs)
     # the output bag folder appears whole at the end: nothing else may be written inside it
