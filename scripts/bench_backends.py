@@ -1,0 +1,138 @@
+"""Benchmark the estimator's two backends, eager PyTorch and ONNX Runtime, on this machine.
+
+    python scripts/bench_backends.py [--rounds 3] [--iters 5] [--sizes 128,256] [--out docs/img/...]
+
+Each configuration (backend x threads x batch x model size) runs in its own process, so its peak
+memory (max RSS) is its own; the configurations are interleaved round by round, so that a busy
+machine slows them alike. Per configuration the table gives the median over rounds of the per-pair
+time of each stage the estimator reports (resize, network, boundary registration, polygon) and end
+to end, for 512 x 1024 panoramas with a noisy pose guess, the default ``sp2+align``. Size 128 is the
+shipped model; other sizes are the same small model at that input height (randomly initialised:
+the timing does not depend on the weights) and a top-down view of the same size.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Dict, List
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+STAGES = ("preprocess_ms", "model_ms", "align", "postprocess_ms", "total_ms")
+
+
+def _checkpoint_for(size: int, folder: Path) -> str:
+    """The shipped checkpoint at 128, else the same configuration at another size (random weights)."""
+    from psmnet_core.checkpoint import load_checkpoint, save_checkpoint
+    from psmnet_core.inference import DEFAULT_CHECKPOINT
+    from psmnet_core.model import PSMNet, PSMNetConfig
+
+    ckpt = load_checkpoint(DEFAULT_CHECKPOINT)
+    cfg = PSMNetConfig.from_dict(ckpt.config)
+    if cfg.equi_height == size:
+        return str(DEFAULT_CHECKPOINT)
+    path = folder / f"psmnet_{size}.pt"
+    if not path.exists():
+        import torch
+
+        torch.manual_seed(0)
+        cfg = PSMNetConfig.from_dict({**cfg.to_dict(), "equi_height": size, "topdown_size": size})
+        save_checkpoint(path, cfg.to_dict(), PSMNet(cfg).state_dict(), {"steps": 0, "data": "benchmark only"})
+    return str(path)
+
+
+def worker(backend: str, threads: int, batch: int, checkpoint: str, onnx_dir: str, iters: int) -> Dict[str, Any]:
+    import torch
+
+    from psmnet_core.inference import PSMNetEstimator
+    from psmnet_core.synth import make_pair
+
+    torch.set_num_threads(threads)
+    est = PSMNetEstimator(checkpoint, num_threads=threads, backend=backend,
+                          onnx_dir=onnx_dir if backend == "onnxruntime" else None)
+    pairs = []
+    for k in range(batch):
+        p = make_pair(500 + k, width=1024)
+        guess = p.pose + np.array([0.3, -0.2, 0.25])
+        pairs.append((p.anchor_rgb, p.secondary_rgb, guess, p.camera_height))
+    for _ in range(3):  # warm-up: first-run allocations, oneDNN kernel choice, ORT graph optimisation
+        est.estimate_batch(pairs)
+    rows: List[Dict[str, float]] = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        res = est.estimate_batch(pairs)
+        wall = (time.perf_counter() - t0) * 1e3 / batch
+        row = {k: float(np.mean([r.timing_ms.get(k, 0.0) for r in res])) for k in STAGES}
+        row["wall_ms"] = wall
+        rows.append(row)
+    out = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--iters", type=int, default=5, help="timed runs per configuration and round")
+    ap.add_argument("--sizes", default="128,256", help="input heights of the model (128: the shipped model)")
+    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--batches", default="1,4")
+    ap.add_argument("--worker", nargs=6, metavar=("BACKEND", "THREADS", "BATCH", "CKPT", "ONNX", "ITERS"),
+                    help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        b, t, n, ck, ox, it = args.worker
+        print(json.dumps(worker(b, int(t), int(n), ck, ox, int(it))))
+        return 0
+
+    sys.path.insert(0, str(REPO))
+    from psmnet_core.onnx_export import export_onnx
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_backends."))
+    configs = []
+    for size in (int(s) for s in args.sizes.split(",")):
+        ck = _checkpoint_for(size, tmp)
+        ox = tmp / f"onnx_{size}"
+        export_onnx(ck, ox)
+        for threads in (int(t) for t in args.threads.split(",")):
+            for batch in (int(b) for b in args.batches.split(",")):
+                for backend in ("torch", "onnxruntime"):
+                    configs.append((size, threads, batch, backend, ck, str(ox)))
+    results: Dict[tuple, List[Dict[str, float]]] = {c[:4]: [] for c in configs}
+    for r in range(args.rounds):
+        for size, threads, batch, backend, ck, ox in configs:
+            env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+            proc = subprocess.run([sys.executable, __file__, "--worker", backend, str(threads), str(batch), ck, ox,
+                                   str(args.iters)], capture_output=True, text=True, env=env, cwd=REPO)
+            if proc.returncode:
+                print(proc.stderr[-2000:], file=sys.stderr)
+                return 1
+            results[(size, threads, batch, backend)].append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        print(f"round {r + 1}/{args.rounds} done", file=sys.stderr)
+
+    print("| input | threads | batch | backend | resize ms | network ms | registration ms | polygon ms | "
+          "end to end ms/pair | peak RSS MB | ORT speed-up end to end |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for (size, threads, batch, backend), rows in results.items():
+        med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+        speed = ""
+        if backend == "onnxruntime":
+            base = results[(size, threads, batch, "torch")]
+            ratios = [t["wall_ms"] / o["wall_ms"] for t, o in zip(base, rows)]  # same round, side by side
+            speed = f"{np.median(ratios):.2f}x"
+        print(f"| {size} x {2 * size} | {threads} | {batch} | {backend} | {med['preprocess_ms']:.1f} | "
+              f"{med['model_ms']:.1f} | {med['align']:.1f} | {med['postprocess_ms']:.1f} | {med['wall_ms']:.1f} | "
+              f"{med['peak_rss_mb']:.0f} | {speed} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
