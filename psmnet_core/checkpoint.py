@@ -125,9 +125,15 @@ def build_model_from_checkpoint(ckpt: Checkpoint | str | os.PathLike, map_locati
     if missing or unexpected or shapes:
         def show(items):
             return f"{items[:5]}{' ...' if len(items) > 5 else ''} ({len(items)})"
+        hint = ""
+        first = "encoder.conv1.weight"  # its input width says whether the weights were trained with edge channels
+        if first in own and first in ckpt.state_dict and own[first].shape != ckpt.state_dict[first].shape:
+            found = ckpt.state_dict[first].shape[1] if ckpt.state_dict[first].dim() == 4 else None
+            hint = (f"; the config says edge_channels={cfg.edge_channels} ({own[first].shape[1]} input channels), "
+                    f"the weights have {found} input channels: they belong to another model configuration")
         raise CheckpointError(
             f"checkpoint {where}: weights do not match its config: missing {show(missing)}, "
-            f"unexpected {show(unexpected)}, shape mismatch {show(shapes)}"
+            f"unexpected {show(unexpected)}, shape mismatch {show(shapes)}{hint}"
         )
     bad = [k for k, v in ckpt.state_dict.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if bad:

@@ -43,6 +43,7 @@ from .datasets.common import batch_to_device
 from .datasets.sampling import StepBatchSampler
 from .geometry import pose2d
 from .model import PSMNet, PSMNetConfig, psmnet_loss
+from .model.edges import widen_first_conv
 
 log = logging.getLogger("psmnet.train")
 
@@ -234,6 +235,24 @@ def nudged_true_pose(batch: Dict[str, Any], t: Mapping[str, Any]) -> torch.Tenso
     return pose2d.add_delta(true, noise.to(device))
 
 
+def warm_start_state(init_cfg: PSMNetConfig, cfg: PSMNetConfig, state: Mapping[str, torch.Tensor],
+                     target: Mapping[str, torch.Tensor], where: str = "train.init_from") -> Dict[str, torch.Tensor]:
+    """``train.init_from``: the weights of a checkpoint of config ``init_cfg``, fitted to a model of config ``cfg``.
+
+    The two configs must be equal except for the ``loss_*`` weights, or except that ``cfg`` adds the
+    edge channels: the first convolution then gets their input channels zero-initialised and everything
+    else is copied, so the new model starts out computing exactly what the checkpoint did."""
+    a, b = init_cfg.network_dict(), cfg.network_dict()
+    if a == b:
+        return dict(state)
+    if not a["edge_channels"] and b["edge_channels"] and {**a, "edge_channels": True} == b:
+        return widen_first_conv(dict(state), dict(target))
+    diff = sorted(k for k in b if a.get(k) != b[k])
+    raise ValueError(f"{where}: its model config differs from this config's model section in "
+                     + ", ".join(f"{k} (checkpoint {a.get(k)!r}, config {b[k]!r})" for k in diff)
+                     + "; only the loss_* weights may differ, or edge_channels be added")
+
+
 def _atomic_torch_save(obj: Any, path: Path) -> None:
     with atomic_open(path, "wb", fsync=True) as f:
         torch.save(obj, f)
@@ -373,10 +392,8 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
             log.info("--resume: no %s yet, starting from step 0", resume_path)
         if t["init_from"]:
             init = load_checkpoint(t["init_from"])
-            if PSMNetConfig.from_dict(init.config).network_dict() != mcfg.network_dict():
-                raise ValueError(f"train.init_from {t['init_from']}: its model config differs from this config's model section "
-                                 "(only the loss_* weights may differ)")
-            model.load_state_dict(init.state_dict)
+            model.load_state_dict(warm_start_state(PSMNetConfig.from_dict(init.config), mcfg, init.state_dict,
+                                                   model.state_dict(), f"train.init_from {t['init_from']}"))
             if dd.main:
                 log.info("initial weights from %s (%s)", t["init_from"], init.metadata.get("note", "no note"))
 

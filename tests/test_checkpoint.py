@@ -45,6 +45,19 @@ def test_round_trip_gives_identical_outputs(saved):
     assert os.listdir(path.parent) == ["m.pt"]
 
 
+def test_edge_channel_model_round_trips(tmp_path):
+    torch.manual_seed(0)
+    cfg = PSMNetConfig.tiny(edge_channels=True)
+    model = PSMNet(cfg).eval()
+    path = save_checkpoint(tmp_path / "e.pt", cfg.to_dict(), model.state_dict())
+    loaded = build_model_from_checkpoint(path)
+    assert loaded.cfg.edge_channels and loaded.encoder.conv1.in_channels == 6
+    x = (torch.rand(1, 3, 64, 128), torch.rand(1, 3, 64, 128), torch.tensor([[0.3, 0.1, -0.2]]))
+    with torch.no_grad():
+        a, b = model(*x), loaded(*x)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_missing_file(tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "nope.pt")

@@ -136,7 +136,7 @@ def test_cp2_path_gradient_matches_finite_differences_of_the_pose():
 @pytest.mark.parametrize(
     "switches",
     [dict(use_cp2=False), dict(use_sp2=False), dict(use_se=False), dict(use_cp2=False, use_sp2=False, use_se=False),
-     dict(sp2_layer=3), dict(detach_refined_pose=False)],
+     dict(sp2_layer=3), dict(detach_refined_pose=False), dict(edge_channels=True)],
 )
 def test_ablation_switches_run_forward_and_backward(switches):
     torch.manual_seed(0)
@@ -243,6 +243,8 @@ def test_encoder_has_torchvision_names_and_loads_a_local_state_dict(tmp_path):
         enc.load_resnet18_weights(path)
     with pytest.raises(ValueError, match="full-width"):
         ResNet18Encoder((32, 32, 64, 128, 256)).load_resnet18_weights(path)
+    with pytest.raises(ValueError, match="edge channels"):  # ImageNet weights have an RGB-only first conv
+        ResNet18Encoder(edge_channels=True).load_resnet18_weights(path)
     with pytest.raises(FileNotFoundError):
         enc.load_resnet18_weights(tmp_path / "none.pth")
 
@@ -250,6 +252,9 @@ def test_encoder_has_torchvision_names_and_loads_a_local_state_dict(tmp_path):
 def test_config_round_trip_and_validation():
     cfg = PSMNetConfig.tiny(use_se=False)
     assert PSMNetConfig.from_dict(cfg.to_dict()) == cfg
+    edges = PSMNetConfig.tiny(edge_channels=True)
+    assert PSMNetConfig.from_dict(edges.to_dict()) == edges and edges.encoder_channels.edge_channels
+    assert not cfg.encoder_channels.edge_channels and tuple(edges.encoder_channels) == tuple(cfg.encoder_channels)
     with pytest.raises(ValueError, match="unknown model config"):
         PSMNetConfig.from_dict({**cfg.to_dict(), "bogus": 1})
     with pytest.raises(ValueError, match="multiple of 32"):

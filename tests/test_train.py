@@ -196,6 +196,36 @@ def test_init_from_warm_starts_from_a_checkpoint_and_refuses_another_model(tmp_p
     assert all(torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point() and "running" not in k)
 
 
+def test_init_from_adds_edge_channels_with_zero_weights_and_the_same_outputs(tmp_path):
+    first = tmp_path / "rgb"
+    train.run(tiny_config(first, 2))
+    cfg = tiny_config(tmp_path / "edges", 1, init_from=str(first / "last.pt"))
+    cfg["model"] = dict(cfg["model"], edge_channels=True)
+    cfg["train"]["lr"] = 0.0  # no update: step 0's weights are the warm start itself
+    train.run(cfg)
+    rgb, wide = load_checkpoint(first / "last.pt"), load_checkpoint(tmp_path / "edges" / "last.pt")
+    w = wide.state_dict["encoder.conv1.weight"]
+    assert w.shape[1] == 6 and torch.equal(w[:, :3], rgb.state_dict["encoder.conv1.weight"]) and bool((w[:, 3:] == 0).all())
+    for k, v in rgb.state_dict.items():
+        if k != "encoder.conv1.weight" and v.is_floating_point() and "running" not in k:
+            assert torch.equal(v, wide.state_dict[k]), k
+    # the warm-started model computes what the checkpoint does (BN statistics taken from the checkpoint)
+    from psmnet_core.checkpoint import build_model_from_checkpoint
+
+    a_model = build_model_from_checkpoint(rgb)
+    b_model = build_model_from_checkpoint(wide)
+    b_model.load_state_dict({**b_model.state_dict(), **{k: v for k, v in rgb.state_dict.items() if "running" in k}})
+    torch.manual_seed(0)
+    x = (torch.rand(2, 3, 64, 128), torch.rand(2, 3, 64, 128), torch.tensor([[0.2, 0.1, 0.3]] * 2))
+    with torch.no_grad():
+        oa, ob = a_model(*x), b_model(*x)
+    assert all(torch.allclose(oa[k], ob[k], atol=1e-6, rtol=0) for k in oa)
+    # removing the channels again is not a warm start the trainer guesses at
+    back = tiny_config(tmp_path / "back", 1, init_from=str(tmp_path / "edges" / "last.pt"))
+    with pytest.raises(ValueError, match="edge_channels"):
+        train.run(back)
+
+
 def test_cosine_can_start_after_a_constant_stretch():
     t = {"lr": 1e-4, "lr_min": 1e-6, "warmup_steps": 0, "steps": 9000, "lr_schedule": "cosine", "lr_decay_start": 4000}
     assert train.lr_at(0, t) == train.lr_at(3999, t) == 1e-4

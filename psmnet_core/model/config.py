@@ -5,6 +5,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any, Dict, Tuple
 
 from ..geometry.topdown import TopDownGrid
+from .resnet import EncoderChannels
 
 # the encoder's stride at each of its outputs: conv1, layer1, layer2, layer3, layer4
 ENCODER_STRIDES = (2, 4, 8, 16, 32)
@@ -36,6 +37,7 @@ class PSMNetConfig:
     use_se: bool = True                         # False: SE blocks are identities
     single_view: bool = False                   # one panorama in, its own visible layout out
     detach_refined_pose: bool = True            # the layout branch warps through refined.detach()
+    edge_channels: bool = False                 # fixed edge-orientation map beside RGB at the encoder input (model/edges.py)
     loss_mu: float = 0.5                        # L_p = mu L1(rot) + (1 - mu) L1(trans)
     loss_lambda: float = 0.5                    # L = (1 - lambda) L_p + lambda L_l
     loss_nll_weight: float = 0.1                # weight of the Laplace NLL of the pose scale
@@ -70,6 +72,8 @@ class PSMNetConfig:
         for name in ("loss_mu", "loss_lambda"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not isinstance(self.edge_channels, bool):  # a YAML "yes"/"no" string or a 0/1 would hide a typo
+            raise ValueError(f"edge_channels must be true or false, got {self.edge_channels!r}")
         if not self.loss_secondary_only_weight > 0:
             raise ValueError(f"loss_secondary_only_weight must be positive, got {self.loss_secondary_only_weight}")
 
@@ -84,9 +88,10 @@ class PSMNetConfig:
 
     @property
     def encoder_channels(self) -> Tuple[int, int, int, int, int]:
-        """Channels of conv1, layer1, layer2, layer3, layer4."""
+        """Channels of conv1, layer1, layer2, layer3, layer4 (an EncoderChannels, which also carries
+        ``edge_channels`` to the encoder)."""
         base = (64, 64, 128, 256, 512)
-        return tuple(max(8, int(round(c * self.encoder_width))) for c in base)  # type: ignore[return-value]
+        return EncoderChannels((max(8, int(round(c * self.encoder_width))) for c in base), self.edge_channels)  # type: ignore[return-value]
 
     # ---- (de)serialisation ---------------------------------------------------------------
     def to_dict(self) -> Dict[str, Any]:

@@ -9,14 +9,32 @@ torchvision weights fit only the full-width (1.0) encoder.
 from __future__ import annotations
 
 import os
-from typing import List, Sequence
+from typing import Iterable, List, Optional, Sequence
 
 import torch
 import torch.nn as nn
 
+from .edges import EDGE_CHANNELS, EdgeOrientation
+
 # ImageNet statistics: inputs in [0, 1] are normalised inside the encoder so pretrained weights fit
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class EncoderChannels(tuple):
+    """The five encoder widths, plus whether the encoder's input carries the edge channels.
+
+    ``PSMNetConfig.encoder_channels`` returns one; the network builder hands it to
+    :class:`ResNet18Encoder` as is, so an input switch of the config reaches the encoder
+    without the builder knowing about it. It is a plain tuple in every other respect.
+    """
+
+    edge_channels: bool
+
+    def __new__(cls, widths: Iterable[int], edge_channels: bool = False) -> "EncoderChannels":
+        obj = super().__new__(cls, tuple(int(v) for v in widths))
+        obj.edge_channels = bool(edge_channels)
+        return obj
 
 
 class BasicBlock(nn.Module):
@@ -42,18 +60,23 @@ class ResNet18Encoder(nn.Module):
     """Images (N, 3, H, W) in [0, 1] -> features at strides 2, 4, 8, 16, 32.
 
     ``channels`` = (conv1, layer1, layer2, layer3, layer4) widths; torchvision's
-    ResNet-18 is (64, 64, 128, 256, 512).
+    ResNet-18 is (64, 64, 128, 256, 512). ``edge_channels``: the fixed edge-orientation
+    map of the image (:class:`.edges.EdgeOrientation`) goes into ``conv1`` beside the
+    normalised RGB, which widens ``conv1`` from 3 to 6 input channels.
     """
 
     TORCHVISION_CHANNELS = (64, 64, 128, 256, 512)
 
-    def __init__(self, channels: Sequence[int] = TORCHVISION_CHANNELS) -> None:
+    def __init__(self, channels: Sequence[int] = TORCHVISION_CHANNELS, edge_channels: Optional[bool] = None) -> None:
         super().__init__()
+        if edge_channels is None:  # not given: what the channel spec says (EncoderChannels), else plain RGB
+            edge_channels = bool(getattr(channels, "edge_channels", False))
         c = tuple(int(v) for v in channels)
         if len(c) != 5:
             raise ValueError(f"ResNet-18 needs 5 channel counts, got {c}")
         self.channels = c
-        self.conv1 = nn.Conv2d(3, c[0], 7, 2, 3, bias=False)
+        self.edges = EdgeOrientation() if edge_channels else None
+        self.conv1 = nn.Conv2d(3 + (EDGE_CHANNELS if edge_channels else 0), c[0], 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(c[0])
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
@@ -68,7 +91,10 @@ class ResNet18Encoder(nn.Module):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
     def forward(self, x: torch.Tensor) -> List[torch.Tensor]:
+        edges = self.edges(x) if self.edges is not None else None  # from the [0, 1] image, before normalising
         x = (x - self.mean) / self.std
+        if edges is not None:
+            x = torch.cat([x, edges], 1)
         f0 = self.relu(self.bn1(self.conv1(x)))
         f1 = self.layer1(self.maxpool(f0))
         f2 = self.layer2(f1)
@@ -83,10 +109,11 @@ class ResNet18Encoder(nn.Module):
         mismatch, is an error naming the keys.
         """
         path = os.fspath(path)
-        if tuple(self.channels) != self.TORCHVISION_CHANNELS:
+        if tuple(self.channels) != self.TORCHVISION_CHANNELS or self.edges is not None:
             raise ValueError(
-                f"ResNet-18 weights from {path} fit only the full-width encoder (encoder_width=1.0, channels "
-                f"{self.TORCHVISION_CHANNELS}); this encoder has channels {self.channels}"
+                f"ResNet-18 weights from {path} fit only the full-width RGB encoder (encoder_width=1.0, channels "
+                f"{self.TORCHVISION_CHANNELS}, no edge_channels); this encoder has channels {self.channels}"
+                f"{' and edge channels' if self.edges is not None else ''}"
             )
         if not os.path.isfile(path):
             raise FileNotFoundError(f"ResNet-18 weights file not found: {path}")
