@@ -1,6 +1,7 @@
 """Latency, size and memory of PSMNet inference for one pair, per stage.
 
     python scripts/bench_model.py [--checkpoint PATH] [--runs 10] [--threads 2] [--settings default paper]
+    python scripts/bench_model.py --settings default large --train-steps 5   # + one training step's time
 
 Stages: decode + resize (JPEG bytes of a 512 x 1024 panorama pair -> model-size
 tensors), model (the network), post-processing (mask -> polygon). Medians over
@@ -8,8 +9,14 @@ tensors), model (the network), post-processing (mask -> polygon). Medians over
 its peak resident memory (``ru_maxrss``) is its own; the CPU runs with
 ``--threads`` torch threads; CUDA is measured too when present.
 
-Settings: ``default`` = PSMNetConfig() (the shipped size), ``paper`` = the
-paper's 512 x 1024 panoramas / 512 x 512 top-down with a full ResNet-18.
+Settings: ``default`` = PSMNetConfig() (the shipped size), ``large`` = the same
+network width on 256 x 512 panoramas with a 256 x 256 top-down view, ``edges`` =
+the default with the edge-orientation input channels (``edge_channels``),
+``paper`` = the paper's 512 x 1024 panoramas / 512 x 512 top-down with a full ResNet-18.
+``--train-steps K`` also times K training steps (forward, loss, backward, Adam;
+batch ``--train-batch``, the training configs' 6) on one fixed batch of synthetic
+pairs after a warm-up step, so data loading is not in it; peak memory then
+includes training.
 Without ``--checkpoint`` the weights are random; post-processing is then also
 timed on the ground-truth mask of a synthetic pair, which is what a trained
 model's output resembles.
@@ -43,7 +50,46 @@ def _pair_images():
         return img(), img(), np.array([1.0, 0.5, 0.3]), 1.6, None
 
 
-def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str | None) -> dict:
+def _config(setting: str):
+    from psmnet_core.model import PSMNetConfig
+
+    return {
+        "default": PSMNetConfig(),
+        "large": PSMNetConfig(equi_height=256, topdown_size=256),
+        "edges": PSMNetConfig(edge_channels=True),
+        "paper": PSMNetConfig.paper(),
+    }[setting]
+
+
+def _train_step_ms(model, cfg, steps: int, batch_size: int, device) -> float:
+    """Median time of one optimiser step on a fixed batch of augmented synthetic pairs."""
+    import torch
+
+    from psmnet_core import train
+    from psmnet_core.datasets import AugmentConfig, build_dataset, collate_pairs
+    from psmnet_core.datasets.common import batch_to_device
+    from psmnet_core.model import psmnet_loss
+
+    ds = build_dataset({"kind": "synthetic", "base_seed": 10_000_000}, cfg.equi_height, cfg.grid,
+                       augment=AugmentConfig(), seed=0)
+    batch = batch_to_device(collate_pairs([ds[i] for i in range(batch_size)]), device)
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    times = []
+    for i in range(steps + 1):  # the first is a warm-up
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        out = train.forward(model, batch, cfg.single_view)
+        psmnet_loss({k: v.float() for k, v in out.items()}, batch, cfg)["total"].backward()
+        opt.step()
+        if i:
+            times.append((time.perf_counter() - t0) * 1e3)
+    model.eval()
+    return statistics.median(times)
+
+
+def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str | None, train_steps: int = 0,
+           train_batch: int = 6) -> dict:
     import cv2
     import numpy as np
     import torch
@@ -58,7 +104,7 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
     if checkpoint and setting == "default":
         model = build_model_from_checkpoint(checkpoint)
     else:
-        cfg = PSMNetConfig() if setting == "default" else PSMNetConfig.paper()
+        cfg = _config(setting)
         torch.manual_seed(0)
         model = PSMNet(cfg)
     est = PSMNetEstimator(model=model, device=device)
@@ -85,7 +131,8 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
     out = {
         "setting": setting, "device": str(est.device), "threads": threads, "runs": runs,
         "equi_input": f"{est.cfg.equi_height}x{est.cfg.equi_width}", "topdown": est.cfg.topdown_size,
-        "params": count_parameters(est.model), "weights": checkpoint or "random",
+        "params": count_parameters(est.model),
+        "weights": checkpoint if checkpoint and setting == "default" else "random",
         **{k: round(statistics.median(v), 2) for k, v in times.items()},
         "total_ms_min": round(min(times["total_ms"]), 2),
         "rss_python_torch_mb": round(base_rss, 1), "rss_after_imports_mb": round(rss_after_import, 1),
@@ -102,6 +149,10 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
         out["cuda_peak_mb"] = round(torch.cuda.max_memory_allocated(est.device) / 2**20, 1)
         out["gpu"] = torch.cuda.get_device_name(est.device)
     out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+    if train_steps > 0:  # after the inference peak is read: training needs far more memory
+        out["train_step_ms"] = round(_train_step_ms(est.model, est.cfg, train_steps, train_batch, est.device), 1)
+        out["train_batch"] = train_batch
+        out["peak_rss_train_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
     return out
 
 
@@ -110,13 +161,16 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", default=None, help="trained default-size checkpoint (default: random weights)")
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--settings", nargs="+", default=["default", "paper"], choices=["default", "paper"])
+    ap.add_argument("--settings", nargs="+", default=["default", "paper"], choices=["default", "large", "edges", "paper"])
+    ap.add_argument("--train-steps", type=int, default=0, help="also time this many training steps (0: none)")
+    ap.add_argument("--train-batch", type=int, default=6, help="batch size of the timed training steps")
     ap.add_argument("--devices", nargs="+", default=None, help="default: cpu, plus cuda when available")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     ap.add_argument("--worker", nargs=2, metavar=("SETTING", "DEVICE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        print(json.dumps(worker(args.worker[0], args.worker[1], args.threads, args.runs, args.checkpoint)))
+        print(json.dumps(worker(args.worker[0], args.worker[1], args.threads, args.runs, args.checkpoint,
+                                args.train_steps, args.train_batch)))
         return 0
     import torch
 
@@ -125,7 +179,8 @@ def main(argv=None) -> int:
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     for setting in args.settings:
         for device in devices:
-            cmd = [sys.executable, __file__, "--worker", setting, device, "--threads", str(args.threads), "--runs", str(args.runs)]
+            cmd = [sys.executable, __file__, "--worker", setting, device, "--threads", str(args.threads), "--runs", str(args.runs),
+                   "--train-steps", str(args.train_steps), "--train-batch", str(args.train_batch)]
             if args.checkpoint:
                 cmd += ["--checkpoint", args.checkpoint]
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -139,7 +194,9 @@ def main(argv=None) -> int:
                 f"decode {r['decode_ms']:7.1f}  resize {r['preprocess_ms']:6.1f}  model {r['model_ms']:8.1f}  "
                 f"post {r['postprocess_ms']:6.1f} (gt mask {r.get('postprocess_gt_mask_ms', float('nan')):5.1f})  "
                 f"total {r['total_ms']:8.1f} ms (min {r['total_ms_min']:.1f})  peak RSS {r['peak_rss_mb']:.0f} MB"
-                + (f"  CUDA peak {r['cuda_peak_mb']:.0f} MB" if "cuda_peak_mb" in r else ""),
+                + (f"  CUDA peak {r['cuda_peak_mb']:.0f} MB" if "cuda_peak_mb" in r else "")
+                + (f"  train step {r['train_step_ms']:.0f} ms (batch {r['train_batch']}, peak RSS {r['peak_rss_train_mb']:.0f} MB)"
+                   if "train_step_ms" in r else ""),
                 flush=True,
             )
     if args.out:
