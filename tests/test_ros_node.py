@@ -79,7 +79,8 @@ class Rig:
 
     count = 0
 
-    def __init__(self, ros_context, estimator=None, factory=None, compressed=False, **params: Any) -> None:
+    def __init__(self, ros_context, estimator=None, factory=None, compressed=False, node_cls=PsmnetNode,
+                 **params: Any) -> None:
         ctx, self.executor = ros_context
         Rig.count += 1
         self.ns = f"/rig{Rig.count}"
@@ -88,7 +89,7 @@ class Rig:
                      "image_transport": "compressed" if compressed else "raw", "diagnostics_period": 0.2,
                      "min_image_rows": 8}  # the test panoramas are small
         overrides.update(params)
-        self.node = PsmnetNode(
+        self.node = node_cls(
             namespace=self.ns, context=ctx,
             estimator_factory=factory or (lambda checkpoint, device, options: self.estimator),
             parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])

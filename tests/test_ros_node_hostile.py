@@ -21,10 +21,12 @@ rclpy = pytest.importorskip("rclpy")
 import cv2  # noqa: E402
 from lifecycle_msgs.msg import Transition  # noqa: E402
 from lifecycle_msgs.srv import ChangeState  # noqa: E402
+from rclpy.event_handler import UnsupportedEventTypeError  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CompressedImage, Image  # noqa: E402
 
+from psmnet_ros.node import PsmnetNode  # noqa: E402
 from psmnet_ros.pose_conversion import make_header, make_pose_stamped  # noqa: E402
 from psmnet_ros.sync import NS_PER_S, stamp_to_ns  # noqa: E402
 from test_ros_node import TYPES, GuessPlusDelta, Rig, _pano, wait_for  # noqa: E402
@@ -405,3 +407,40 @@ def test_a_missing_partner_stream_is_warned_about(rig_of):
     assert rig.node.stats.partner_missing_episodes >= 1
     assert rig.node.message_lost_supported is not None
     _good(rig, stamps)
+
+
+def test_lost_messages_are_counted_and_warned_with_the_fix(rig_of):
+    """The RMW's message-lost event (here called as Fast DDS calls it; tests/test_ros_dds_large_images.py
+    makes real losses) is counted per input and warned about with the cause and the fix."""
+    from types import SimpleNamespace
+
+    rig = rig_of()
+    assert rig.node.message_lost_supported is True  # Fast DDS reports losses
+    rig.node._lost_cb("secondary", "secondary/image")(SimpleNamespace(total_count=3, total_count_change=3))
+    values = dict(rig.node.diagnostic_values())
+    assert values["lost/secondary"] == "3" and values["lost/anchor"] == "0" and values["lost_total"] == "3"
+    assert values["message_lost_supported"] == "yes"
+    text = [t for k, t in rig.node.recent_warnings if k == "message_lost/secondary"][-1]
+    assert f"{rig.ns}/secondary/image" in text and "3 message(s) lost" in text
+    assert "best-effort" in text and "fastdds_large_images.xml" in text and "compressed" in text
+    from psmnet_ros.diagnostics import WARN, level_of
+
+    assert level_of(rig.node.stats, True) == (WARN, "3 input messages lost in transport")
+    _good(rig, Stamps(9000))
+
+
+class _NoLostEvents(PsmnetNode):
+    """A node on an RMW without the message-lost event (as rclpy reports it: UnsupportedEventTypeError)."""
+
+    def create_subscription(self, *args, event_callbacks=None, **kw):
+        if event_callbacks is not None and event_callbacks.message_lost is not None:
+            raise UnsupportedEventTypeError("message lost events are not supported (simulated RMW)")
+        return super().create_subscription(*args, event_callbacks=event_callbacks, **kw)
+
+
+def test_an_rmw_without_lost_message_events_is_named(rig_of):
+    rig = rig_of(node_cls=_NoLostEvents)
+    assert rig.node.message_lost_supported is False
+    assert dict(rig.node.diagnostic_values())["message_lost_supported"] == "no"
+    assert any("does not report lost messages" in t for k, t in rig.node.recent_warnings)
+    _good(rig, Stamps(9100))
