@@ -360,7 +360,7 @@ def test_lifecycle_transitions_while_a_pair_is_in_flight(rig_of):
 def test_a_flood_of_pairs_is_bounded_and_counted(rig_of):
     class Busy(GuessPlusDelta):
         def estimate(self, *args):
-            time.sleep(0.02)  # a model slower than the flood
+            time.sleep(0.1)  # a model much slower than the flood, even on a loaded machine
             return super().estimate(*args)
 
     rig = rig_of(estimator=Busy())
