@@ -5,7 +5,7 @@
 # Data (the current generator: open doorways with the space behind, no wide openings):
 #   python -m psmnet_core.datasets.cache --out runs/cache_128_v6 --pairs 2400 --height 128 --workers 2
 #   python -m psmnet_core.datasets.cache --out runs/val_128_v6 --pairs 64 --seed 1000000 --height 128
-# 500 steps, a fresh Adam, lr 5e-5 to step 200, then cosine to 1e-6 (as psmnet_doorways.yaml, shorter).
+# 800 steps, a fresh Adam, lr 5e-5 to step 300, then cosine to 1e-6 (as psmnet_doorways.yaml, shorter).
 model:
   equi_height: 128
   topdown_size: 128
@@ -29,11 +29,11 @@ train:
   out_dir: runs/psmnet_edges
   init_from: psmnet_core/weights/psmnet_default.pt
   layout_pose: ground_truth
-  steps: 500
+  steps: 800
   batch_size: 6
   lr: 5.0e-5
   lr_schedule: cosine
-  lr_decay_start: 200
+  lr_decay_start: 300
   lr_min: 1.0e-6
   amp: true
   seed: 5
