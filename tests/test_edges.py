@@ -145,11 +145,16 @@ def test_estimator_refuses_weights_of_the_other_configuration(tmp_path):
     assert build_model_from_checkpoint(load_checkpoint(ok)).cfg.edge_channels is True
 
 
-def test_edge_model_exports_to_onnx(tmp_path):
+def test_edge_model_exports_to_onnx_with_parity(tmp_path):
     pytest.importorskip("onnx")
-    enc = PSMNet(PSMNetConfig.tiny(edge_channels=True)).encoder.eval()
-    torch.onnx.export(enc, (torch.rand(1, 3, 64, 128),), str(tmp_path / "enc.onnx"), dynamo=False)
-    assert (tmp_path / "enc.onnx").stat().st_size > 0
+    pytest.importorskip("onnxruntime")
+    from psmnet_core.onnx_export import PARITY_TOL, export_onnx
+
+    torch.manual_seed(0)
+    cfg = PSMNetConfig.tiny(edge_channels=True)
+    path = save_checkpoint(tmp_path / "e.pt", cfg.to_dict(), PSMNet(cfg).state_dict())
+    diffs = export_onnx(path, tmp_path / "onnx")["max_abs_diff"]  # both stages, checked against PyTorch
+    assert diffs and max(diffs.values()) <= PARITY_TOL
 
 
 def test_gradient_angle_convention_matches_atan2():
