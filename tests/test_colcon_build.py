@@ -33,7 +33,8 @@ ARGPARSE_SCRIPTS = tuple(s for s in CONSOLE_SCRIPTS if s != "psmnet_node")  # ps
 ROS_DEPENDS = {"rclpy", "sensor_msgs", "geometry_msgs", "visualization_msgs", "diagnostic_msgs", "std_msgs"}
 # third-party Python modules -> their rosdep key in package.xml, or None: pip only (no standard rosdep key)
 PYTHON_DEPS = {"numpy": "python3-numpy", "cv2": "python3-opencv", "shapely": "python3-shapely",
-               "yaml": "python3-yaml", "tqdm": "python3-tqdm", "torch": None, "rosbags": None}
+               "yaml": "python3-yaml", "tqdm": "python3-tqdm", "torch": None, "rosbags": None,
+               "onnx": None, "onnxruntime": None}  # None: no standard rosdep key, installed with pip
 OWN_MODULES = {"psmnet_core", "psmnet_ros"}
 
 
