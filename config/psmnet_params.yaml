@@ -13,6 +13,8 @@
     manhattan_threshold_deg: 10.0   # layout edges within this of the main directions are snapped (read-only)
     pose_refinement: ""             # sp2 | sp2+align (geometric alignment after the network); "" = default (read-only)
     two_way: false                  # true: a second pass with B as anchor, layouts past A's ~9 m view; 2x time (read-only)
+    backend: torch                  # torch | onnxruntime (the psmnet-export graphs, CPU) (read-only)
+    onnx_dir: ""                    # psmnet-export folder for onnxruntime; "" = exported once into a cache (read-only)
     max_tilt_deg: 5.0               # pose guesses tilted more than this are refused as non-planar
     publish_marker: true            # also publish ~/layout_marker (LINE_STRIP) for RViz / Foxglove
     marker_color: [0.1, 0.9, 0.2, 1.0]   # r, g, b, a in [0, 1], a > 0

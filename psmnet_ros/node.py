@@ -48,7 +48,7 @@ LOSS_ADVICE = ("large messages over best-effort QoS are the usual cause (Fast DD
                "config/fastdds_large_images.xml with FASTRTPS_DEFAULT_PROFILES_FILE in this node's and the camera "
                "driver's processes, or send smaller compressed images (image_transport:=compressed), or use "
                "reliable QoS on both sides (docs/ros.md, 'Large images')")
-_DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?|mps)$")
+_DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?)$")  # what psmnet_core.inference.resolve_device accepts
 
 
 @dataclass
@@ -74,7 +74,7 @@ def _descriptor(description: str, read_only: bool = False, float_range: Optional
 PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "checkpoint": ("", _descriptor("Model checkpoint (.pt); empty = the shipped default model", read_only=True)),
     "device": ("cpu", _descriptor("Torch device: cpu, cuda or cuda:N (falls back to cpu with a warning)",
-                                  read_only=True, constraints="cpu | cuda | cuda:N | mps")),
+                                  read_only=True, constraints="cpu | cuda | cuda:N")),
     "camera_height": (1.6, _descriptor("Camera height above the floor in metres (both cameras)",
                                        float_range=(0.05, 10.0))),
     "sync_slop": (0.05, _descriptor("Largest stamp spread (s, strict) of a synchronised triple",
@@ -95,6 +95,10 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "two_way": (False, _descriptor("Also run the network with the secondary view as the anchor and take the layout "
                                    "from a top-down view twice as wide (big rooms are not cut at ~9 m); twice the "
                                    "network time", read_only=True)),
+    "backend": ("torch", _descriptor("Network backend: torch (eager PyTorch) or onnxruntime (the graphs of "
+                                     "psmnet-export, on the CPU)", read_only=True, constraints="torch | onnxruntime")),
+    "onnx_dir": ("", _descriptor("Folder made by psmnet-export for backend onnxruntime; empty = the checkpoint "
+                                 "exported once into ~/.cache/psmnet-ros/onnx", read_only=True)),
     "max_tilt_deg": (5.0, _descriptor("Largest roll/pitch (deg) of a pose guess still treated as planar",
                                       float_range=(0.0, 90.0))),
     "publish_marker": (True, _descriptor("Also publish the layout as a LINE_STRIP marker")),
@@ -129,7 +133,9 @@ def validate_parameter(name: str, value: Any) -> Optional[str]:
     if name == "qos_reliability" and value not in ("best_effort", "reliable"):
         return f"qos_reliability must be 'best_effort' or 'reliable', got {value!r}"
     if name == "device" and not _DEVICE_RE.match(str(value)):
-        return f"device must be cpu, cuda, cuda:N or mps, got {value!r}"
+        return f"device must be cpu, cuda or cuda:N, got {value!r}"
+    if name == "backend" and value not in ("torch", "onnxruntime"):
+        return f"backend must be 'torch' or 'onnxruntime', got {value!r}"
     if name == "pose_refinement" and value:
         from psmnet_ros.estimator_factory import pose_refinements
 
@@ -273,6 +279,10 @@ class PsmnetNode(LifecycleNode):
                 options["pose_refinement"] = str(self._p("pose_refinement"))
             if self._p("two_way"):
                 options["two_way"] = True
+            if self._p("backend") != "torch":
+                options["backend"] = str(self._p("backend"))
+            if self._p("onnx_dir"):
+                options["onnx_dir"] = str(self._p("onnx_dir"))
             self._estimator = self._estimator_factory(checkpoint, device, options)
         except Exception as exc:  # noqa: BLE001 - a failed load is reported, the node stays unconfigured
             self.configure_error = f"could not load the model ({checkpoint or 'shipped default'}): {exc}"

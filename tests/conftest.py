@@ -52,3 +52,14 @@ def toy_set(tmp_path_factory) -> Path:
     for s in range(5):
         write_cached_record(cache_path(d, s), toy_pair(2_000_000 + s, 128))
     return d
+
+
+@pytest.fixture(scope="session")
+def shipped_onnx(tmp_path_factory) -> Path:
+    """The shipped PSMNet exported once to ONNX (the export itself checks ORT against PyTorch on a synthetic pair)."""
+    from psmnet_core.onnx_export import export_onnx
+
+    out = tmp_path_factory.mktemp("onnx") / "shipped"
+    res = export_onnx(None, out)
+    assert max(res["max_abs_diff"].values()) < 1e-3
+    return out

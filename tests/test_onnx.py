@@ -21,15 +21,6 @@ EXAMPLE_BAG = REPO / "msg_examples" / "example_bag"
 
 
 @pytest.fixture(scope="session")
-def shipped_onnx(tmp_path_factory) -> Path:
-    """The shipped PSMNet exported once (the export itself checks ORT against PyTorch on a synthetic pair)."""
-    out = tmp_path_factory.mktemp("onnx") / "shipped"
-    res = export_onnx(None, out)
-    assert max(res["max_abs_diff"].values()) < 1e-3
-    return out
-
-
-@pytest.fixture(scope="session")
 def tiny_onnx(tmp_path_factory, tiny_ckpt) -> Path:
     out = tmp_path_factory.mktemp("onnx") / "tiny"
     export_onnx(tiny_ckpt, out)

@@ -587,6 +587,37 @@ def test_shipped_model_on_the_example_pairs(ros_context, compressed):
         rig.close()
 
 
+def test_onnx_backend_parameter_gives_the_torch_results_on_the_example_pairs(ros_context, shipped_onnx):
+    """backend: onnxruntime through the node equals the torch estimator on the same decoded pairs."""
+    import cv2
+
+    from psmnet_core.inference import PSMNetEstimator
+    from psmnet_core.metrics import iou_2d
+    from psmnet_ros.estimator_factory import default_estimator_factory
+
+    if not EXAMPLE_BAG.is_dir():
+        pytest.skip("example bag not built (python msg_examples/make_example_bag.py)")
+    pairs, truth = _example_pairs()
+    h = float(truth["camera_height"])
+    rig = Rig(ros_context, factory=default_estimator_factory, compressed=True, camera_height=h,
+              backend="onnxruntime", onnx_dir=str(shipped_onnx))
+    torch_est = PSMNetEstimator()
+    try:
+        assert rig.node.configure_error is None and rig.node._estimator.backend == "onnxruntime"
+        for a_jpeg, b_jpeg, guess, stamp, _ in pairs:
+            a, b = _pair_messages(rig, a_jpeg, b_jpeg, stamp)
+            assert rig.send_pair(None, None, guess, stamp, anchor_msg=a, secondary_msg=b, timeout=60.0)
+        for (a_jpeg, b_jpeg, guess, _, _), layout, pose_msg in zip(pairs, rig.layouts, rig.poses):
+            rgb = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1].copy() for j in (a_jpeg, b_jpeg)]
+            ref = torch_est.estimate(rgb[0], rgb[1], guess, h)
+            p = pose_msg.pose.pose
+            got = np.array([p.position.x, p.position.y, 2.0 * math.atan2(p.orientation.z, p.orientation.w)])
+            assert np.abs(got - ref.pose).max() < 1e-4
+            assert iou_2d(polygon_of(layout), ref.layout) >= 0.999
+    finally:
+        rig.close()
+
+
 def polygon_of(msg) -> np.ndarray:
     return np.array([[p.x, p.y] for p in msg.polygon.points], dtype=np.float64).reshape(-1, 2)
 
