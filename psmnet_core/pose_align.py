@@ -214,14 +214,9 @@ class _NearestGrid:
         return np.where(inside, out, -1)
 
 
-def _transform(poses: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Points (N, 2) through each of K poses -> (K, N, 2)."""
-    return pose2d.apply(poses, pts)
-
-
 def _correspond(poses, bnd_b, bnd_a, grid, sig_b, sig_a):
     """Point-to-line residuals of B's points in A: (q, idx, residual, sigma, distance)."""
-    q = _transform(poses, bnd_b.points)  # (K, N, 2)
+    q = pose2d.apply(poses, bnd_b.points)  # (K, N, 2): B's points through each of K poses
     idx = grid.query(q)
     safe = np.maximum(idx, 0)
     diff = q - bnd_a.points[safe]

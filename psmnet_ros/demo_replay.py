@@ -139,10 +139,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     except ReplayError as exc:
         print(f"psmnet-demo: error: {exc}", file=sys.stderr)
         return 2
-    device, warning = resolve_device(args.device)
-    if warning:
-        print(f"warning: {warning}", file=sys.stderr)
     try:
+        device, warning = resolve_device(args.device)
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
         estimator = default_estimator_factory(args.checkpoint, device, estimator_options(args))
     except (FileNotFoundError, ValueError) as exc:
         print(f"psmnet-demo: error: {exc}", file=sys.stderr)

@@ -5,16 +5,17 @@ from typing import Any, Dict, Optional, Tuple
 
 
 def resolve_device(device: str) -> Tuple[str, Optional[str]]:
-    """(device to use, warning or None): CUDA falls back to CPU when it is not available."""
-    if device.startswith("cuda"):
-        import torch
+    """(device to use, warning or None): psmnet_core.inference.resolve_device's answer (the one owner of device
+    choice: CUDA falls back to the CPU when it is not available), its warning returned instead of emitted."""
+    import warnings
 
-        if not torch.cuda.is_available():
-            return "cpu", f"device {device!r} requested but CUDA is not available; running on cpu"
-        index = int(device.split(":")[1]) if ":" in device else 0
-        if index >= torch.cuda.device_count():
-            return "cpu", f"device {device!r} does not exist ({torch.cuda.device_count()} CUDA devices); running on cpu"
-    return device, None
+    from psmnet_core.inference import resolve_device as core_resolve
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        dev = core_resolve(device)
+    warning = next((str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)), None)
+    return str(dev), warning
 
 
 def default_estimator_factory(checkpoint: Optional[str], device: str, options: Dict[str, Any]) -> Any:

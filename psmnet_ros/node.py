@@ -269,7 +269,12 @@ class PsmnetNode(LifecycleNode):
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         checkpoint = self._p("checkpoint") or None
-        device, warning = resolve_device(self._p("device"))
+        try:
+            device, warning = resolve_device(self._p("device"))
+        except ValueError as exc:  # e.g. cuda:3 on a machine with one GPU
+            self.configure_error = f"could not use device {self._p('device')!r}: {exc}"
+            self.get_logger().error(self.configure_error)
+            return TransitionCallbackReturn.FAILURE
         if warning:
             self._warn("device", warning)
         try:

@@ -480,7 +480,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     from psmnet_ros.estimator_factory import default_estimator_factory, resolve_device
 
-    device, warning = resolve_device(args.device)
+    try:
+        device, warning = resolve_device(args.device)
+    except ValueError as exc:
+        print(f"psmnet-replay: error: {exc}", file=sys.stderr)
+        return 2
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
