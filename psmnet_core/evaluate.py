@@ -547,7 +547,7 @@ def write_results(res: Mapping[str, Any], out: Path, title: str, meta: Mapping[s
 # ---- CLI -------------------------------------------------------------------------------------------
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="psmnet-eval", description="Evaluate PSMNet and the single-view union baseline.")
     p.add_argument("--checkpoint", help="PSMNet checkpoint (default: the shipped psmnet_core/weights/psmnet_default.pt)")
     p.add_argument("--single-view-checkpoint", help="single-view checkpoint (default: the shipped single_view_default.pt)")
@@ -571,17 +571,24 @@ def main(argv: Optional[List[str]] = None) -> int:
                    help=f"PSMNet's pose with the noisy guess: sp2 (the network), sp2+align (then the boundary registration; default {DEFAULT_POSE_REFINEMENT}) or none")
     p.add_argument("--true-pose-refinement", choices=POSE_REFINEMENTS, default="none",
                    help="PSMNet's pose in the true-pose rows (default none: the paper removes refinement when the pose is known)")
-    p.add_argument("--two-way", choices=("on", "off"), default="off",
-                   help="PSMNet also run with B as the anchor, layouts from a canvas twice as wide as A's view, the "
-                        "union merged on it too (psmnet_core.two_way; default off, as in the estimator)")
+    p.add_argument("--two-way", nargs="?", const="on", choices=("on", "off"), default="off",
+                   help="a flag, as on psmnet-infer and psmnet-replay (on/off also accepted): PSMNet also run with B "
+                        "as the anchor, layouts from a canvas twice as wide as A's view, the union merged on it too "
+                        "(psmnet_core.two_way; default off, as in the estimator)")
     p.add_argument("--mask-threshold", type=float, default=0.5,  # range checked below, naming only this option
                    help="probability above which a top-down pixel is floor, both rows (default 0.5, as the estimator)")
     p.add_argument("--threshold-table", default=",".join(f"{t:g}" for t in THRESHOLDS),
                    help="comma-separated thresholds of the threshold table (empty: skip it)")
     p.add_argument("--pictures", type=int_in(0, MAX_PICTURES), default=0,
                    help="draw the N pairs PSMNet scores worst with the noisy pose into OUT/worst_pairs.png (0: none)")
-    p.add_argument("--threads", type=int_in(0, 1024), default=0, help="torch.set_num_threads (0: default)")
+    p.add_argument("--num-threads", "--threads", dest="threads", type=int_in(0, 1024), default=0,
+                   help="torch CPU threads, as on psmnet-infer (0: torch's choice; --threads is the same)")
     p.add_argument("--title", help="heading of results.md")
+    return p
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    p = build_parser()
     try:
         args = p.parse_args(argv)
     except SystemExit as exc:  # a range error of argparse, already printed: an exit code, as for other errors

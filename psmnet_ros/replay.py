@@ -415,6 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-refinement", help="sp2, sp2+align or none (default: the estimator's default)")
     p.add_argument("--two-way", action="store_true",
                    help="a second network pass with B as the anchor; layouts may reach past A's top-down view")
+    p.add_argument("--num-threads", type=int_in(1, 1024), default=None,
+                   help="CPU threads of torch and ONNX Runtime (default: their choice)")
     p.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch",
                    help="torch (eager PyTorch) or onnxruntime (the exported graphs, psmnet-export)")
     p.add_argument("--onnx", type=Path, help="folder made by psmnet-export (default: the checkpoint exported once "
@@ -445,6 +447,8 @@ def estimator_options(args: argparse.Namespace) -> Dict[str, Any]:
         out["pose_refinement"] = args.pose_refinement
     if getattr(args, "two_way", False):
         out["two_way"] = True
+    if getattr(args, "num_threads", None):
+        out["num_threads"] = args.num_threads
     if getattr(args, "backend", "torch") != "torch":
         out["backend"] = args.backend
     if getattr(args, "onnx", None) is not None:
