@@ -27,7 +27,7 @@
   <exec_depend>python3-shapely</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <!-- PyTorch, rosbags, onnx and onnxruntime have no standard rosdep keys: install them with pip (docs/ros_build.md). -->
+  <!-- PyTorch, rosbags, onnx, onnxruntime and gtsam have no standard rosdep keys: install them with pip (docs/ros_build.md). -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -34,7 +34,7 @@ ROS_DEPENDS = {"rclpy", "sensor_msgs", "geometry_msgs", "visualization_msgs", "d
 # third-party Python modules -> their rosdep key in package.xml, or None: pip only (no standard rosdep key)
 PYTHON_DEPS = {"numpy": "python3-numpy", "cv2": "python3-opencv", "shapely": "python3-shapely",
                "yaml": "python3-yaml", "tqdm": "python3-tqdm", "torch": None, "rosbags": None,
-               "onnx": None, "onnxruntime": None}  # None: no standard rosdep key, installed with pip
+               "onnx": None, "onnxruntime": None, "gtsam": None}  # None: no standard rosdep key, installed with pip
 OWN_MODULES = {"psmnet_core", "psmnet_ros"}
 
 
