@@ -131,6 +131,14 @@ def _check_writable_folder(name: str, folder: Path, target: Path) -> None:
         raise OutputPathError(f"{name} {target}: cannot write in {existing}: {exc.strerror or exc}") from None
 
 
+def short_repr(value: Any, limit: int = 60) -> str:
+    """repr of a value for an error message, cut to ``limit`` (a 400-digit integer is named, not printed)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 200:
+        return f"an integer of {len(str(abs(value)))} digits"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 # -------------------------------------------------------------------------------------------------
 # JSON Lines
 

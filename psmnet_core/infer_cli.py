@@ -22,7 +22,7 @@ from typing import IO, Any, Dict, List, Optional, Sequence, Tuple
 from tqdm import tqdm
 
 from .cli_io import (OutputPathError, check_writable_file, decode_line, dumps_strict, float_in, int_in, loads_line,
-                     refuse_inputs, split_jsonl)
+                     refuse_inputs, short_repr, split_jsonl)
 from .image_decode import DEFAULT_MAX_PIXELS, ImageDecodeError, read_image_file
 from .inference import BACKENDS, DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS
 
@@ -36,7 +36,7 @@ class LineError(ValueError):
 def _number(value: Any, name: str) -> float:
     """A JSON number as a finite float; LineError otherwise (a 400-digit integer included)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise LineError(f"{name} must be a finite number, got {_short(value)}")
+        raise LineError(f"{name} must be a finite number, got {short_repr(value)}")
     try:
         out = float(value)
     except OverflowError:
@@ -44,11 +44,6 @@ def _number(value: Any, name: str) -> float:
     if not math.isfinite(out):
         raise LineError(f"{name} must be a finite number, got {value!r}")
     return out
-
-
-def _short(value: Any, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def parse_line(text: str, base: Path) -> Tuple[Any, Dict[str, Any]]:
@@ -148,8 +143,8 @@ def resume_point(out: Path, lines: Sequence[bytes]) -> int:
             raise OutputPathError(f"--out {out} line {k + 1} is not a result line ({exc}); cannot resume") from None
         if not isinstance(rec, dict) or "id" not in rec or rec["id"] != line_id(lines[k]):
             got = rec.get("id") if isinstance(rec, dict) else rec
-            raise OutputPathError(f"--out {out} line {k + 1} has id {_short(got)} but input line {k + 1} has id "
-                                  f"{_short(line_id(lines[k]))}; it answers another input and cannot be resumed")
+            raise OutputPathError(f"--out {out} line {k + 1} has id {short_repr(got)} but input line {k + 1} has id "
+                                  f"{short_repr(line_id(lines[k]))}; it answers another input and cannot be resumed")
     if tail:
         if not tail.startswith(b'{"id": ') or len(done) >= len(lines):
             raise OutputPathError(f"--out {out} ends in {len(tail)} bytes that are not the start of a result line; "

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from .checkpoint import Checkpoint, CheckpointError, build_model_from_checkpoint, load_checkpoint
+from .cli_io import short_repr
 from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
 from .pose_align import BoundaryPoseRefiner
@@ -128,7 +129,7 @@ def validate_pose(pose_guess: Any, camera_height: Any,
     try:
         pose = np.asarray(pose_guess, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError, OverflowError) as exc:
-        raise ValueError(f"pose_guess must be three numbers (x, y, yaw), got {_short(pose_guess)}") from exc
+        raise ValueError(f"pose_guess must be three numbers (x, y, yaw), got {short_repr(pose_guess)}") from exc
     if pose.shape != (3,):
         raise ValueError(f"pose_guess must be three numbers (x, y, yaw), got {pose.size}")
     if not np.isfinite(pose).all():
@@ -143,18 +144,12 @@ def validate_pose(pose_guess: Any, camera_height: Any,
     try:
         h = float(camera_height)
     except (TypeError, ValueError, OverflowError) as exc:
-        raise ValueError(f"camera_height must be a number of metres, got {_short(camera_height)}") from exc
+        raise ValueError(f"camera_height must be a number of metres, got {short_repr(camera_height)}") from exc
     if not math.isfinite(h) or h <= 0 or h > MAX_CAMERA_HEIGHT_M:
         raise ValueError(
-            f"camera_height must be a number of metres in (0, {MAX_CAMERA_HEIGHT_M:g}], got {_short(camera_height)}"
+            f"camera_height must be a number of metres in (0, {MAX_CAMERA_HEIGHT_M:g}], got {short_repr(camera_height)}"
         )
     return pose, h
-
-
-def _short(value: Any, limit: int = 60) -> str:
-    """repr of a value, cut for error messages (a 400-digit integer stays readable)."""
-    text = repr(value) if not isinstance(value, int) or value.bit_length() < 200 else f"an integer of {len(str(value))} digits"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def prepare_panorama(image: Any, height: int, what: str = "panorama") -> torch.Tensor:
