@@ -5,7 +5,7 @@
 # Data (the current generator: open doorways with the space behind, no wide openings):
 #   python -m psmnet_core.datasets.cache --out runs/cache_128_v6 --pairs 2400 --height 128 --workers 2
 #   python -m psmnet_core.datasets.cache --out runs/val_128_v6 --pairs 64 --seed 1000000 --height 128
-# 800 steps, a fresh Adam, lr 5e-5 to step 300, then cosine to 1e-6 (as psmnet_doorways.yaml, shorter).
+# 500 steps, a fresh Adam, lr 5e-5 to step 300, then cosine to 1e-6 (as psmnet_doorways.yaml, shorter).
 model:
   equi_height: 128
   topdown_size: 128
@@ -29,7 +29,7 @@ train:
   out_dir: runs/psmnet_edges_off
   init_from: psmnet_core/weights/psmnet_default.pt
   layout_pose: ground_truth
-  steps: 800
+  steps: 500
   batch_size: 6
   lr: 5.0e-5
   lr_schedule: cosine
