@@ -39,6 +39,7 @@ setup(
             "psmnet-export = psmnet_core.onnx_export:main",
             "psmnet-train = psmnet_core.train:main",
             "psmnet-eval = psmnet_core.evaluate:main",
+            "psmnet-floorplan = psmnet_core.floorplan.cli:main",
             "psmnet-replay = psmnet_ros.replay:main",
             "psmnet_node = psmnet_ros.node:main",
         ],

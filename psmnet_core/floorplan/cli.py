@@ -1,0 +1,238 @@
+"""psmnet-floorplan: consistent camera poses and a floor plan of room polygons from a whole tour.
+
+    psmnet-floorplan INPUT --out DIR [--seed S] [--max-pair-distance M] [--same-room] [--max-pairs N]
+                     [--num-threads N] [--checkpoint P] [--device D] [--robust huber|cauchy] ...
+
+INPUT is a tour JSONL file (CONVENTIONS 8) or a ZInD tour folder. Writes DIR/poses.jsonl,
+DIR/floorplan.geojson, DIR/floorplan.png and DIR/summary.json (docs/floorplan.md).
+Exit codes: 0 done, 1 no pair could be estimated, 2 a bad command line or input.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from .. import cli_io
+from ..cli_io import OutputPathError, float_in, int_in
+from ..geometry import pose2d
+from . import metrics as fp_metrics
+from .graph import GraphConfig, PairMeasurement, optimise_tour
+from .output import write_geojson, write_json, write_picture, write_poses_jsonl
+from .pairs import PairingConfig, select_pairs
+from .rooms import RoomConfig, build_rooms
+from .tour import DriftModel, Tour, read_tour, relative_guess
+
+# measure(tour, a, b, guess of b in a) -> PairMeasurement; a == b asks for the single view of panorama a
+Measure = Callable[[Tour, int, int, np.ndarray], PairMeasurement]
+OUTPUTS = ("poses.jsonl", "floorplan.geojson", "floorplan.png", "summary.json")
+
+
+class EstimatorMeasure:
+    """Pair measurements from the PSMNet estimator, panoramas read through the shared decoder (a few cached:
+    pairs are taken anchor by anchor, so the anchor's image is reused)."""
+
+    def __init__(self, checkpoint: Optional[Path], device: str, num_threads: Optional[int], cache: int = 6):
+        from ..inference import PSMNetEstimator  # torch loads only once the outputs have been checked
+
+        self.estimator = PSMNetEstimator(checkpoint=checkpoint, device=device, num_threads=num_threads)
+        self._images: "OrderedDict[Path, np.ndarray]" = OrderedDict()
+        self._cache = cache
+
+    def _image(self, path: Path) -> np.ndarray:
+        from ..image_decode import read_image_file
+
+        if path in self._images:
+            self._images.move_to_end(path)
+            return self._images[path]
+        img = read_image_file(path, what="panorama")
+        self._images[path] = img
+        while len(self._images) > self._cache:
+            self._images.popitem(last=False)
+        return img
+
+    def __call__(self, tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
+        pa, pb = tour.panos[a], tour.panos[b]
+        r = self.estimator.estimate(self._image(pa.image), self._image(pb.image), tuple(guess), pa.camera_height)
+        return PairMeasurement(a, b, np.asarray(r.pose, np.float64), np.asarray(r.covariance, np.float64),
+                               np.asarray(r.layout, np.float64).reshape(-1, 2))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="psmnet-floorplan", description=__doc__.split("\n\n")[0])
+    ap.add_argument("input", type=Path, help="a tour JSONL file (CONVENTIONS 8) or a ZInD tour folder")
+    ap.add_argument("--out", type=Path, required=True, help="output folder (poses.jsonl, floorplan.*, summary.json)")
+    ap.add_argument("--seed", type=int_in(0, 2 ** 32 - 1), default=0,
+                    help="seed of the odometry drift drawn for a ZInD tour (default 0)")
+    ap.add_argument("--drift-translation", type=float_in(0.0, 1.0), default=DriftModel.translation_fraction,
+                    help="odometry translation sigma per metre of step (default %(default)g)")
+    ap.add_argument("--drift-yaw-deg", type=float_in(0.0, 45.0), default=DriftModel.yaw_sigma_deg,
+                    help="odometry yaw sigma per step, degrees (default %(default)g)")
+    ap.add_argument("--floor", default=None, help="ZInD floor to map (default: the tour's first)")
+    ap.add_argument("--max-pair-distance", type=float_in(0.0, 100.0, lo_open=True),
+                    default=PairingConfig.max_distance_m, help="pair panoramas whose guesses lie within this "
+                    "many metres (default %(default)g)")
+    ap.add_argument("--same-room", action="store_true",
+                    help="pair only panoramas with the same true room label (ZInD complete rooms)")
+    ap.add_argument("--max-pairs", type=int_in(1), default=None, help="keep only the N nearest pairs")
+    ap.add_argument("--no-single-views", action="store_true",
+                    help="do not run a panorama in no pair against itself for its room's layout")
+    ap.add_argument("--robust", choices=("huber", "cauchy"), default=GraphConfig.robust,
+                    help="robust kernel of the pair factors (default %(default)s)")
+    ap.add_argument("--robust-k", type=float_in(0.0, 100.0, lo_open=True), default=GraphConfig.robust_k,
+                    help="kernel width in sigmas (default %(default)g)")
+    ap.add_argument("--room-iou", type=float_in(0.0, 1.0, lo_open=True), default=RoomConfig.iou_threshold,
+                    help="layouts overlapping by at least this IoU belong to one room (default %(default)g)")
+    ap.add_argument("--checkpoint", type=Path, default=None, help="PSMNet checkpoint (default: the shipped one)")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
+    ap.add_argument("--num-threads", type=int_in(1, 1024), default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def _err(msg: str) -> None:
+    print(f"psmnet-floorplan: {msg}", file=sys.stderr)
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    cli_io.check_writable_dir("--out", args.out)
+    cli_io.refuse_inputs([("--out", args.out)], [args.input] + ([args.checkpoint] if args.checkpoint else []))
+    for name in OUTPUTS:
+        cli_io.check_writable_file("--out", args.out / name)
+
+
+def _pair_factor_rows(tour: Tour, measurements: Sequence[PairMeasurement], result: Any) -> List[Dict[str, Any]]:
+    rows = []
+    true = tour.true_poses
+    for m, r in zip(measurements, result.pairs):
+        row = {"a": tour.panos[m.a].id, "b": tour.panos[m.b].id, "weight": r.weight,
+               "whitened_error": r.whitened_error, "down_weighted": r.down_weighted}
+        if true is not None:
+            rel = pose2d.compose(pose2d.invert(true[m.a]), true[m.b])
+            t_err, r_err = pose2d.pose_error(np.asarray(m.pose), rel)
+            row["measurement_error_m"], row["measurement_error_deg"] = float(t_err), float(r_err)
+        rows.append(row)
+    return rows
+
+
+def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
+    t_start = time.time()
+    try:
+        _check_outputs(args)
+    except OutputPathError as exc:
+        _err(str(exc))
+        return 2
+    drift = DriftModel(args.drift_translation, args.drift_yaw_deg)
+    try:
+        tour = read_tour(args.input, drift, args.seed, args.floor)
+    except (FileNotFoundError, ValueError) as exc:
+        _err(str(exc))
+        return 2
+    for msg in tour.skipped:
+        _err(f"skipped {msg}")
+    if len(tour) < 2:
+        _err(f"{args.input}: {len(tour)} usable panorama(s); a tour needs at least 2")
+        return 2
+    pairs = select_pairs(tour, PairingConfig(args.max_pair_distance, args.same_room, args.max_pairs))
+    if measure is None:
+        try:
+            measure = EstimatorMeasure(args.checkpoint, args.device, args.num_threads)
+        except (FileNotFoundError, ValueError, RuntimeError) as exc:  # CheckpointError is a ValueError
+            _err(f"cannot load the model: {exc}")
+            return 2
+    from tqdm import tqdm
+
+    measurements: List[PairMeasurement] = []
+    failed: List[str] = []
+    t_pairs = time.time()
+    for a, b in tqdm(pairs, desc="psmnet-floorplan", unit="pair", disable=args.no_progress, file=sys.stderr):
+        try:
+            measurements.append(measure(tour, a, b, relative_guess(tour, a, b)))
+        except (ValueError, OSError, RuntimeError) as exc:  # an unreadable image costs only its pairs
+            failed.append(f"{tour.panos[a].id} - {tour.panos[b].id}: {exc}")
+            _err(f"pair {failed[-1]}")
+    singles: List[PairMeasurement] = []
+    if not args.no_single_views:
+        with_layout = {i for m in measurements if len(m.layout) >= 3 for i in (m.a, m.b)}
+        for i in range(len(tour)):
+            if i in with_layout:
+                continue
+            try:
+                singles.append(measure(tour, i, i, np.zeros(3)))
+            except (ValueError, OSError, RuntimeError) as exc:
+                failed.append(f"{tour.panos[i].id} (single view): {exc}")
+                _err(f"single view {failed[-1]}")
+    t_graph = time.time()
+    result = optimise_tour(tour.guesses, measurements, drift,
+                           GraphConfig(robust=args.robust, robust_k=args.robust_k))
+    room_cfg = RoomConfig(iou_threshold=args.room_iou)
+    h = float(np.median([p.camera_height for p in tour.panos]))
+    sources = measurements + singles
+    rooms = build_rooms(sources, result.poses, h, room_cfg)
+    rooms_guess = build_rooms(sources, tour.guesses, h, room_cfg)
+    t_write = time.time()
+
+    factor_rows = _pair_factor_rows(tour, measurements, result)
+    summary: Dict[str, Any] = {
+        "input": str(args.input), "panoramas": len(tour), "skipped": tour.skipped,
+        "pairs": {"selected": len(pairs), "estimated": len(measurements), "failed": failed,
+                  "single_views": len(singles)},
+        "graph": {"robust": args.robust, "robust_k": args.robust_k, "iterations": result.iterations,
+                  "error_initial": result.error_initial, "error_final": result.error_final},
+        "pair_factors": factor_rows,
+        "rejected_pair_factors": [row for row in factor_rows if row["down_weighted"]],
+        "rooms": {"optimised": len(rooms), "guess": len(rooms_guess)},
+        "settings": {"seed": args.seed, "drift_translation": args.drift_translation,
+                     "drift_yaw_deg": args.drift_yaw_deg, "max_pair_distance_m": args.max_pair_distance,
+                     "same_room": args.same_room, "max_pairs": args.max_pairs, "room_iou": args.room_iou,
+                     "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped"},
+    }
+    true = tour.true_poses
+    if true is not None:
+        summary["trajectory_error"] = {"guess": fp_metrics.trajectory_error(tour.guesses, true),
+                                       "optimised": fp_metrics.trajectory_error(result.poses, true)}
+    if tour.rooms_true:
+        plan = {}
+        for name, poses, rs in (("guess", tour.guesses, rooms_guess), ("optimised", result.poses, rooms)):
+            polys = [r.polygon for r in rs]
+            if true is not None:  # compare in the true frame, as the trajectory error does
+                polys = fp_metrics.align_polygons(polys, fp_metrics.first_pose_alignment(poses, true))
+            plan[name] = {"iou": fp_metrics.floorplan_iou(polys, list(tour.rooms_true.values())),
+                          "per_room_iou": fp_metrics.per_room_iou(polys, tour.rooms_true)}
+        summary["floorplan"] = plan
+    try:
+        write_poses_jsonl(args.out / "poses.jsonl", tour, result.poses)
+        write_geojson(args.out / "floorplan.geojson", rooms, tour)
+        write_picture(args.out / "floorplan.png", tour, rooms, result.poses, measurements, result.pairs,
+                      true_rooms=list(tour.rooms_true.values()))
+        summary["timing_s"] = {"read_and_pair": t_pairs - t_start, "estimates": t_graph - t_pairs,
+                               "graph_and_rooms": t_write - t_graph, "total": time.time() - t_start}
+        write_json(args.out / "summary.json", summary)
+    except OSError as exc:
+        _err(f"cannot write the outputs: {exc}")
+        return 2
+    te = summary.get("trajectory_error")
+    if te:
+        print(f"trajectory error (RMSE): guess {te['guess']['translation_rmse_m']:.3f} m "
+              f"{te['guess']['rotation_rmse_deg']:.2f} deg -> optimised {te['optimised']['translation_rmse_m']:.3f} m "
+              f"{te['optimised']['rotation_rmse_deg']:.2f} deg")
+    if "floorplan" in summary:
+        print(f"floor-plan IoU: guess {summary['floorplan']['guess']['iou']:.3f} -> optimised "
+              f"{summary['floorplan']['optimised']['iou']:.3f}")
+    print(f"{len(measurements)} of {len(pairs)} pairs estimated, {len(result.down_weighted)} down-weighted, "
+          f"{len(rooms)} rooms; outputs in {args.out}")
+    return 0 if measurements else 1
+
+
+def main(argv: Optional[Sequence[str]] = None, measure: Optional[Measure] = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run(args, measure)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
