@@ -120,6 +120,40 @@ def _pair_factor_rows(tour: Tour, measurements: Sequence[PairMeasurement], resul
     return rows
 
 
+def solve(tour: Tour, measurements: Sequence[PairMeasurement], singles: Sequence[PairMeasurement],
+          drift: DriftModel, graph_cfg: GraphConfig, room_cfg: RoomConfig) -> tuple:
+    """The pose graph, then the rooms twice: through the optimised poses (without the layouts of the pairs the
+    robust kernel down-weighted: their pose disagrees with the rest, so their layout is placed wrongly too) and,
+    as the baseline, through the guessed poses with every layout."""
+    result = optimise_tour(tour.guesses, measurements, drift, graph_cfg)
+    h = float(np.median([p.camera_height for p in tour.panos]))
+    kept = [m for m, r in zip(measurements, result.pairs) if not r.down_weighted]
+    rooms = build_rooms(kept + list(singles), result.poses, h, room_cfg)
+    rooms_guess = build_rooms(list(measurements) + list(singles), tour.guesses, h, room_cfg)
+    return result, rooms, rooms_guess
+
+
+def score(tour: Tour, result: Any, rooms: Sequence[Any], rooms_guess: Sequence[Any]) -> Dict[str, Any]:
+    """Trajectory error (when true poses are known) and floor-plan IoU (when true rooms are), guess and optimised."""
+    out: Dict[str, Any] = {}
+    true = tour.true_poses
+    if true is not None:
+        out["trajectory_error"] = {"guess": fp_metrics.trajectory_error(tour.guesses, true),
+                                   "optimised": fp_metrics.trajectory_error(result.poses, true)}
+    if tour.rooms_true:
+        plan = {}
+        for name, poses, rs in (("guess", tour.guesses, rooms_guess), ("optimised", result.poses, rooms)):
+            polys = [r.polygon for r in rs]
+            if true is not None:  # compare in the true frame, as the trajectory error does
+                polys = fp_metrics.align_polygons(polys, fp_metrics.first_pose_alignment(poses, true))
+            per_room = fp_metrics.per_room_iou(polys, tour.rooms_true)
+            plan[name] = {"iou": fp_metrics.floorplan_iou(polys, list(tour.rooms_true.values())),
+                          "mean_room_iou": float(np.mean([v["iou"] for v in per_room.values()])),
+                          "per_room_iou": per_room}
+        out["floorplan"] = plan
+    return out
+
+
 def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
     t_start = time.time()
     try:
@@ -168,13 +202,9 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
                 failed.append(f"{tour.panos[i].id} (single view): {exc}")
                 _err(f"single view {failed[-1]}")
     t_graph = time.time()
-    result = optimise_tour(tour.guesses, measurements, drift,
-                           GraphConfig(robust=args.robust, robust_k=args.robust_k))
+    graph_cfg = GraphConfig(robust=args.robust, robust_k=args.robust_k)
     room_cfg = RoomConfig(iou_threshold=args.room_iou)
-    h = float(np.median([p.camera_height for p in tour.panos]))
-    sources = measurements + singles
-    rooms = build_rooms(sources, result.poses, h, room_cfg)
-    rooms_guess = build_rooms(sources, tour.guesses, h, room_cfg)
+    result, rooms, rooms_guess = solve(tour, measurements, singles, drift, graph_cfg, room_cfg)
     t_write = time.time()
 
     factor_rows = _pair_factor_rows(tour, measurements, result)
@@ -192,19 +222,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
                      "same_room": args.same_room, "max_pairs": args.max_pairs, "room_iou": args.room_iou,
                      "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped"},
     }
-    true = tour.true_poses
-    if true is not None:
-        summary["trajectory_error"] = {"guess": fp_metrics.trajectory_error(tour.guesses, true),
-                                       "optimised": fp_metrics.trajectory_error(result.poses, true)}
-    if tour.rooms_true:
-        plan = {}
-        for name, poses, rs in (("guess", tour.guesses, rooms_guess), ("optimised", result.poses, rooms)):
-            polys = [r.polygon for r in rs]
-            if true is not None:  # compare in the true frame, as the trajectory error does
-                polys = fp_metrics.align_polygons(polys, fp_metrics.first_pose_alignment(poses, true))
-            plan[name] = {"iou": fp_metrics.floorplan_iou(polys, list(tour.rooms_true.values())),
-                          "per_room_iou": fp_metrics.per_room_iou(polys, tour.rooms_true)}
-        summary["floorplan"] = plan
+    summary.update(score(tour, result, rooms, rooms_guess))
     try:
         write_poses_jsonl(args.out / "poses.jsonl", tour, result.poses)
         write_geojson(args.out / "floorplan.geojson", rooms, tour)

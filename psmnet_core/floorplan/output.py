@@ -102,7 +102,9 @@ def draw_floorplan(tour: Tour, rooms: Sequence[Room], optimised: np.ndarray,
     lo, hi = allp.min(0), allp.max(0)
     margin = 40
     scale = (size - 2 * margin) / max(float((hi - lo).max()), 1e-6)
-    w = int(math.ceil((hi[0] - lo[0]) * scale)) + 2 * margin
+    # at least 900 pixels wide so that the legend fits
+    w = max(int(math.ceil((hi[0] - lo[0]) * scale)) + 2 * margin, 900)
+    lo = lo - np.array([(w - 2 * margin) / scale - (hi[0] - lo[0]), 0.0]) / 2.0  # centre the map
     h = int(math.ceil((hi[1] - lo[1]) * scale)) + 2 * margin + 30  # room for the legend
 
     def px(p: np.ndarray) -> np.ndarray:

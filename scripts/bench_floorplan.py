@@ -1,0 +1,100 @@
+"""Floor plans of a ZInD tour over several drift seeds: guess-only baseline against the pose graph.
+
+    nice -n 10 python scripts/bench_floorplan.py --tour ../shared/data/zind_sample_000 --seeds 0 1 2 \
+        --out runs/bench_floorplan --num-threads 1 [--same-room] [--checkpoint P]
+
+Per seed the tour's guesses are drawn (psmnet_core.floorplan.tour.drift_poses), the pairs estimated once
+with the shipped model (cached as JSON in --out, so variants of the graph and the rooms cost no network
+time), and every variant is solved and scored as psmnet-floorplan does (cli.solve, cli.score). Prints a
+Markdown table and writes --out/bench.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from psmnet_core.atomic_io import atomic_write_text  # noqa: E402
+from psmnet_core.floorplan import cli  # noqa: E402
+from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement  # noqa: E402
+from psmnet_core.floorplan.pairs import PairingConfig, select_pairs  # noqa: E402
+from psmnet_core.floorplan.rooms import RoomConfig  # noqa: E402
+from psmnet_core.floorplan.tour import DriftModel, read_zind_tour, relative_guess  # noqa: E402
+
+VARIANTS = {
+    "huber": GraphConfig(),
+    "cauchy": GraphConfig(robust="cauchy"),
+}
+
+
+def _to_json(ms):
+    return [{"a": m.a, "b": m.b, "pose": m.pose.tolist(), "covariance": np.asarray(m.covariance).tolist(),
+             "layout": np.asarray(m.layout).tolist()} for m in ms]
+
+
+def _from_json(rows):
+    return [PairMeasurement(r["a"], r["b"], np.array(r["pose"]), np.array(r["covariance"]),
+                            np.array(r["layout"], np.float64).reshape(-1, 2)) for r in rows]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tour", type=Path, required=True)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--same-room", action="store_true")
+    ap.add_argument("--max-pair-distance", type=float, default=PairingConfig.max_distance_m)
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--num-threads", type=int, default=1)
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    drift = DriftModel()
+    measure = None
+    rows = []
+    for seed in args.seeds:
+        tour = read_zind_tour(args.tour, drift, seed)
+        pairs = select_pairs(tour, PairingConfig(args.max_pair_distance, args.same_room))
+        cache = args.out / f"measurements_seed{seed}_{'room' if args.same_room else 'any'}_{args.max_pair_distance:g}.json"
+        t0 = time.time()
+        if cache.is_file():
+            data = json.loads(cache.read_text())
+        else:
+            measure = measure or cli.EstimatorMeasure(args.checkpoint, "cpu", args.num_threads)
+            ms = [measure(tour, a, b, relative_guess(tour, a, b)) for a, b in pairs]
+            seen = {i for m in ms if len(m.layout) >= 3 for i in (m.a, m.b)}
+            singles = [measure(tour, i, i, np.zeros(3)) for i in range(len(tour)) if i not in seen]
+            data = {"pairs": _to_json(ms), "singles": _to_json(singles), "seconds": time.time() - t0}
+            atomic_write_text(cache, json.dumps(data))
+        ms, singles = _from_json(data["pairs"]), _from_json(data["singles"])
+        for name, gcfg in VARIANTS.items():
+            result, rooms, rooms_guess = cli.solve(tour, ms, singles, drift, gcfg, RoomConfig())
+            s = cli.score(tour, result, rooms, rooms_guess)
+            te, fp = s["trajectory_error"], s["floorplan"]
+            rows.append({"seed": seed, "variant": name, "pairs": len(ms), "down_weighted": len(result.down_weighted),
+                         "estimate_seconds": data["seconds"],
+                         "ate_guess_m": te["guess"]["translation_rmse_m"], "ate_guess_deg": te["guess"]["rotation_rmse_deg"],
+                         "ate_opt_m": te["optimised"]["translation_rmse_m"],
+                         "ate_opt_deg": te["optimised"]["rotation_rmse_deg"],
+                         "iou_guess": fp["guess"]["iou"], "iou_opt": fp["optimised"]["iou"],
+                         "room_iou_guess": fp["guess"]["mean_room_iou"], "room_iou_opt": fp["optimised"]["mean_room_iou"],
+                         "rooms_guess": len(rooms_guess), "rooms_opt": len(rooms)})
+    print("| seed | graph | pairs | down-weighted | ATE guess (m / deg) | ATE optimised (m / deg) | floor-plan IoU "
+          "guess -> optimised | mean room IoU guess -> optimised | rooms guess / optimised |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['seed']} | {r['variant']} | {r['pairs']} | {r['down_weighted']} | {r['ate_guess_m']:.3f} / "
+              f"{r['ate_guess_deg']:.2f} | {r['ate_opt_m']:.3f} / {r['ate_opt_deg']:.2f} | {r['iou_guess']:.3f} -> "
+              f"{r['iou_opt']:.3f} | {r['room_iou_guess']:.3f} -> {r['room_iou_opt']:.3f} | "
+              f"{r['rooms_guess']} / {r['rooms_opt']} |")
+    atomic_write_text(args.out / "bench.json", json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
