@@ -24,12 +24,15 @@ from psmnet_core.atomic_io import atomic_write_text  # noqa: E402
 from psmnet_core.floorplan import cli  # noqa: E402
 from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement  # noqa: E402
 from psmnet_core.floorplan.pairs import PairingConfig, select_pairs  # noqa: E402
-from psmnet_core.floorplan.rooms import RoomConfig  # noqa: E402
+from psmnet_core.floorplan import metrics as fp_metrics  # noqa: E402
+from psmnet_core.floorplan.rooms import RoomConfig, build_rooms  # noqa: E402
 from psmnet_core.floorplan.tour import DriftModel, read_zind_tour, relative_guess  # noqa: E402
 
+# (graph, room grouping IoU threshold)
 VARIANTS = {
-    "huber": GraphConfig(),
-    "cauchy": GraphConfig(robust="cauchy"),
+    "huber, rooms 0.3": (GraphConfig(), 0.3),
+    "huber, rooms 0.5": (GraphConfig(), 0.5),
+    "cauchy, rooms 0.5": (GraphConfig(robust="cauchy"), 0.5),
 }
 
 
@@ -72,8 +75,8 @@ def main() -> int:
             data = {"pairs": _to_json(ms), "singles": _to_json(singles), "seconds": time.time() - t0}
             atomic_write_text(cache, json.dumps(data))
         ms, singles = _from_json(data["pairs"]), _from_json(data["singles"])
-        for name, gcfg in VARIANTS.items():
-            result, rooms, rooms_guess = cli.solve(tour, ms, singles, drift, gcfg, RoomConfig())
+        for name, (gcfg, room_iou) in VARIANTS.items():
+            result, rooms, rooms_guess = cli.solve(tour, ms, singles, drift, gcfg, RoomConfig(iou_threshold=room_iou))
             s = cli.score(tour, result, rooms, rooms_guess)
             te, fp = s["trajectory_error"], s["floorplan"]
             rows.append({"seed": seed, "variant": name, "pairs": len(ms), "down_weighted": len(result.down_weighted),
@@ -84,6 +87,13 @@ def main() -> int:
                          "iou_guess": fp["guess"]["iou"], "iou_opt": fp["optimised"]["iou"],
                          "room_iou_guess": fp["guess"]["mean_room_iou"], "room_iou_opt": fp["optimised"]["mean_room_iou"],
                          "rooms_guess": len(rooms_guess), "rooms_opt": len(rooms)})
+        # the layouts' own limit: the same rooms placed through the true poses
+        h = float(np.median([p.camera_height for p in tour.panos]))
+        polys = [r.polygon for r in build_rooms(ms + singles, tour.true_poses, h, RoomConfig(iou_threshold=0.5))]
+        per_room = fp_metrics.per_room_iou(polys, tour.rooms_true)
+        print(f"seed {seed}: rooms 0.5 through the true poses: {len(polys)} rooms, floor-plan IoU "
+              f"{fp_metrics.floorplan_iou(polys, list(tour.rooms_true.values())):.3f}, mean room IoU "
+              f"{np.mean([v['iou'] for v in per_room.values()]):.3f}")
     print("| seed | graph | pairs | down-weighted | ATE guess (m / deg) | ATE optimised (m / deg) | floor-plan IoU "
           "guess -> optimised | mean room IoU guess -> optimised | rooms guess / optimised |")
     print("|---|---|---|---|---|---|---|---|---|")

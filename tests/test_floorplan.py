@@ -145,7 +145,8 @@ def test_rooms_group_merge_and_manhattan():
     # two rooms side by side; each pair sees part of its room, in its anchor's frame
     poses = np.array([[1.0, 1.0, 0.3], [2.0, 1.5, -0.4], [7.0, 1.0, 1.0], [8.0, 2.0, 2.0]])
     room_a, room_b = _rect(0, 0, 4, 3), _rect(5, 0, 10, 3)
-    seen = [(0, 1, _rect(0, 0, 3, 3)), (1, 0, _rect(1, 0, 4, 3)), (2, 3, _rect(5, 0, 9, 3)), (3, 2, _rect(6, 0, 10, 3))]
+    seen = [(0, 1, _rect(0, 0, 3.5, 3)), (1, 0, _rect(0.5, 0, 4, 3)), (2, 3, _rect(5, 0, 9, 3)),
+            (3, 2, _rect(6, 0, 10, 3))]
     ms = [PairMeasurement(a, b, np.zeros(3), np.eye(3), pose2d.apply_inverse(poses[a], lay)) for a, b, lay in seen]
     rooms = build_rooms(ms, poses, 1.5)
     assert len(rooms) == 2

@@ -3,8 +3,8 @@
 1. Each pair's joint layout (A's frame, metres) is placed in the map through A's pose
    (``pose2d.apply``): the optimised pose for the floor plan, the guessed pose for the baseline.
 2. Layouts are grouped into rooms with union-find: two layouts join when their IoU is at least
-   ``iou_threshold`` (a view into the next room through an opening overlaps it little, so rooms
-   stay apart; layouts of one room overlap much).
+   ``iou_threshold`` (default 0.5: a view into the next room through an opening overlaps it little, so
+   rooms stay apart; layouts of one room overlap much).
 3. A room's layouts are merged by union (``geometry.polygons.polygon_union``, largest part kept).
 4. The union is post-processed with ``postprocess.polygon_to_mostly_manhattan`` on a top-down grid
    centred on the room, in camera-height units, wide enough to hold it (the raw union is kept when
@@ -28,7 +28,7 @@ from .graph import PairMeasurement
 
 @dataclass(frozen=True)
 class RoomConfig:
-    iou_threshold: float = 0.3
+    iou_threshold: float = 0.5  # 0.3 joined neighbouring rooms seen through openings (docs/floorplan.md)
     manhattan: bool = True
     grid_size: int = 128  # pixels of the post-processing grid (supersampled 4x inside), as the model's view
     margin: float = 1.2  # the grid's half-extent over the room's largest half-extent
