@@ -37,7 +37,7 @@ train:
   lr_min: 1.0e-6
   amp: true
   seed: 5
-  threads: 2
+  threads: 1
   workers: 0
   log_every: 10
   val_every: 500
