@@ -6,7 +6,7 @@
 Per seed the tour's guesses are drawn (psmnet_core.floorplan.tour.drift_poses), the pairs estimated once
 with the shipped model (cached as JSON in --out, so variants of the graph and the rooms cost no network
 time), and every variant is solved and scored as psmnet-floorplan does (cli.solve, cli.score). Prints a
-Markdown table and writes --out/bench.json.
+Markdown table and writes --out/bench_<pose refinement>.json.
 """
 from __future__ import annotations
 
@@ -22,7 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from psmnet_core.atomic_io import atomic_write_text  # noqa: E402
 from psmnet_core.floorplan import cli  # noqa: E402
-from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement  # noqa: E402
+from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement, optimise_tour  # noqa: E402
+from psmnet_core.geometry import pose2d  # noqa: E402
 from psmnet_core.floorplan.pairs import PairingConfig, select_pairs  # noqa: E402
 from psmnet_core.floorplan import metrics as fp_metrics  # noqa: E402
 from psmnet_core.floorplan.rooms import RoomConfig, build_rooms  # noqa: E402
@@ -54,6 +55,7 @@ def main() -> int:
     ap.add_argument("--same-room", action="store_true")
     ap.add_argument("--max-pair-distance", type=float, default=PairingConfig.max_distance_m)
     ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--pose-refinement", choices=("sp2", "sp2+align"), default="sp2+align")
     ap.add_argument("--num-threads", type=int, default=1)
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -63,12 +65,13 @@ def main() -> int:
     for seed in args.seeds:
         tour = read_zind_tour(args.tour, drift, seed)
         pairs = select_pairs(tour, PairingConfig(args.max_pair_distance, args.same_room))
-        cache = args.out / f"measurements_seed{seed}_{'room' if args.same_room else 'any'}_{args.max_pair_distance:g}.json"
+        cache = args.out / f"measurements_seed{seed}_{'room' if args.same_room else 'any'}_{args.max_pair_distance:g}_{args.pose_refinement}.json"
         t0 = time.time()
         if cache.is_file():
             data = json.loads(cache.read_text())
         else:
-            measure = measure or cli.EstimatorMeasure(args.checkpoint, "cpu", args.num_threads)
+            measure = measure or cli.EstimatorMeasure(args.checkpoint, "cpu", args.num_threads,
+                                                          pose_refinement=args.pose_refinement)
             ms = [measure(tour, a, b, relative_guess(tour, a, b)) for a, b in pairs]
             seen = {i for m in ms if len(m.layout) >= 3 for i in (m.a, m.b)}
             singles = [measure(tour, i, i, np.zeros(3)) for i in range(len(tour)) if i not in seen]
@@ -87,6 +90,25 @@ def main() -> int:
                          "iou_guess": fp["guess"]["iou"], "iou_opt": fp["optimised"]["iou"],
                          "room_iou_guess": fp["guess"]["mean_room_iou"], "room_iou_opt": fp["optimised"]["mean_room_iou"],
                          "rooms_guess": len(rooms_guess), "rooms_opt": len(rooms)})
+        # the pair estimates against their own guesses: does the estimator move a guess towards the truth?
+        rels = [pose2d.compose(pose2d.invert(tour.true_poses[m.a]), tour.true_poses[m.b]) for m in ms]
+        e_meas = [pose2d.pose_error(m.pose, r) for m, r in zip(ms, rels)]
+        e_guess = [pose2d.pose_error(relative_guess(tour, m.a, m.b), r) for m, r in zip(ms, rels)]
+        print(f"seed {seed}: pair poses, median error: guess {np.median([e[0] for e in e_guess]):.3f} m / "
+              f"{np.median([e[1] for e in e_guess]):.2f} deg -> estimate {np.median([e[0] for e in e_meas]):.3f} m / "
+              f"{np.median([e[1] for e in e_meas]):.2f} deg")
+        # control: the same pairs and covariances, measured by the truth plus noise drawn from the covariance
+        # (what the graph gives when the estimator's uncertainty is honest and its errors independent)
+        rng = np.random.default_rng(1000 + seed)
+        control = []
+        for m in ms:
+            rel = pose2d.compose(pose2d.invert(tour.true_poses[m.a]), tour.true_poses[m.b])
+            noisy = pose2d.add_delta(rel, rng.multivariate_normal(np.zeros(3), np.asarray(m.covariance)))
+            control.append(PairMeasurement(m.a, m.b, noisy, m.covariance, m.layout))
+        result = optimise_tour(tour.guesses, control, drift, GraphConfig())
+        ctl = fp_metrics.trajectory_error(result.poses, tour.true_poses)
+        print(f"seed {seed}: control (truth + claimed-covariance noise): ATE {ctl['translation_rmse_m']:.3f} m / "
+              f"{ctl['rotation_rmse_deg']:.2f} deg, {len(result.down_weighted)} down-weighted")
         # the layouts' own limit: the same rooms placed through the true poses
         h = float(np.median([p.camera_height for p in tour.panos]))
         polys = [r.polygon for r in build_rooms(ms + singles, tour.true_poses, h, RoomConfig(iou_threshold=0.5))]
@@ -102,7 +124,7 @@ def main() -> int:
               f"{r['ate_guess_deg']:.2f} | {r['ate_opt_m']:.3f} / {r['ate_opt_deg']:.2f} | {r['iou_guess']:.3f} -> "
               f"{r['iou_opt']:.3f} | {r['room_iou_guess']:.3f} -> {r['room_iou_opt']:.3f} | "
               f"{r['rooms_guess']} / {r['rooms_opt']} |")
-    atomic_write_text(args.out / "bench.json", json.dumps(rows, indent=2) + "\n")
+    atomic_write_text(args.out / f"bench_{args.pose_refinement}.json", json.dumps(rows, indent=2) + "\n")
     return 0
 
 

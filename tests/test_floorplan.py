@@ -313,3 +313,16 @@ def test_cli_checks_outputs_before_any_estimate(zind_sample_dir, tmp_path):
     assert not calls and not (zind_sample_dir / "fp").exists()
     with pytest.raises(SystemExit):
         cli.main([str(zind_sample_dir), "--out", str(tmp_path / "o"), "--max-pair-distance", "0"])
+
+
+def test_zind_reader_skips_a_missing_image(zind_sample_dir, tmp_path):
+    tour_dir = tmp_path / "tour"
+    (tour_dir / "panos").mkdir(parents=True)
+    (tour_dir / "zind_data.json").symlink_to(zind_sample_dir / "zind_data.json")
+    gone = "floor_01_partial_room_06_pano_11.jpg"
+    for img in (zind_sample_dir / "panos").iterdir():
+        if img.name != gone:
+            (tour_dir / "panos" / img.name).symlink_to(img)
+    tour = read_zind_tour(tour_dir)
+    assert len(tour) == 31 and gone not in {p.image.name for p in tour.panos}
+    assert len(tour.skipped) == 1 and gone in tour.skipped[0] and "image not found" in tour.skipped[0]

@@ -30,6 +30,7 @@ from .tour import DriftModel, Tour, read_tour, relative_guess
 
 # measure(tour, a, b, guess of b in a) -> PairMeasurement; a == b asks for the single view of panorama a
 Measure = Callable[[Tour, int, int, np.ndarray], PairMeasurement]
+POSE_REFINEMENTS = ("sp2", "sp2+align")  # inference.POSE_REFINEMENTS less "none"; no torch import at parse time
 OUTPUTS = ("poses.jsonl", "floorplan.geojson", "floorplan.png", "summary.json")
 
 
@@ -37,10 +38,12 @@ class EstimatorMeasure:
     """Pair measurements from the PSMNet estimator, panoramas read through the shared decoder (a few cached:
     pairs are taken anchor by anchor, so the anchor's image is reused)."""
 
-    def __init__(self, checkpoint: Optional[Path], device: str, num_threads: Optional[int], cache: int = 6):
+    def __init__(self, checkpoint: Optional[Path], device: str, num_threads: Optional[int], cache: int = 6,
+                 pose_refinement: str = "sp2+align"):
         from ..inference import PSMNetEstimator  # torch loads only once the outputs have been checked
 
-        self.estimator = PSMNetEstimator(checkpoint=checkpoint, device=device, num_threads=num_threads)
+        self.estimator = PSMNetEstimator(checkpoint=checkpoint, device=device, num_threads=num_threads,
+                                         pose_refinement=pose_refinement)
         self._images: "OrderedDict[Path, np.ndarray]" = OrderedDict()
         self._cache = cache
 
@@ -88,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="kernel width in sigmas (default %(default)g)")
     ap.add_argument("--room-iou", type=float_in(0.0, 1.0, lo_open=True), default=RoomConfig.iou_threshold,
                     help="layouts overlapping by at least this IoU belong to one room (default %(default)g)")
+    ap.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default="sp2+align",
+                    help="the estimator's pose refinement (docs/model.md; 'none' would measure the guess again)")
     ap.add_argument("--checkpoint", type=Path, default=None, help="PSMNet checkpoint (default: the shipped one)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     ap.add_argument("--num-threads", type=int_in(1, 1024), default=None, help="torch threads (default: torch's)")
@@ -175,7 +180,8 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
     pairs = select_pairs(tour, PairingConfig(args.max_pair_distance, args.same_room, args.max_pairs))
     if measure is None:
         try:
-            measure = EstimatorMeasure(args.checkpoint, args.device, args.num_threads)
+            measure = EstimatorMeasure(args.checkpoint, args.device, args.num_threads,
+                                       pose_refinement=args.pose_refinement)
         except (FileNotFoundError, ValueError, RuntimeError) as exc:  # CheckpointError is a ValueError
             _err(f"cannot load the model: {exc}")
             return 2
@@ -219,7 +225,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         "rooms": {"optimised": len(rooms), "guess": len(rooms_guess)},
         "settings": {"seed": args.seed, "drift_translation": args.drift_translation,
                      "drift_yaw_deg": args.drift_yaw_deg, "max_pair_distance_m": args.max_pair_distance,
-                     "same_room": args.same_room, "max_pairs": args.max_pairs, "room_iou": args.room_iou,
+                     "same_room": args.same_room, "pose_refinement": args.pose_refinement, "max_pairs": args.max_pairs, "room_iou": args.room_iou,
                      "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped"},
     }
     summary.update(score(tour, result, rooms, rooms_guess))
