@@ -22,7 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from psmnet_core.atomic_io import atomic_write_text  # noqa: E402
 from psmnet_core.floorplan import cli  # noqa: E402
-from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement, optimise_tour  # noqa: E402
+from psmnet_core.floorplan.graph import (GraphConfig, PairMeasurement, measurement_from_truth,  # noqa: E402
+                                        optimise_tour)
 from psmnet_core.geometry import pose2d  # noqa: E402
 from psmnet_core.floorplan.pairs import PairingConfig, select_pairs  # noqa: E402
 from psmnet_core.floorplan import metrics as fp_metrics  # noqa: E402
@@ -109,6 +110,14 @@ def main() -> int:
         ctl = fp_metrics.trajectory_error(result.poses, tour.true_poses)
         print(f"seed {seed}: control (truth + claimed-covariance noise): ATE {ctl['translation_rmse_m']:.3f} m / "
               f"{ctl['rotation_rmse_deg']:.2f} deg, {len(result.down_weighted)} down-weighted")
+        # what a perfect estimator would give: exact pair poses on these pairs, and on every pair within the distance
+        for what, prs in (("these pairs", [(m.a, m.b) for m in ms]),
+                          ("all pairs within the distance", select_pairs(tour, PairingConfig(args.max_pair_distance)))):
+            exact = [measurement_from_truth(tour.true_poses, a, b) for a, b in prs]
+            ex = fp_metrics.trajectory_error(optimise_tour(tour.guesses, exact, drift, GraphConfig()).poses,
+                                             tour.true_poses)
+            print(f"seed {seed}: exact pair poses on {what} ({len(prs)}): ATE {ex['translation_rmse_m']:.3f} m / "
+                  f"{ex['rotation_rmse_deg']:.2f} deg")
         # the layouts' own limit: the same rooms placed through the true poses
         h = float(np.median([p.camera_height for p in tour.panos]))
         polys = [r.polygon for r in build_rooms(ms + singles, tour.true_poses, h, RoomConfig(iou_threshold=0.5))]
