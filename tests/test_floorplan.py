@@ -326,3 +326,18 @@ def test_zind_reader_skips_a_missing_image(zind_sample_dir, tmp_path):
     tour = read_zind_tour(tour_dir)
     assert len(tour) == 31 and gone not in {p.image.name for p in tour.panos}
     assert len(tour.skipped) == 1 and gone in tour.skipped[0] and "image not found" in tour.skipped[0]
+
+
+def test_cli_goes_on_past_an_unreadable_image(tmp_path, tiny_ckpt, capsys):
+    path = _jsonl_tour(tmp_path / "t", n_missing=0)
+    (tmp_path / "t" / "p3.png").write_bytes(b"\x89PNG\r\n\x1a\n not a picture")
+    out = tmp_path / "out"
+    rc = cli.main([str(path), "--out", str(out), "--checkpoint", str(tiny_ckpt), "--num-threads", "1",
+                   "--no-progress", "--no-single-views"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "p3.png" in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["pairs"]["selected"] == 6 and s["pairs"]["estimated"] == 3  # p3's three pairs fail, the others go on
+    assert len(s["pairs"]["failed"]) == 3 and all("p3" in f for f in s["pairs"]["failed"])
+    assert len((out / "poses.jsonl").read_text().splitlines()) == 4

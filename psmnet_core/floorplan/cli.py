@@ -182,7 +182,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         try:
             measure = EstimatorMeasure(args.checkpoint, args.device, args.num_threads,
                                        pose_refinement=args.pose_refinement)
-        except (FileNotFoundError, ValueError, RuntimeError) as exc:  # CheckpointError is a ValueError
+        except (FileNotFoundError, ValueError, RuntimeError) as exc:  # CheckpointError is a RuntimeError
             _err(f"cannot load the model: {exc}")
             return 2
     from tqdm import tqdm
