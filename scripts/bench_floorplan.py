@@ -66,7 +66,8 @@ def main() -> int:
     for seed in args.seeds:
         tour = read_zind_tour(args.tour, drift, seed)
         pairs = select_pairs(tour, PairingConfig(args.max_pair_distance, args.same_room))
-        cache = args.out / f"measurements_seed{seed}_{'room' if args.same_room else 'any'}_{args.max_pair_distance:g}_{args.pose_refinement}.json"
+        pairing = f"{'room' if args.same_room else 'any'}_{args.max_pair_distance:g}"
+        cache = args.out / f"measurements_seed{seed}_{pairing}_{args.pose_refinement}.json"
         t0 = time.time()
         if cache.is_file():
             data = json.loads(cache.read_text())
@@ -85,11 +86,13 @@ def main() -> int:
             te, fp = s["trajectory_error"], s["floorplan"]
             rows.append({"seed": seed, "variant": name, "pairs": len(ms), "down_weighted": len(result.down_weighted),
                          "estimate_seconds": data["seconds"],
-                         "ate_guess_m": te["guess"]["translation_rmse_m"], "ate_guess_deg": te["guess"]["rotation_rmse_deg"],
+                         "ate_guess_m": te["guess"]["translation_rmse_m"],
+                         "ate_guess_deg": te["guess"]["rotation_rmse_deg"],
                          "ate_opt_m": te["optimised"]["translation_rmse_m"],
                          "ate_opt_deg": te["optimised"]["rotation_rmse_deg"],
                          "iou_guess": fp["guess"]["iou"], "iou_opt": fp["optimised"]["iou"],
-                         "room_iou_guess": fp["guess"]["mean_room_iou"], "room_iou_opt": fp["optimised"]["mean_room_iou"],
+                         "room_iou_guess": fp["guess"]["mean_room_iou"],
+                         "room_iou_opt": fp["optimised"]["mean_room_iou"],
                          "rooms_guess": len(rooms_guess), "rooms_opt": len(rooms)})
         # the pair estimates against their own guesses: does the estimator move a guess towards the truth?
         rels = [pose2d.compose(pose2d.invert(tour.true_poses[m.a]), tour.true_poses[m.b]) for m in ms]

@@ -225,7 +225,8 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         "rooms": {"optimised": len(rooms), "guess": len(rooms_guess)},
         "settings": {"seed": args.seed, "drift_translation": args.drift_translation,
                      "drift_yaw_deg": args.drift_yaw_deg, "max_pair_distance_m": args.max_pair_distance,
-                     "same_room": args.same_room, "pose_refinement": args.pose_refinement, "max_pairs": args.max_pairs, "room_iou": args.room_iou,
+                     "same_room": args.same_room, "pose_refinement": args.pose_refinement,
+                     "max_pairs": args.max_pairs, "room_iou": args.room_iou,
                      "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped"},
     }
     summary.update(score(tour, result, rooms, rooms_guess))

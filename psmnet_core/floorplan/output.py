@@ -95,7 +95,8 @@ def draw_floorplan(tour: Tour, rooms: Sequence[Room], optimised: np.ndarray,
     (orange) and the optimised one (blue), the true path (black, thin) when known, and pair edges between the
     optimised positions coloured by their final weight (green 1, red 0)."""
     guess = tour.guesses
-    pts = [guess[:, :2], np.asarray(optimised)[:, :2]] + [r.polygon for r in rooms] + [np.asarray(q) for q in true_rooms]
+    pts = [guess[:, :2], np.asarray(optimised)[:, :2]] + [r.polygon for r in rooms]
+    pts += [np.asarray(q) for q in true_rooms]
     if tour.has_true_poses:
         pts.append(tour.true_poses[:, :2])
     allp = np.concatenate([p.reshape(-1, 2) for p in pts if len(p)])
