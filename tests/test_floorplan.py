@@ -341,3 +341,19 @@ def test_cli_goes_on_past_an_unreadable_image(tmp_path, tiny_ckpt, capsys):
     assert s["pairs"]["selected"] == 6 and s["pairs"]["estimated"] == 3  # p3's three pairs fail, the others go on
     assert len(s["pairs"]["failed"]) == 3 and all("p3" in f for f in s["pairs"]["failed"])
     assert len((out / "poses.jsonl").read_text().splitlines()) == 4
+
+
+def test_cli_drops_a_pair_with_an_unusable_covariance(zind_sample_dir, tmp_path, capsys):
+    good = _truth_measure([])
+
+    def measure(tour, a, b, guess):
+        m = good(tour, a, b, guess)
+        if (a, b) == (0, 1):
+            m.covariance = np.full((3, 3), np.nan)
+        return m
+
+    out = tmp_path / "z"
+    assert cli.main([str(zind_sample_dir), "--out", str(out), "--max-pairs", "10", "--no-progress"], measure=measure) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["pairs"]["estimated"] == 9 and "not finite" in s["pairs"]["failed"][0]
+    assert "not finite" in capsys.readouterr().err

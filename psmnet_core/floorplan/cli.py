@@ -22,7 +22,7 @@ from .. import cli_io
 from ..cli_io import OutputPathError, float_in, int_in
 from ..geometry import pose2d
 from . import metrics as fp_metrics
-from .graph import GraphConfig, PairMeasurement, optimise_tour
+from .graph import GraphConfig, PairMeasurement, optimise_tour, pair_noise_covariance
 from .output import write_geojson, write_json, write_picture, write_poses_jsonl
 from .pairs import PairingConfig, select_pairs
 from .rooms import RoomConfig, build_rooms
@@ -187,12 +187,17 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
             return 2
     from tqdm import tqdm
 
+    graph_cfg = GraphConfig(robust=args.robust, robust_k=args.robust_k)
     measurements: List[PairMeasurement] = []
     failed: List[str] = []
     t_pairs = time.time()
     for a, b in tqdm(pairs, desc="psmnet-floorplan", unit="pair", disable=args.no_progress, file=sys.stderr):
         try:
-            measurements.append(measure(tour, a, b, relative_guess(tour, a, b)))
+            m = measure(tour, a, b, relative_guess(tour, a, b))
+            if not np.all(np.isfinite(m.pose)):
+                raise ValueError(f"the estimated pose {m.pose} is not finite")
+            pair_noise_covariance(m, graph_cfg)  # a covariance the graph cannot take fails here, not in the solver
+            measurements.append(m)
         except (ValueError, OSError, RuntimeError) as exc:  # an unreadable image costs only its pairs
             failed.append(f"{tour.panos[a].id} - {tour.panos[b].id}: {exc}")
             _err(f"pair {failed[-1]}")
@@ -208,7 +213,6 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
                 failed.append(f"{tour.panos[i].id} (single view): {exc}")
                 _err(f"single view {failed[-1]}")
     t_graph = time.time()
-    graph_cfg = GraphConfig(robust=args.robust, robust_k=args.robust_k)
     room_cfg = RoomConfig(iou_threshold=args.room_iou)
     result, rooms, rooms_guess = solve(tour, measurements, singles, drift, graph_cfg, room_cfg)
     t_write = time.time()
