@@ -19,6 +19,7 @@ from psmnet_core.floorplan.rooms import RoomConfig, build_rooms, group_layouts
 from psmnet_core.floorplan.tour import (DriftModel, Tour, TourPano, drift_poses, read_tour_jsonl, read_zind_tour,
                                         relative_guess)
 from psmnet_core.geometry import pose2d
+from psmnet_core.geometry.polygons import signed_area
 
 EXACT = GraphConfig(pair_sigma_floor_m=0.0, pair_sigma_floor_deg=0.0)
 
@@ -301,6 +302,8 @@ def test_cli_on_the_zind_tour_with_a_stub_estimator(zind_sample_dir, tmp_path):
     for f in geo["features"]:
         ring = f["geometry"]["coordinates"][0]
         assert ring[0] == ring[-1] and f["properties"]["panoramas"]
+        assert signed_area(np.array(ring[:-1])) > 0  # counter-clockwise, metres
+        assert f["properties"]["area_m2"] == pytest.approx(signed_area(np.array(ring[:-1])))
 
 
 def test_cli_checks_outputs_before_any_estimate(zind_sample_dir, tmp_path):
