@@ -120,13 +120,13 @@ def _number(obj: Any, key: str, where: str) -> float:
         raise ValueError(f"{where}: missing field '{key}'")
     v = obj[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ValueError(f"{where}.{key}: expected a number, got {type(v).__name__}")
+        raise ValueError(f"{where}: '{key}' must be a number, got {type(v).__name__}")
     try:
         f = float(v)
     except OverflowError:
-        raise ValueError(f"{where}.{key}: number too large") from None
+        raise ValueError(f"{where}: '{key}' is too large a number") from None
     if not math.isfinite(f):
-        raise ValueError(f"{where}.{key}: must be a finite number, got {v}")
+        raise ValueError(f"{where}: '{key}' must be a finite number, got {v}")
     return f
 
 
@@ -148,7 +148,7 @@ def _parse_line(obj: Any, folder: Path) -> Tuple[TourPano, Optional[np.ndarray]]
     if "pose_guess" not in obj:
         raise ValueError(f"id {pid!r}: no 'pose_guess': every panorama needs a guessed pose")
     guess = _pose(obj["pose_guess"], "pose_guess")
-    h = _number(obj, "camera_height", "line")
+    h = _number(obj, "camera_height", f"id {pid!r}")
     if not 0.0 < h <= MAX_CAMERA_HEIGHT_M:
         raise ValueError(f"id {pid!r}: camera_height must be in (0, {MAX_CAMERA_HEIGHT_M:g}] m, got {h:g}")
     true = _pose(obj["pose_true"], "pose_true") if obj.get("pose_true") is not None else None
