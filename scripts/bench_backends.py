@@ -8,7 +8,9 @@ machine slows them alike. Per configuration the table gives the median over roun
 time of each stage the estimator reports (resize, network, boundary registration, polygon) and end
 to end, for 512 x 1024 panoramas with a noisy pose guess, the default ``sp2+align``. Size 128 is the
 shipped model; other sizes are the same small model at that input height (randomly initialised:
-the timing does not depend on the weights) and a top-down view of the same size.
+the timing does not depend on the weights) and a top-down view of the same size. Timings are only
+comparable on a quiet machine: with another process busy, two torch threads can be slowed many times
+over (OpenMP threads wait for each other), so run it alone.
 """
 from __future__ import annotations
 
@@ -49,20 +51,29 @@ def _checkpoint_for(size: int, folder: Path) -> str:
     return str(path)
 
 
+def make_pairs(path: Path, n: int = 4) -> None:
+    """The benchmark's 512 x 1024 pairs, rendered once in the parent (the renderer's memory is not the estimator's)."""
+    from psmnet_core.synth import make_pair
+
+    arrays = {}
+    for k in range(n):
+        p = make_pair(500 + k, width=1024)
+        arrays[f"a{k}"], arrays[f"b{k}"] = p.anchor_rgb, p.secondary_rgb
+        arrays[f"g{k}"] = np.asarray(p.pose) + np.array([0.3, -0.2, 0.25])
+        arrays[f"h{k}"] = np.array(p.camera_height)
+    np.savez(path, **arrays)
+
+
 def worker(backend: str, threads: int, batch: int, checkpoint: str, onnx_dir: str, iters: int) -> Dict[str, Any]:
     import torch
 
     from psmnet_core.inference import PSMNetEstimator
-    from psmnet_core.synth import make_pair
 
     torch.set_num_threads(threads)
     est = PSMNetEstimator(checkpoint, num_threads=threads, backend=backend,
                           onnx_dir=onnx_dir if backend == "onnxruntime" else None)
-    pairs = []
-    for k in range(batch):
-        p = make_pair(500 + k, width=1024)
-        guess = p.pose + np.array([0.3, -0.2, 0.25])
-        pairs.append((p.anchor_rgb, p.secondary_rgb, guess, p.camera_height))
+    data = np.load(Path(onnx_dir).parent / "pairs.npz")
+    pairs = [(data[f"a{k}"], data[f"b{k}"], data[f"g{k}"], float(data[f"h{k}"])) for k in range(batch)]
     for _ in range(3):  # warm-up: first-run allocations, oneDNN kernel choice, ORT graph optimisation
         est.estimate_batch(pairs)
     rows: List[Dict[str, float]] = []
@@ -97,6 +108,7 @@ def main() -> int:
     from psmnet_core.onnx_export import export_onnx
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_backends."))
+    make_pairs(tmp / "pairs.npz", max(int(b) for b in args.batches.split(",")))
     configs = []
     for size in (int(s) for s in args.sizes.split(",")):
         ck = _checkpoint_for(size, tmp)
