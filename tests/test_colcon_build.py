@@ -28,7 +28,7 @@ PACKAGE = "psmnet_ros"
 SHIPPED = ("package.xml", "setup.py", "setup.cfg", "resource", "psmnet_core", "psmnet_ros", "launch", "config")
 # the contract of the project: every console script setup.py declares
 CONSOLE_SCRIPTS = ("psmnet-demo", "psmnet-synth", "psmnet-infer", "psmnet-train", "psmnet-eval",
-                   "psmnet-replay", "psmnet_node")
+                   "psmnet-replay", "psmnet-export", "psmnet-floorplan", "psmnet_node")
 ARGPARSE_SCRIPTS = tuple(s for s in CONSOLE_SCRIPTS if s != "psmnet_node")  # psmnet_node takes ROS arguments only
 ROS_DEPENDS = {"rclpy", "sensor_msgs", "geometry_msgs", "visualization_msgs", "diagnostic_msgs", "std_msgs"}
 # third-party Python modules -> their rosdep key in package.xml, or None: pip only (no standard rosdep key)
