@@ -8,6 +8,7 @@ converts and checks them with the node's functions, runs the estimator, and writ
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -16,7 +17,7 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, Iterator, List, Optional, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -225,10 +226,122 @@ def _choose_topics(input_bag: Path, reader: Any, options: ReplayOptions) -> Dict
     }
 
 
+def _replay_settings(input_bag: Path, options: ReplayOptions) -> tuple:
+    """(ground truth or None, camera height, ceiling height, truth by stamp): the options, else the sidecar."""
+    gt_path = options.ground_truth or (input_bag / GROUND_TRUTH_FILE if input_bag.is_dir() else None)
+    ground_truth = load_ground_truth(gt_path) if gt_path is not None and Path(gt_path).is_file() else None
+    camera_height = options.camera_height
+    if camera_height is None:
+        camera_height = float(ground_truth.get("camera_height", 1.6)) if ground_truth else 1.6
+    ceiling_height = options.ceiling_height
+    if ceiling_height is None:
+        ceiling_height = float(ground_truth.get("ceiling_height", 2.7)) if ground_truth else 2.7
+    gt_by_stamp = {int(p["stamp_ns"]): p for p in ground_truth["pairs"]} if ground_truth else {}
+    return ground_truth, camera_height, ceiling_height, gt_by_stamp
+
+
+@contextlib.contextmanager
+def _open_reader(input_bag: Path, ts: Any) -> Iterator[Any]:
+    """rosbags' AnyReader, its many ways of failing to open a bag turned into ReplayError."""
+    from rosbags.highlevel import AnyReader
+
+    try:
+        reader_cm = AnyReader([input_bag], default_typestore=ts)
+        reader = reader_cm.__enter__()
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds for unreadable bags
+        raise ReplayError(f"cannot read bag {input_bag}: {exc}") from exc
+    try:
+        yield reader
+    finally:
+        reader_cm.__exit__(None, None, None)
+
+
+@contextlib.contextmanager
+def _staged_output(output_bag: Path) -> Iterator[Path]:
+    """The path to write the bag at: inside a marked folder beside ``output_bag``, moved into place only when the
+    block ends normally; the folder is removed in every case (an interrupted run leaves nothing)."""
+    for stale in remove_stale_staging(output_bag):
+        print(f"psmnet-replay: removed the partial output {stale} of an earlier run that was killed", file=sys.stderr)
+    output_bag.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=output_bag.parent, prefix=f".{output_bag.name}."))
+    try:
+        (staging / STAGING_MARKER).write_text(str(os.getpid()))
+        partial = staging / output_bag.name
+        yield partial
+        # the writer made the bag folder inside a 0700 temporary folder: give it what mkdir would
+        os.chmod(partial, 0o777 & ~current_umask())
+        os.replace(partial, output_bag)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _output_connections(writer: Any, reader: Any, ts: Any, options: ReplayOptions) -> tuple:
+    """(input topic -> connection, result kind -> connection) of the output bag."""
+    out_conns: Dict[str, Any] = {}
+    for conn in reader.connections:
+        if conn.topic in out_conns:
+            continue
+        if conn.msgtype in ts.types:
+            out_conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype, typestore=ts)
+        else:  # a type the typestore lacks: keep the bag's own definition
+            out_conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype, msgdef=conn.msgdef.data,
+                                                          rihs01=conn.digest)
+    ns = options.output_namespace.rstrip("/")
+    result_conns = {
+        "refined_pose": writer.add_connection(f"{ns}/refined_pose", "geometry_msgs/msg/PoseWithCovarianceStamped",
+                                              typestore=ts),
+        "layout": writer.add_connection(f"{ns}/layout", "geometry_msgs/msg/PolygonStamped", typestore=ts),
+    }
+    if options.marker is not None:
+        result_conns["layout_marker"] = writer.add_connection(f"{ns}/layout_marker", "visualization_msgs/msg/Marker",
+                                                              typestore=ts)
+    return out_conns, result_conns
+
+
+class _Messages:
+    """The bag's messages; a reader error (a damaged chunk) ends them and is kept in ``error``."""
+
+    def __init__(self, reader: Any) -> None:
+        self.reader = reader
+        self.count = 0
+        self.error: Optional[str] = None
+
+    def __iter__(self) -> Iterator[tuple]:
+        messages = iter(self.reader.messages())
+        while True:
+            try:
+                item = next(messages)
+            except StopIteration:
+                return
+            except Exception as exc:  # noqa: BLE001 - a damaged chunk ends the reading, not the replay
+                self.error = (f"the bag cannot be read past message {self.count} "
+                              f"({type(exc).__name__}: {exc}); the pairs before it were replayed")
+                tqdm.write(f"psmnet-replay: error: {self.error}", file=sys.stderr)
+                return
+            self.count += 1
+            yield item
+
+
+def _decode(reader: Any, conn: Any, raw: bytes, n: int, skipped: Dict[str, int]) -> Optional[tuple]:
+    """(message, stamp ns) of an input message, or None with the message counted under its kind."""
+    try:
+        msg = reader.deserialize(raw, conn.msgtype)
+    except Exception as exc:  # noqa: BLE001 - one bad message costs that message
+        skipped["undecodable"] = skipped.get("undecodable", 0) + 1
+        tqdm.write(f"message {n} on {conn.topic} skipped (undecodable, not copied): {type(exc).__name__}: {exc}",
+                   file=sys.stderr)
+        return None
+    try:
+        return msg, _stamp_ns_checked(msg.header.stamp)
+    except ValueError as exc:
+        skipped["bad_stamp"] = skipped.get("bad_stamp", 0) + 1
+        tqdm.write(f"message {n} on {conn.topic} skipped (bad_stamp): {exc}", file=sys.stderr)
+        return msg, None
+
+
 def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: ReplayOptions = ReplayOptions()
                ) -> ReplayResult:
     """Replay ``input_bag`` through ``estimator`` (anything with the PSMNetEstimator ``estimate`` method)."""
-    from rosbags.highlevel import AnyReader
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     input_bag, output_bag = Path(input_bag), Path(output_bag)
@@ -239,15 +352,7 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
     storage = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}.get(options.storage)
     if storage is None:
         raise ReplayError(f"unknown storage {options.storage!r} (mcap or sqlite3)")
-    gt_path = options.ground_truth or (input_bag / GROUND_TRUTH_FILE if input_bag.is_dir() else None)
-    ground_truth = load_ground_truth(gt_path) if gt_path is not None and Path(gt_path).is_file() else None
-    camera_height = options.camera_height
-    if camera_height is None:
-        camera_height = float(ground_truth.get("camera_height", 1.6)) if ground_truth else 1.6
-    ceiling_height = options.ceiling_height
-    if ceiling_height is None:
-        ceiling_height = float(ground_truth.get("ceiling_height", 2.7)) if ground_truth else 2.7
-    gt_by_stamp = {int(p["stamp_ns"]): p for p in ground_truth["pairs"]} if ground_truth else {}
+    ground_truth, camera_height, ceiling_height, gt_by_stamp = _replay_settings(input_bag, options)
 
     ts = _typestore()
     types = typestore_types(ts)
@@ -257,115 +362,53 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
                                        slop=options.slop)
     if options.pictures is not None:
         Path(options.pictures).mkdir(parents=True, exist_ok=True)
-
-    staging: Optional[Path] = None
     skipped: Dict[str, int] = {}
-    read_error: Optional[str] = None
-    for stale in remove_stale_staging(output_bag):
-        print(f"psmnet-replay: removed the partial output {stale} of an earlier run that was killed", file=sys.stderr)
-    try:
-        reader_cm = AnyReader([input_bag], default_typestore=ts)
-        reader = reader_cm.__enter__()
-    except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds for unreadable bags
-        raise ReplayError(f"cannot read bag {input_bag}: {exc}") from exc
-    try:
+
+    def answer(triple: tuple, timestamp: int, writer: Any, result_conns: Dict[str, Any]) -> None:
+        rec = _process(len(records), triple, estimator, types, camera_height, options)
+        records.append(rec)
+        if rec.estimate is None:
+            return
+        outs = build_outputs(types, rec.estimate, rec.stamp_ns, rec.frame_id, camera_height, options.marker)
+        for key, out_msg in (("refined_pose", outs.refined_pose), ("layout", outs.layout),
+                             ("layout_marker", outs.marker)):
+            if out_msg is not None:
+                writer.write(result_conns[key], timestamp, ts.serialize_cdr(out_msg, out_msg.__msgtype__))
+        if options.pictures is not None:
+            try:
+                rec.picture = _draw_picture(Path(options.pictures), rec, triple[0], triple[1], camera_height,
+                                            ceiling_height, gt_by_stamp.get(rec.stamp_ns))
+            except Exception as exc:  # noqa: BLE001 - a picture is not worth the run
+                tqdm.write(f"pair {rec.pair_id}: no picture: {type(exc).__name__}: {exc}", file=sys.stderr)
+
+    with _open_reader(input_bag, ts) as reader:
         chosen = _choose_topics(input_bag, reader, options)
         index_of = {chosen["anchor"]: 0, chosen["secondary"]: 1, chosen["pose"]: 2}
-        ns = options.output_namespace.rstrip("/")
-        # write into a fresh folder beside the output, renamed into place once complete
-        output_bag.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(dir=output_bag.parent, prefix=f".{output_bag.name}."))
-        (staging / STAGING_MARKER).write_text(str(os.getpid()))
-        partial = staging / output_bag.name
-        with Writer(partial, version=9, storage_plugin=storage) as writer:
-            out_conns = {}
-            for conn in reader.connections:
-                if conn.topic in out_conns:
-                    continue
-                if conn.msgtype in ts.types:
-                    out_conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype, typestore=ts)
-                else:  # a type the typestore lacks: keep the bag's own definition
-                    out_conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype, msgdef=conn.msgdef.data,
-                                                                  rihs01=conn.digest)
-            result_conns = {
-                "refined_pose": writer.add_connection(f"{ns}/refined_pose",
-                                                      "geometry_msgs/msg/PoseWithCovarianceStamped", typestore=ts),
-                "layout": writer.add_connection(f"{ns}/layout", "geometry_msgs/msg/PolygonStamped", typestore=ts),
-            }
-            if options.marker is not None:
-                result_conns["layout_marker"] = writer.add_connection(f"{ns}/layout_marker",
-                                                                      "visualization_msgs/msg/Marker", typestore=ts)
-            n_read = 0
+        messages = _Messages(reader)
+        with _staged_output(output_bag) as partial, Writer(partial, version=9, storage_plugin=storage) as writer:
+            out_conns, result_conns = _output_connections(writer, reader, ts, options)
             bar = tqdm(total=reader.message_count, desc="replay", unit="msg", disable=not options.progress)
-            messages = iter(reader.messages())
-            while True:
-                try:
-                    conn, timestamp, raw = next(messages)
-                except StopIteration:
-                    break
-                except Exception as exc:  # noqa: BLE001 - a damaged chunk ends the reading, not the replay
-                    read_error = (f"the bag cannot be read past message {n_read} "
-                                  f"({type(exc).__name__}: {exc}); the pairs before it were replayed")
-                    tqdm.write(f"psmnet-replay: error: {read_error}", file=sys.stderr)
-                    break
-                n_read += 1
+            for conn, timestamp, raw in messages:
                 bar.update(1)
                 index = index_of.get(conn.topic)
-                if index is None:
-                    writer.write(out_conns[conn.topic], timestamp, raw)
-                    continue
-                try:
-                    msg = reader.deserialize(raw, conn.msgtype)
-                except Exception as exc:  # noqa: BLE001 - one bad message costs that message
-                    # not copied either: a reader of the output bag would fail on it as this one did
-                    skipped["undecodable"] = skipped.get("undecodable", 0) + 1
-                    tqdm.write(f"message {n_read} on {conn.topic} skipped (undecodable, not copied): "
-                               f"{type(exc).__name__}: {exc}", file=sys.stderr)
-                    continue
+                decoded = None if index is None else _decode(reader, conn, raw, messages.count, skipped)
+                if index is not None and decoded is None:
+                    continue  # undecodable: not copied either, a reader of the output would fail on it too
                 writer.write(out_conns[conn.topic], timestamp, raw)
-                try:
-                    stamp_ns = _stamp_ns_checked(msg.header.stamp)
-                except ValueError as exc:
-                    skipped["bad_stamp"] = skipped.get("bad_stamp", 0) + 1
-                    tqdm.write(f"message {n_read} on {conn.topic} skipped (bad_stamp): {exc}", file=sys.stderr)
+                if decoded is None or decoded[1] is None:
                     continue
                 sync.note_time(timestamp)
-                sync.add(index, stamp_ns, msg)
+                sync.add(index, decoded[1], decoded[0])
                 while matched:
-                    triple = matched.pop(0)
-                    rec = _process(len(records), triple, estimator, types, camera_height, options)
-                    records.append(rec)
-                    if rec.estimate is not None:
-                        outs = build_outputs(types, rec.estimate, rec.stamp_ns, rec.frame_id, camera_height,
-                                             options.marker)
-                        for key, out_msg in (("refined_pose", outs.refined_pose), ("layout", outs.layout),
-                                             ("layout_marker", outs.marker)):
-                            if out_msg is not None:
-                                writer.write(result_conns[key], timestamp,
-                                             ts.serialize_cdr(out_msg, out_msg.__msgtype__))
-                        if options.pictures is not None:
-                            try:
-                                rec.picture = _draw_picture(Path(options.pictures), rec, triple[0], triple[1],
-                                                            camera_height, ceiling_height,
-                                                            gt_by_stamp.get(rec.stamp_ns))
-                            except Exception as exc:  # noqa: BLE001 - a picture is not worth the run
-                                tqdm.write(f"pair {rec.pair_id}: no picture: {type(exc).__name__}: {exc}",
-                                           file=sys.stderr)
+                    answer(matched.pop(0), timestamp, writer, result_conns)
                     bar.set_postfix(pairs=len(records))
             bar.close()
-        # the bag folder is made by the writer inside a 0700 temporary folder: give it what mkdir would
-        os.chmod(partial, 0o777 & ~current_umask())
-        os.replace(partial, output_bag)
-    finally:
-        reader_cm.__exit__(None, None, None)
-        if staging is not None:
-            shutil.rmtree(staging, ignore_errors=True)
 
     if options.jsonl is not None:
         _write_jsonl_atomic(Path(options.jsonl), [record_to_json(r) for r in records])
     return ReplayResult(pairs=records, output_bag=output_bag, topics=chosen, camera_height=camera_height,
-                        ground_truth=ground_truth, messages_read=n_read, skipped_messages=skipped,
-                        read_error=read_error)
+                        ground_truth=ground_truth, messages_read=messages.count, skipped_messages=skipped,
+                        read_error=messages.error)
 
 
 def _process(index: int, triple: tuple, estimator: Any, types: Any, camera_height: float,
@@ -506,7 +549,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f"psmnet-replay: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"\npsmnet-replay: interrupted; no output bag was written (the partial one was removed)",
+        print("\npsmnet-replay: interrupted; no output bag was written (the partial one was removed)",
               file=sys.stderr)
         return 130
     finally:
