@@ -21,10 +21,10 @@ from typing import IO, Any, Dict, List, Optional, Sequence, Tuple
 
 from tqdm import tqdm
 
-from .cli_io import (OutputPathError, check_writable_file, decode_line, dumps_strict, float_in, int_in, loads_line,
+from .cli_io import (OutputPathError, check_writable_file, decode_line, dumps_strict, int_in, loads_line,
                      refuse_inputs, short_repr, split_jsonl)
 from .image_decode import DEFAULT_MAX_PIXELS, ImageDecodeError, read_image_file
-from .inference import BACKENDS, DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS
+from .estimator_options import add_cli_arguments, from_cli
 
 REQUIRED = ("id", "anchor_image", "secondary_image", "pose_guess", "camera_height")
 
@@ -162,24 +162,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--resume", action="store_true",
                     help="continue an interrupted run: keep the lines --out already has and answer the rest")
     ap.add_argument("--checkpoint", type=Path, default=None, help="PSMNet checkpoint (default: the shipped one)")
-    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     ap.add_argument("--batch-size", type=int_in(1, 1024), default=1, help="pairs per network run (default 1)")
     ap.add_argument("--num-threads", type=int_in(1, 1024), default=None,
-                    help="torch CPU threads (default: torch's choice)")
-    ap.add_argument("--mask-threshold", type=float_in(0.0, 1.0, lo_open=True, hi_open=True), default=0.5)
-    ap.add_argument("--manhattan-threshold-deg", type=float_in(0.0, 45.0, lo_open=True), default=10.0)
-    ap.add_argument("--method", choices=("mostly_manhattan", "douglas_peucker"), default="mostly_manhattan")
-    ap.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default=DEFAULT_POSE_REFINEMENT,
-                    help="sp2: the network's pose; sp2+align: then register the predicted floor boundaries "
-                         f"(default {DEFAULT_POSE_REFINEMENT}; docs/pose_align.md); none: the pose guess is exact")
-    ap.add_argument("--two-way", action="store_true",
-                    help="a second network pass with B as the anchor; the layout comes from a top-down view twice "
-                         "as wide, so big rooms are not cut at its edge (twice the network time)")
-    ap.add_argument("--backend", choices=BACKENDS, default="torch",
-                    help="torch (eager PyTorch) or onnxruntime (the exported graphs; --num-threads sets ORT's threads)")
-    ap.add_argument("--onnx", type=Path, default=None,
-                    help="folder made by psmnet-export (default with --backend onnxruntime: the checkpoint exported "
-                         "once into ~/.cache/psmnet-ros/onnx)")
+                    help="CPU threads of torch and ONNX Runtime (default: their choice)")
+    add_cli_arguments(ap)  # the estimator's options, as every entry point offers them
     ap.add_argument("--max-image-pixels", type=int_in(1), default=DEFAULT_MAX_PIXELS,
                     help=f"refuse images with more pixels, read from the file header before decoding "
                          f"(default {DEFAULT_MAX_PIXELS})")
@@ -208,7 +194,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return fatal(f"input file not found: {args.pairs}")
     # every check on the output before the model loads and before any work
     try:
-        refuse_inputs([("--out", args.out)], [args.pairs] + [p for p in (args.checkpoint, args.onnx) if p])
+        refuse_inputs([("--out", args.out)], [args.pairs] + [p for p in (args.checkpoint, args.onnx_dir) if p])
         check_writable_file("--out", args.out)
         if args.out.exists() and not args.resume:
             raise OutputPathError(f"--out {args.out} already exists; pass --resume to continue that run, "
@@ -222,11 +208,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (OutputPathError, OSError) as exc:
         return fatal(str(exc))
     try:
-        est = PSMNetEstimator(
-            args.checkpoint, device=args.device, manhattan_threshold_deg=args.manhattan_threshold_deg,
-            mask_threshold=args.mask_threshold, polygon_method=args.method, num_threads=args.num_threads,
-            pose_refinement=args.pose_refinement, two_way=args.two_way, backend=args.backend, onnx_dir=args.onnx,
-        )
+        est = PSMNetEstimator.from_options(args.checkpoint, from_cli(args), num_threads=args.num_threads)
     except (CheckpointError, FileNotFoundError, ValueError, RuntimeError) as exc:  # RuntimeError: ONNX files
         return fatal(str(exc))
 

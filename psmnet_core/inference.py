@@ -24,19 +24,18 @@ import torch
 
 from .checkpoint import Checkpoint, CheckpointError, build_model_from_checkpoint, load_checkpoint
 from .cli_io import short_repr
+from .estimator_options import (BACKENDS, DEFAULT_POSE_REFINEMENT, MAX_POSE_TRANSLATION_M,  # noqa: F401 - re-exported
+                                POLYGON_METHODS, POSE_REFINEMENTS, EstimatorOptions)
 from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
 from .pose_align import BoundaryPoseRefiner
 from .two_way import canvas_grid, two_way_probs
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
-POLYGON_METHODS = ("mostly_manhattan", "douglas_peucker")
-# "none": the pose is known exactly and the layout uses it as given (the paper's ground-truth-pose setting);
-# "sp2": the network's pose; "sp2+align": then register the two predicted floor boundaries
-# (psmnet_core.pose_align), starting from the network's pose, keeping it when the registration is unreliable
-POSE_REFINEMENTS = ("none", "sp2", "sp2+align")
-BACKENDS = ("torch", "onnxruntime")
-DEFAULT_POSE_REFINEMENT = "sp2+align"  # docs/pose_align.md: measured better than "sp2" with the current model
+# pose refinements: "none": the pose is known exactly and the layout uses it as given (the paper's
+# ground-truth-pose setting); "sp2": the network's pose; "sp2+align": then register the two predicted floor
+# boundaries (psmnet_core.pose_align), starting from the network's pose, keeping it when the registration is
+# unreliable. The option names, defaults and ranges live in estimator_options.
 
 
 def exported_onnx_dir(ckpt: Checkpoint) -> Path:
@@ -117,7 +116,6 @@ def _mask_to_polygon():
 
 
 # Sanity ranges of the inputs: a pair of panoramas of one room, a camera on a tripod, a robot or a helmet.
-MAX_POSE_TRANSLATION_M = 100.0
 MAX_CAMERA_HEIGHT_M = 10.0
 MIN_PANORAMA_HEIGHT = 64  # pixels; half the shipped model's input height
 
@@ -281,6 +279,12 @@ class PSMNetEstimator:
         self.max_pose_translation_m = float(max_pose_translation_m)
         # the grid the layout is read from: A's view, or the two-way canvas (an odd size is refused here)
         self.layout_grid = canvas_grid(self.grid) if self.two_way else self.grid
+
+    @classmethod
+    def from_options(cls, checkpoint: Union[str, os.PathLike, Checkpoint, None], options: EstimatorOptions,
+                     num_threads: Optional[int] = None) -> "PSMNetEstimator":
+        """The estimator an entry point's options describe (psmnet_core.estimator_options)."""
+        return cls(checkpoint, device=options.device, num_threads=num_threads, **options.estimator_kwargs())
 
     # ------------------------------------------------------------------------------------------
     def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:

@@ -21,6 +21,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from psmnet_core.atomic_io import atomic_write_text
+from psmnet_core.estimator_options import add_cli_arguments
 from psmnet_ros.replay import PairRecord, ReplayError, ReplayOptions, check_bag, estimator_options, replay_bag
 
 REPO = Path(__file__).resolve().parents[1]
@@ -123,10 +124,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--bag", type=Path, default=DEFAULT_BAG, help="input bag (default: the example bag)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (its replay_bag/ is replaced)")
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped model)")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--pose-refinement", help="sp2 or sp2+align (default: the estimator's default)")
-    p.add_argument("--two-way", action="store_true",
-                   help="a second network pass with B as the anchor; layouts may reach past A's top-down view")
+    add_cli_arguments(p)  # the estimator's options, as every entry point offers them
     p.add_argument("--no-pictures", action="store_true")
     args = p.parse_args(argv)
 

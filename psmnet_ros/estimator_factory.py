@@ -23,12 +23,3 @@ def default_estimator_factory(checkpoint: Optional[str], device: str, options: D
     from psmnet_core.inference import PSMNetEstimator
 
     return PSMNetEstimator(checkpoint=checkpoint, device=device, **options)
-
-
-def pose_refinements() -> Optional[Tuple[str, ...]]:
-    """The estimator's pose-refinement choices, or None when this version of it has none."""
-    try:
-        from psmnet_core.inference import POSE_REFINEMENTS
-    except ImportError:
-        return None
-    return tuple(POSE_REFINEMENTS)

@@ -32,6 +32,8 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 
 from psmnet_core.image_decode import DEFAULT_MAX_PIXELS
 from psmnet_ros.diagnostics import NodeStats, level_of, make_diagnostic_array
+from psmnet_core.estimator_options import SPECS as OPTION_SPECS
+from psmnet_core.estimator_options import EstimatorOptions
 from psmnet_ros.estimator_factory import default_estimator_factory, resolve_device
 from psmnet_ros.estimator_worker import EstimatorWorker
 from psmnet_ros.msg_types import rclpy_types
@@ -73,8 +75,6 @@ def _descriptor(description: str, read_only: bool = False, float_range: Optional
 # name -> (default, descriptor)
 PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "checkpoint": ("", _descriptor("Model checkpoint (.pt); empty = the shipped default model", read_only=True)),
-    "device": ("cpu", _descriptor("Torch device: cpu, cuda or cuda:N (falls back to cpu with a warning)",
-                                  read_only=True, constraints="cpu | cuda | cuda:N")),
     "camera_height": (1.6, _descriptor("Camera height above the floor in metres (both cameras)",
                                        float_range=(0.05, 10.0))),
     "sync_slop": (0.05, _descriptor("Largest stamp spread (s, strict) of a synchronised triple",
@@ -86,19 +86,6 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
                                                    "publish best_effort)", read_only=True,
                                                    constraints="best_effort | reliable")),
     "qos_depth": (5, _descriptor("History depth of the input subscriptions", read_only=True, int_range=(1, 100))),
-    "manhattan_threshold_deg": (10.0, _descriptor("Angle (deg) within which layout edges snap to the dominant "
-                                                  "directions", read_only=True, float_range=(0.0, 45.0))),
-    "pose_refinement": ("", _descriptor("Pose refinement of the estimator: sp2 (the network), sp2+align (then "
-                                        "geometric alignment of the floor boundaries) or none (the guess is exact); "
-                                        "empty = the estimator's default", read_only=True,
-                                        constraints="'' | none | sp2 | sp2+align")),
-    "two_way": (False, _descriptor("Also run the network with the secondary view as the anchor and take the layout "
-                                   "from a top-down view twice as wide (big rooms are not cut at ~9 m); twice the "
-                                   "network time", read_only=True)),
-    "backend": ("torch", _descriptor("Network backend: torch (eager PyTorch) or onnxruntime (the graphs of "
-                                     "psmnet-export, on the CPU)", read_only=True, constraints="torch | onnxruntime")),
-    "onnx_dir": ("", _descriptor("Folder made by psmnet-export for backend onnxruntime; empty = the checkpoint "
-                                 "exported once into ~/.cache/psmnet-ros/onnx", read_only=True)),
     "max_tilt_deg": (5.0, _descriptor("Largest roll/pitch (deg) of a pose guess still treated as planar",
                                       float_range=(0.0, 90.0))),
     "publish_marker": (True, _descriptor("Also publish the layout as a LINE_STRIP marker")),
@@ -115,8 +102,6 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
         "file header (compressed) before anything is decoded or copied", int_range=(1, 2 ** 31 - 1))),
     "min_image_rows": (64, _descriptor("Smallest panorama height (rows) accepted; the model needs 64",
                                        int_range=(1, 100000))),
-    "max_pose_translation_m": (100.0, _descriptor("Pose guesses farther than this (m) from the anchor are refused "
-                                                  "(a wrong unit or a broken odometry)", float_range=(0.01, 1.0e6))),
     "max_future_stamp_s": (10.0, _descriptor(
         "Inputs stamped more than this (s) ahead of the node clock are refused, so they cannot wait in the "
         "synchroniser for a partner that never comes; 0 = no check (past stamps, as in replayed bags, are always "
@@ -124,6 +109,21 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "partner_timeout_s": (3.0, _descriptor("Warn when an input arrives but one of its partners has sent nothing for "
                                            "this long (s)", float_range=(0.1, 3600.0))),
 }
+
+
+def _option_parameters() -> Dict[str, Tuple[Any, ParameterDescriptor]]:
+    """The estimator's options as parameters, from their one spec (psmnet_core.estimator_options): same names,
+    defaults, ranges and help as the command-line tools; read-only unless the option may change while running."""
+    defaults = EstimatorOptions()
+    out = {}
+    for name, spec in OPTION_SPECS.items():
+        constraints = " | ".join(spec.choices) if spec.choices else ("cpu | cuda | cuda:N" if name == "device" else "")
+        out[name] = (getattr(defaults, name), _descriptor(spec.help, read_only=not spec.runtime,
+                                                          float_range=spec.range, constraints=constraints))
+    return out
+
+
+PARAMETERS.update(_option_parameters())
 
 
 def validate_parameter(name: str, value: Any) -> Optional[str]:
@@ -134,14 +134,11 @@ def validate_parameter(name: str, value: Any) -> Optional[str]:
         return f"qos_reliability must be 'best_effort' or 'reliable', got {value!r}"
     if name == "device" and not _DEVICE_RE.match(str(value)):
         return f"device must be cpu, cuda or cuda:N, got {value!r}"
-    if name == "backend" and value not in ("torch", "onnxruntime"):
-        return f"backend must be 'torch' or 'onnxruntime', got {value!r}"
-    if name == "pose_refinement" and value:
-        from psmnet_ros.estimator_factory import pose_refinements
-
-        known = pose_refinements()
-        if known is not None and value not in known:
-            return f"pose_refinement must be one of {', '.join(known)} (or empty for the default), got {value!r}"
+    if name in OPTION_SPECS and name != "device" and not (name == "pose_refinement" and value == ""):
+        try:  # the options' own checks: choices and open ranges that rclpy's descriptors cannot express
+            EstimatorOptions(**{name: value})
+        except (TypeError, ValueError) as exc:
+            return str(exc)
     if name == "marker_color":
         vals = list(value)
         if len(vals) != 4 or not all(0.0 <= float(v) <= 1.0 for v in vals):
@@ -278,16 +275,9 @@ class PsmnetNode(LifecycleNode):
         if warning:
             self._warn("device", warning)
         try:
-            options = {"manhattan_threshold_deg": float(self._p("manhattan_threshold_deg")),
-                       "max_pose_translation_m": float(self._p("max_pose_translation_m"))}
-            if self._p("pose_refinement"):
-                options["pose_refinement"] = str(self._p("pose_refinement"))
-            if self._p("two_way"):
-                options["two_way"] = True
-            if self._p("backend") != "torch":
-                options["backend"] = str(self._p("backend"))
-            if self._p("onnx_dir"):
-                options["onnx_dir"] = str(self._p("onnx_dir"))
+            values = {name: self._p(name) for name in OPTION_SPECS}
+            values["pose_refinement"] = values["pose_refinement"] or EstimatorOptions.pose_refinement  # "": default
+            options = EstimatorOptions(**values).changed_kwargs()
             self._estimator = self._estimator_factory(checkpoint, device, options)
         except Exception as exc:  # noqa: BLE001 - a failed load is reported, the node stays unconfigured
             self.configure_error = f"could not load the model ({checkpoint or 'shipped default'}): {exc}"

@@ -26,6 +26,7 @@ from psmnet_core.estimate import PairEstimate
 from psmnet_core.atomic_io import atomic_write_text, current_umask
 from psmnet_core.cli_io import (OutputPathError, check_writable_dir, check_writable_file, dumps_strict, float_in,
                                 int_in, refuse_inputs)
+from psmnet_core.estimator_options import add_cli_arguments, from_cli
 from psmnet_ros.msg_types import typestore_types
 from psmnet_ros.pair_processing import BadInput, MarkerStyle, PairInput, build_outputs, prepare_pair
 from psmnet_ros.sync import ApproximateTimeSynchronizer, stamp_to_ns
@@ -454,16 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jsonl", type=Path, help="write one result line per pair here")
     p.add_argument("--pictures", type=Path, help="write one PNG per pair into this folder")
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped model)")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:N)")
-    p.add_argument("--pose-refinement", help="sp2, sp2+align or none (default: the estimator's default)")
-    p.add_argument("--two-way", action="store_true",
-                   help="a second network pass with B as the anchor; layouts may reach past A's top-down view")
     p.add_argument("--num-threads", type=int_in(1, 1024), default=None,
                    help="CPU threads of torch and ONNX Runtime (default: their choice)")
-    p.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch",
-                   help="torch (eager PyTorch) or onnxruntime (the exported graphs, psmnet-export)")
-    p.add_argument("--onnx", type=Path, help="folder made by psmnet-export (default: the checkpoint exported once "
-                                             "into ~/.cache/psmnet-ros/onnx)")
+    add_cli_arguments(p)  # the estimator's options, as every entry point offers them
     p.add_argument("--camera-height", type=float_in(0.0, 10.0, lo_open=True),
                    help="metres, in (0, 10] (default: from ground_truth.json, else 1.6)")
     p.add_argument("--slop", type=float_in(0.0, 60.0, lo_open=True), default=0.05,
@@ -484,18 +478,10 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
 
 
 def estimator_options(args: argparse.Namespace) -> Dict[str, Any]:
-    """Estimator keyword options given on the command line."""
-    out: Dict[str, Any] = {}
-    if getattr(args, "pose_refinement", None):
-        out["pose_refinement"] = args.pose_refinement
-    if getattr(args, "two_way", False):
-        out["two_way"] = True
+    """Estimator keyword options given on the command line (psmnet_core.estimator_options)."""
+    out = from_cli(args).changed_kwargs()
     if getattr(args, "num_threads", None):
         out["num_threads"] = args.num_threads
-    if getattr(args, "backend", "torch") != "torch":
-        out["backend"] = args.backend
-    if getattr(args, "onnx", None) is not None:
-        out["onnx_dir"] = args.onnx
     return out
 
 
@@ -509,7 +495,7 @@ def _raise_terminated(signum: int, frame: Any) -> None:
 
 def check_outputs(args: argparse.Namespace) -> None:
     """Every output checked before the model loads: none is or lies in an input, each can be written."""
-    inputs = [args.input_bag] + [p for p in (args.checkpoint, getattr(args, "onnx", None)) if p]
+    inputs = [args.input_bag] + [p for p in (args.checkpoint, getattr(args, "onnx_dir", None)) if p]
     outputs = [("--out", args.out), ("--jsonl", args.jsonl), ("--pictures", args.pictures)]
     refuse_inputs(outputs, inputs)
     # the output bag folder appears whole at the end: nothing else may be written inside it

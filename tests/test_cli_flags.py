@@ -16,3 +16,24 @@ def test_infer_replay_and_eval_take_num_threads_and_a_two_way_flag():
     old = eval_parser().parse_args(["--data", "d", "--out", "o", "--threads", "1", "--two-way", "off"])
     assert (old.threads, old.two_way) == (1, "off")
     assert eval_parser().parse_args(["--data", "d", "--out", "o"]).two_way == "off"
+
+
+def test_every_estimator_option_is_offered_alike_by_the_cli_tools_and_the_node():
+    from psmnet_core.estimator_options import SPECS, EstimatorOptions, from_cli
+    from psmnet_ros.node import PARAMETERS
+
+    defaults = EstimatorOptions()
+    infer = infer_parser().parse_args(["p.jsonl", "--out", "o.jsonl"])
+    replay = replay_parser().parse_args(["bag", "--out", "o"])
+    for name in SPECS:
+        assert PARAMETERS[name][0] == getattr(defaults, name), name
+        assert PARAMETERS[name][1].description == SPECS[name].help, name
+        assert PARAMETERS[name][1].read_only == (not SPECS[name].runtime), name
+    assert from_cli(infer) == defaults and from_cli(replay) == defaults
+    chosen = ["--pose-refinement", "sp2", "--mask-threshold", "0.6", "--polygon-method", "douglas_peucker",
+              "--backend", "onnxruntime", "--max-pose-translation-m", "20", "--two-way"]
+    a = from_cli(infer_parser().parse_args(["p.jsonl", "--out", "o.jsonl", *chosen]))
+    b = from_cli(replay_parser().parse_args(["bag", "--out", "o", *chosen]))
+    assert a == b and a.changed_kwargs() == {"pose_refinement": "sp2", "mask_threshold": 0.6,
+                                             "polygon_method": "douglas_peucker", "backend": "onnxruntime",
+                                             "max_pose_translation_m": 20.0, "two_way": True}

@@ -394,7 +394,7 @@ def test_two_way_parameter_reaches_the_estimator(ros_context):
                       estimator_factory=lambda c, d, o: made.append(o) or GuessPlusDelta())
     try:
         node.trigger_configure()
-        assert made == [{"manhattan_threshold_deg": 10.0, "max_pose_translation_m": 100.0, "two_way": True}]
+        assert made == [{"two_way": True}]  # the options that differ from the estimator's defaults
         assert node.describe_parameter("two_way").read_only
     finally:
         node.destroy_node()
@@ -409,8 +409,7 @@ def test_lifecycle_transitions(ros_context):
     try:
         assert node._estimator is None and not node._subs and not made
         node.trigger_configure()
-        assert made == [(None, "cpu", {"manhattan_threshold_deg": 10.0, "max_pose_translation_m": 100.0,
-                                       "pose_refinement": "sp2"})]
+        assert made == [(None, "cpu", {"pose_refinement": "sp2"})]
         assert node._estimator is not None and not node._subs
         node.trigger_activate()
         assert len(node._subs) == 3 and node._active
