@@ -113,7 +113,7 @@ def layout_depth(polygon, camera_height: float, ceiling_height: float, width: in
     up = ceiling_height - camera_height
     # horizontal distance at which the ray meets the floor (below the horizon) or ceiling (above)
     with np.errstate(divide="ignore"):
-        d_plane = np.where(eps < 0, camera_height / np.tan(-eps), up / np.tan(eps))  # (H,)
+        d_plane = np.where(eps < 0, equirect.elevation_to_floor_distance(eps, camera_height), up / np.tan(eps))  # (H,)
     d_hit = np.minimum(d_plane[:, None], d_wall[None, :])  # (H, W)
     depth = d_hit / np.cos(eps)[:, None]
     depth[:, ~np.isfinite(d_wall)] = np.inf

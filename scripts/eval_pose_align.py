@@ -27,23 +27,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from psmnet_core.geometry import equirect, pose2d  # noqa: E402
+from psmnet_core.geometry import pose2d  # noqa: E402
 from psmnet_core.pose_align import AlignConfig, align_pose  # noqa: E402
 from psmnet_core.synth.export import pose_guess  # noqa: E402
-from psmnet_core.synth.visibility import ray_segment_distances  # noqa: E402
-
-
-def floor_mask_from_walls(origin: np.ndarray, yaw: float, segments: np.ndarray, width: int) -> np.ndarray:
-    """(H, W) bool equirect floor mask of a camera (camera-height units) among wall segments (S, 4)."""
-    hgt = width // 2
-    i = np.arange(width, dtype=np.float64)
-    j = np.arange(hgt, dtype=np.float64)
-    phi, _ = equirect.pixel_to_angles(i, np.zeros_like(i), width, hgt)
-    _, eps = equirect.pixel_to_angles(np.zeros_like(j), j, width, hgt)
-    d_wall, _ = ray_segment_distances(np.asarray(origin, dtype=np.float64), phi + yaw, segments)
-    with np.errstate(divide="ignore"):
-        d_floor = np.where(eps < 0, 1.0 / np.tan(-eps), np.inf)
-    return (eps < 0)[:, None] & (d_floor[:, None] < d_wall[None, :])
+from psmnet_core.synth.visibility import floor_mask_among_walls  # noqa: E402
 
 
 def synth_gt_masks(seed: int, width: int):
@@ -53,8 +40,8 @@ def synth_gt_masks(seed: int, width: int):
     geo = sample_pair_geometry(seed)
     h = geo.scene.camera_height
     walls = geo.scene.walls / h
-    ma = floor_mask_from_walls(geo.pose_a[:2] / h, geo.pose_a[2], walls, width)
-    mb = floor_mask_from_walls(geo.pose_b[:2] / h, geo.pose_b[2], walls, width)
+    ma = floor_mask_among_walls(geo.pose_a[:2] / h, geo.pose_a[2], walls, width)
+    mb = floor_mask_among_walls(geo.pose_b[:2] / h, geo.pose_b[2], walls, width)
     return ma, mb, geo.pose, h, geo.stratum
 
 
@@ -178,7 +165,7 @@ def run_synth_model(args, cfg: AlignConfig) -> None:
 
 def _polygon_mask(layout: np.ndarray, width: int) -> np.ndarray:
     seg = np.concatenate([layout, np.roll(layout, -1, 0)], 1)
-    return floor_mask_from_walls(np.zeros(2), 0.0, seg, width)
+    return floor_mask_among_walls(np.zeros(2), 0.0, seg, width)
 
 
 def run_zind(args, cfg: AlignConfig) -> None:

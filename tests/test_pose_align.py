@@ -13,7 +13,7 @@ from psmnet_core.inference import PSMNetEstimator
 from psmnet_core.model import PSMNet
 from psmnet_core.pose_align import AlignConfig, align_pose, extract_boundary
 from psmnet_core.synth import make_pair
-from psmnet_core.synth.visibility import ray_segment_distances
+from psmnet_core.synth.visibility import floor_mask_among_walls
 
 # the first eight seeds whose overlap is high or medium (low-overlap pairs are not expected to align)
 SEEDS = (0, 1, 3, 5, 6, 8, 9, 10)
@@ -27,13 +27,7 @@ def _perturbation(seed: int, h: float) -> np.ndarray:
 
 def _mask_from_walls(segments: np.ndarray, width: int) -> np.ndarray:
     """Equirect floor mask (H, W) of a camera at the origin among wall segments (S, 4), camera heights."""
-    hgt = width // 2
-    phi = (0.5 - (np.arange(width) + 0.5) / width) * 2 * math.pi
-    eps = (0.5 - (np.arange(hgt) + 0.5) / hgt) * math.pi
-    d_wall, _ = ray_segment_distances(np.zeros(2), phi, segments)
-    with np.errstate(divide="ignore"):
-        d_floor = np.where(eps < 0, 1.0 / np.tan(-eps), np.inf)
-    return (eps < 0)[:, None] & (d_floor[:, None] < d_wall[None, :])
+    return floor_mask_among_walls(np.zeros(2), 0.0, segments, width)
 
 
 @pytest.fixture(scope="module")

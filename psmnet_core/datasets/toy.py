@@ -48,7 +48,7 @@ def render_box_room(room: np.ndarray, position: np.ndarray, yaw: float, cam_h: f
     floor = z < -cam_h
     ceil = z > ceiling - cam_h
     wall = ~floor & ~ceil
-    d = cam_h / np.tan(-eps[floor])
+    d = equirect.elevation_to_floor_distance(eps[floor], cam_h)
     fx, fy = position[0] + d * dx[floor], position[1] + d * dy[floor]
     img[floor] = _floor_colour(fx, fy)
     img[ceil] = 0.92

@@ -86,3 +86,19 @@ def covisibility(a: Polygon, b: Polygon) -> float:
     if a.area <= 0 or b.area <= 0:
         return 0.0
     return float(0.5 * (inter / a.area + inter / b.area))
+
+
+def floor_mask_among_walls(origin: np.ndarray, yaw: float, segments: np.ndarray, width: int) -> np.ndarray:
+    """(H, W) bool equirect floor mask of a camera at ``origin`` (camera-height units, heading ``yaw``) among wall
+    segments (S, 4): a pixel sees floor when its floor point is nearer than the first wall in its column."""
+    from ..geometry import equirect
+
+    hgt = width // 2
+    i = np.arange(width, dtype=np.float64)
+    j = np.arange(hgt, dtype=np.float64)
+    phi, _ = equirect.pixel_to_angles(i, np.zeros_like(i), width, hgt)
+    _, eps = equirect.pixel_to_angles(np.zeros_like(j), j, width, hgt)
+    d_wall, _ = ray_segment_distances(np.asarray(origin, dtype=np.float64), phi + yaw, segments)
+    with np.errstate(divide="ignore"):
+        d_floor = np.where(eps < 0, equirect.elevation_to_floor_distance(eps), np.inf)
+    return (eps < 0)[:, None] & (d_floor[:, None] < d_wall[None, :])
