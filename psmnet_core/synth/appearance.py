@@ -46,8 +46,7 @@ class Atlas:
         """Pyramid of the floor, ceiling or walls image (built once)."""
         cache = self.__dict__.setdefault("_mips", {})
         if name not in cache:
-            from .render import mip_levels
-            cache[name] = mip_levels(getattr(self, name))
+            cache[name] = tx.mip_levels(getattr(self, name))
         return cache[name]
 
 

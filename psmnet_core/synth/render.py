@@ -172,18 +172,6 @@ def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int = cv2.BO
     return out.reshape(rows * cols, ch)[:n]
 
 
-_MAX_LEVELS = 6
-
-
-def mip_levels(img: np.ndarray) -> list:
-    """Image pyramid (level k halves level k - 1) for distance-aware texture filtering."""
-    levels = [img]
-    while len(levels) < _MAX_LEVELS and min(levels[-1].shape[:2]) >= 8:
-        h, w = levels[-1].shape[:2]
-        levels.append(cv2.resize(levels[-1], ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA))
-    return levels
-
-
 def _sample_mip(levels: list, mx: np.ndarray, my: np.ndarray, footprint_texels: np.ndarray) -> np.ndarray:
     """Trilinear lookup: blend the two pyramid levels that bracket each pixel's footprint (in level-0 texels)."""
     lvl = np.clip(np.log2(np.maximum(footprint_texels, 1e-6)), 0, len(levels) - 1 - 1e-6)

@@ -171,3 +171,15 @@ def object_material(rng: np.random.Generator, kind: int, size_px: int, texel: fl
     else:
         tex = 0.9 + 0.2 * value_noise(rng, shape, (0.05 / texel + 1, 1.0 / texel))
     return tex.astype(np.float32)
+
+
+_MAX_LEVELS = 6
+
+
+def mip_levels(img: np.ndarray) -> list:
+    """Image pyramid (level k halves level k - 1) for distance-aware texture filtering."""
+    levels = [img]
+    while len(levels) < _MAX_LEVELS and min(levels[-1].shape[:2]) >= 8:
+        h, w = levels[-1].shape[:2]
+        levels.append(cv2.resize(levels[-1], ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA))
+    return levels
