@@ -22,7 +22,7 @@ import numpy as np
 
 from psmnet_core.atomic_io import atomic_write_text
 from psmnet_core.estimator_options import add_cli_arguments
-from psmnet_ros.replay import PairRecord, ReplayError, ReplayOptions, check_bag, estimator_options, replay_bag
+from psmnet_ros.replay import ReplayedPair, ReplayError, ReplayOptions, check_bag, estimator_options, replay_bag
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_BAG = REPO / "msg_examples" / "example_bag"
@@ -33,7 +33,7 @@ def _xyyaw(d: Dict[str, float]) -> np.ndarray:
     return np.array([d["x"], d["y"], d["yaw"]], dtype=np.float64)
 
 
-def summarise(rec: PairRecord, truth: Optional[Dict[str, Any]]) -> Dict[str, Any]:
+def summarise(rec: ReplayedPair, truth: Optional[Dict[str, Any]]) -> Dict[str, Any]:
     """Errors, areas and IoU of one replayed pair (truth may be None: no errors / IoU then)."""
     from psmnet_core.metrics import iou_2d, pose_errors, to_shape
 

@@ -32,7 +32,7 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 
 def compose_pair_picture(path: Path, rec: Any, anchor_msg: Any, secondary_msg: Any, camera_height: float,
                          ceiling_height: float, truth: Optional[Dict[str, Any]] = None) -> np.ndarray:
-    """Draw ``rec`` (a replay PairRecord with an estimate) and write it to ``path`` atomically; returns RGB."""
+    """Draw ``rec`` (a replay ReplayedPair with an estimate) and write it to ``path`` atomically; returns RGB."""
 
     est = rec.estimate
     layout = np.asarray(est.layout, dtype=np.float64).reshape(-1, 2)

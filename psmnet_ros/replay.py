@@ -65,7 +65,7 @@ class ReplayOptions:
 
 
 @dataclass
-class PairRecord:
+class ReplayedPair:
     """One synchronised triple of the bag and what became of it."""
 
     index: int
@@ -81,7 +81,7 @@ class PairRecord:
 
 @dataclass
 class ReplayResult:
-    pairs: List[PairRecord]
+    pairs: List[ReplayedPair]
     output_bag: Path
     topics: Dict[str, str]
     camera_height: float
@@ -186,7 +186,7 @@ def remove_stale_staging(output_bag: Path) -> List[Path]:
     return removed
 
 
-def record_to_json(rec: PairRecord) -> Dict[str, Any]:
+def record_to_json(rec: ReplayedPair) -> Dict[str, Any]:
     """A CONVENTIONS 7 output line, plus the stamp, frame and guess of the pair."""
     if rec.estimate is None:
         out: Dict[str, Any] = {"id": rec.pair_id, "error": rec.error or "unknown error"}
@@ -357,7 +357,7 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
 
     ts = _typestore()
     types = typestore_types(ts)
-    records: List[PairRecord] = []
+    records: List[ReplayedPair] = []
     matched: List[tuple] = []
     sync = ApproximateTimeSynchronizer(3, lambda *m: matched.append(m), queue_size=options.queue_size,
                                        slop=options.slop)
@@ -413,10 +413,10 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
 
 
 def _process(index: int, triple: tuple, estimator: Any, types: Any, camera_height: float,
-             options: ReplayOptions) -> PairRecord:
+             options: ReplayOptions) -> ReplayedPair:
     anchor_msg, _, pose_msg = triple
     stamp = stamp_to_ns(anchor_msg.header.stamp)
-    rec = PairRecord(index=index, pair_id=f"pair_{index:04d}_{stamp}", stamp_ns=stamp,
+    rec = ReplayedPair(index=index, pair_id=f"pair_{index:04d}_{stamp}", stamp_ns=stamp,
                      frame_id=str(anchor_msg.header.frame_id), guess=None)
     try:
         pair: PairInput = prepare_pair(*triple, max_tilt_deg=options.max_tilt_deg)
@@ -434,7 +434,7 @@ def _process(index: int, triple: tuple, estimator: Any, types: Any, camera_heigh
     return rec
 
 
-def _draw_picture(folder: Path, rec: PairRecord, anchor_msg: Any, secondary_msg: Any, camera_height: float,
+def _draw_picture(folder: Path, rec: ReplayedPair, anchor_msg: Any, secondary_msg: Any, camera_height: float,
                   ceiling_height: float, truth: Optional[Dict[str, Any]]) -> Path:
     """Both panoramas with the layout drawn on them, and a top-down plot, in one PNG."""
     from psmnet_ros.pictures import compose_pair_picture
