@@ -240,12 +240,13 @@ def warm_start_state(init_cfg: PSMNetConfig, cfg: PSMNetConfig, state: Mapping[s
     """``train.init_from``: the weights of a checkpoint of config ``init_cfg``, fitted to a model of config ``cfg``.
 
     The two configs must be equal except for the ``loss_*`` weights, or except that ``cfg`` adds the
-    edge channels: the first convolution then gets their input channels zero-initialised and everything
+    edge channels (with any ``edge_gain``): the first convolution then gets their input channels zero-initialised and everything
     else is copied, so the new model starts out computing exactly what the checkpoint did."""
     a, b = init_cfg.network_dict(), cfg.network_dict()
     if a == b:
         return dict(state)
-    if not a["edge_channels"] and b["edge_channels"] and {**a, "edge_channels": True} == b:
+    # adding the channels: the checkpoint's edge_gain means nothing (it had no edge channels to scale)
+    if not a["edge_channels"] and b["edge_channels"] and {**a, "edge_channels": True, "edge_gain": b["edge_gain"]} == b:
         return widen_first_conv(dict(state), dict(target))
     diff = sorted(k for k in b if a.get(k) != b[k])
     raise ValueError(f"{where}: its model config differs from this config's model section in "

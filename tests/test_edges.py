@@ -94,6 +94,10 @@ def test_config_round_trip_and_old_configs_read_as_off():
     assert PSMNetConfig.from_dict(old).edge_channels is False
     with pytest.raises(ValueError, match="edge_channels"):
         PSMNetConfig.tiny(edge_channels="yes")
+    gained = PSMNetConfig.tiny(edge_channels=True, edge_gain=10.0)
+    assert PSMNetConfig.from_dict(gained.to_dict()) == gained
+    with pytest.raises(ValueError, match="edge_gain"):
+        PSMNetConfig.tiny(edge_channels=True, edge_gain=0.0)
     model = PSMNet(cfg)
     assert model.encoder.conv1.in_channels == 6 and PSMNet(PSMNetConfig.tiny()).encoder.conv1.in_channels == 3
 
@@ -127,6 +131,26 @@ def test_widened_model_computes_exactly_what_the_original_did():
         train.warm_start_state(base_cfg, other, base.state_dict(), PSMNet(other).state_dict())
     with pytest.raises(ValueError, match="cannot widen"):
         widen_first_conv(wide.state_dict(), base.state_dict())
+
+
+def test_edge_gain_scales_what_conv1_sees_and_warm_starts_alike():
+    torch.manual_seed(0)
+    base_cfg = PSMNetConfig.tiny()
+    base = PSMNet(base_cfg).eval()
+    one = PSMNet(PSMNetConfig.tiny(edge_channels=True)).eval()
+    ten_cfg = PSMNetConfig.tiny(edge_channels=True, edge_gain=10.0)
+    ten = PSMNet(ten_cfg).eval()
+    ten.load_state_dict(train.warm_start_state(base_cfg, ten_cfg, base.state_dict(), ten.state_dict()))
+    a, b, g = _pair(base_cfg)
+    with torch.no_grad():  # zero-initialised edge weights: the gain changes nothing at the start either
+        assert torch.allclose(base(a, b, g)["topdown_logits"], ten(a, b, g)["topdown_logits"], atol=1e-6, rtol=0)
+        one.load_state_dict(ten.state_dict())
+        w = torch.zeros_like(one.encoder.conv1.weight)
+        w[:, 3:] = 0.1
+        one.encoder.conv1.weight.copy_(w)
+        ten.encoder.conv1.weight.copy_(w / 10.0)  # a tenth of the weight on a ten-fold input: the same conv1 output
+        x = a[:1]
+        assert torch.allclose(one.encoder(x)[0], ten.encoder(x)[0], atol=1e-5)
 
 
 def test_estimator_refuses_weights_of_the_other_configuration(tmp_path):

@@ -38,6 +38,9 @@ class PSMNetConfig:
     single_view: bool = False                   # one panorama in, its own visible layout out
     detach_refined_pose: bool = True            # the layout branch warps through refined.detach()
     edge_channels: bool = False                 # fixed edge-orientation map beside RGB at the encoder input (model/edges.py)
+    # the edge channels enter conv1 times this; under Adam it also multiplies the pace of their weights, which a
+    # warm start begins at zero and Adam moves by about lr a step (500 steps at 5e-5 left them at 3 % of RGB's)
+    edge_gain: float = 1.0
     loss_mu: float = 0.5                        # L_p = mu L1(rot) + (1 - mu) L1(trans)
     loss_lambda: float = 0.5                    # L = (1 - lambda) L_p + lambda L_l
     loss_nll_weight: float = 0.1                # weight of the Laplace NLL of the pose scale
@@ -74,6 +77,8 @@ class PSMNetConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if not isinstance(self.edge_channels, bool):  # a YAML "yes"/"no" string or a 0/1 would hide a typo
             raise ValueError(f"edge_channels must be true or false, got {self.edge_channels!r}")
+        if not (isinstance(self.edge_gain, (int, float)) and not isinstance(self.edge_gain, bool) and self.edge_gain > 0):
+            raise ValueError(f"edge_gain must be a positive number, got {self.edge_gain!r}")
         if not self.loss_secondary_only_weight > 0:
             raise ValueError(f"loss_secondary_only_weight must be positive, got {self.loss_secondary_only_weight}")
 
@@ -91,7 +96,8 @@ class PSMNetConfig:
         """Channels of conv1, layer1, layer2, layer3, layer4 (an EncoderChannels, which also carries
         ``edge_channels`` to the encoder)."""
         base = (64, 64, 128, 256, 512)
-        return EncoderChannels((max(8, int(round(c * self.encoder_width))) for c in base), self.edge_channels)  # type: ignore[return-value]
+        return EncoderChannels((max(8, int(round(c * self.encoder_width))) for c in base), self.edge_channels,
+                               self.edge_gain)  # type: ignore[return-value]
 
     # ---- (de)serialisation ---------------------------------------------------------------
     def to_dict(self) -> Dict[str, Any]:

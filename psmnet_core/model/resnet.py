@@ -30,10 +30,12 @@ class EncoderChannels(tuple):
     """
 
     edge_channels: bool
+    edge_gain: float
 
-    def __new__(cls, widths: Iterable[int], edge_channels: bool = False) -> "EncoderChannels":
+    def __new__(cls, widths: Iterable[int], edge_channels: bool = False, edge_gain: float = 1.0) -> "EncoderChannels":
         obj = super().__new__(cls, tuple(int(v) for v in widths))
         obj.edge_channels = bool(edge_channels)
+        obj.edge_gain = float(edge_gain)
         return obj
 
 
@@ -67,10 +69,14 @@ class ResNet18Encoder(nn.Module):
 
     TORCHVISION_CHANNELS = (64, 64, 128, 256, 512)
 
-    def __init__(self, channels: Sequence[int] = TORCHVISION_CHANNELS, edge_channels: Optional[bool] = None) -> None:
+    def __init__(self, channels: Sequence[int] = TORCHVISION_CHANNELS, edge_channels: Optional[bool] = None,
+                 edge_gain: Optional[float] = None) -> None:
         super().__init__()
         if edge_channels is None:  # not given: what the channel spec says (EncoderChannels), else plain RGB
             edge_channels = bool(getattr(channels, "edge_channels", False))
+        if edge_gain is None:
+            edge_gain = float(getattr(channels, "edge_gain", 1.0))
+        self.edge_gain = float(edge_gain)
         c = tuple(int(v) for v in channels)
         if len(c) != 5:
             raise ValueError(f"ResNet-18 needs 5 channel counts, got {c}")
@@ -94,7 +100,7 @@ class ResNet18Encoder(nn.Module):
         edges = self.edges(x) if self.edges is not None else None  # from the [0, 1] image, before normalising
         x = (x - self.mean) / self.std
         if edges is not None:
-            x = torch.cat([x, edges], 1)
+            x = torch.cat([x, edges * self.edge_gain if self.edge_gain != 1.0 else edges], 1)
         f0 = self.relu(self.bn1(self.conv1(x)))
         f1 = self.layer1(self.maxpool(f0))
         f2 = self.layer2(f1)
