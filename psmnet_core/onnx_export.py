@@ -248,6 +248,10 @@ class OnnxPSMNet:
                                  "export it with psmnet-export") from None
         if config_hash(cfg_dict) != meta.get("psmnet.config_hash"):
             raise OnnxModelError(f"{self.folder / names[0]}: its config does not match its config hash")
+        # compared with the defaults of fields added since the export filled in, on both sides
+        cfg_dict = self.cfg.to_dict()
+        if expect_config is not None:
+            expect_config = PSMNetConfig.from_dict(expect_config).to_dict()
         if expect_config is not None and config_hash(expect_config) != config_hash(cfg_dict):
             differ = sorted(k for k in set(cfg_dict) | set(expect_config) if cfg_dict.get(k) != expect_config.get(k))
             raise OnnxModelError(

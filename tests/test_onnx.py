@@ -141,3 +141,23 @@ def test_without_a_folder_the_checkpoint_is_exported_once_into_the_cache(tmp_pat
     r1, r2 = first.estimate(rgb, rgb, (0.5, 0.1, 0.2), 1.5), second.estimate(rgb, rgb, (0.5, 0.1, 0.2), 1.5)
     ref = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").estimate(rgb, rgb, (0.5, 0.1, 0.2), 1.5)
     assert np.allclose(r1.pose, r2.pose) and np.allclose(r1.pose, ref.pose, atol=1e-4)
+
+
+def test_an_export_from_before_a_config_field_existed_still_matches_its_checkpoint(tiny_onnx, tiny_ckpt, tmp_path):
+    """Graphs whose stored config lacks a field added later (its default) match the checkpoint's model."""
+    import onnx
+
+    from psmnet_core.onnx_export import config_hash
+
+    old = tmp_path / "old"
+    old.mkdir()
+    for name in (POSE_FILE, LAYOUT_FILE):
+        proto = onnx.load(str(tiny_onnx / name))
+        meta = {p.key: p for p in proto.metadata_props}
+        cfg = json.loads(meta["psmnet.config"].value)
+        cfg.pop("edge_channels", None)  # as written before the field existed
+        meta["psmnet.config"].value = json.dumps(cfg, sort_keys=True, default=list)
+        meta["psmnet.config_hash"].value = config_hash(cfg)
+        onnx.save(proto, str(old / name))
+    est = PSMNetEstimator(tiny_ckpt, backend="onnxruntime", onnx_dir=old, pose_refinement="sp2")
+    assert est.backend == "onnxruntime"
