@@ -85,8 +85,20 @@ def worker(backend: str, threads: int, batch: int, checkpoint: str, onnx_dir: st
         row["wall_ms"] = wall
         rows.append(row)
     out = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
-    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    out["peak_rss_mb"] = _peak_rss_mb()
     return out
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident memory: VmHWM, which starts anew at exec (ru_maxrss keeps the parent's)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def main() -> int:
