@@ -139,6 +139,20 @@ def short_repr(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+def finite_number(value: Any, name: str) -> float:
+    """A JSON number as a finite float; ValueError naming ``name`` otherwise (booleans, strings, NaN,
+    infinities and integers too large for a float, such as one of 400 digits)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name} must be a finite number, got {short_repr(value)}")
+    try:
+        out = float(value)
+    except OverflowError:
+        raise ValueError(f"{name} must be a finite number, got an integer of {len(str(abs(value)))} digits") from None
+    if not math.isfinite(out):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return out
+
+
 # -------------------------------------------------------------------------------------------------
 # JSON Lines
 

@@ -12,7 +12,6 @@ continues it where it stopped.
 from __future__ import annotations
 
 import argparse
-import math
 import signal
 import sys
 import time
@@ -21,8 +20,8 @@ from typing import IO, Any, Dict, List, Optional, Sequence, Tuple
 
 from tqdm import tqdm
 
-from .cli_io import (OutputPathError, check_writable_file, decode_line, dumps_strict, int_in, loads_line,
-                     refuse_inputs, short_repr, split_jsonl)
+from .cli_io import (OutputPathError, check_writable_file, decode_line, dumps_strict, finite_number, int_in,
+                     loads_line, refuse_inputs, short_repr, split_jsonl)
 from .image_decode import DEFAULT_MAX_PIXELS, ImageDecodeError, read_image_file
 from .estimator_options import add_cli_arguments, from_cli
 
@@ -35,15 +34,10 @@ class LineError(ValueError):
 
 def _number(value: Any, name: str) -> float:
     """A JSON number as a finite float; LineError otherwise (a 400-digit integer included)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise LineError(f"{name} must be a finite number, got {short_repr(value)}")
     try:
-        out = float(value)
-    except OverflowError:
-        raise LineError(f"{name} must be a finite number, got an integer of {len(str(value))} digits") from None
-    if not math.isfinite(out):
-        raise LineError(f"{name} must be a finite number, got {value!r}")
-    return out
+        return finite_number(value, name)
+    except ValueError as exc:
+        raise LineError(str(exc)) from None
 
 
 def parse_line(text: str, base: Path) -> Tuple[Any, Dict[str, Any]]:

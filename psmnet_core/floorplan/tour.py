@@ -118,16 +118,7 @@ def drift_poses(true_poses: np.ndarray, model: DriftModel, seed: int) -> np.ndar
 def _number(obj: Any, key: str, where: str) -> float:
     if not isinstance(obj, dict) or key not in obj:
         raise ValueError(f"{where}: missing field '{key}'")
-    v = obj[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ValueError(f"{where}: '{key}' must be a number, got {type(v).__name__}")
-    try:
-        f = float(v)
-    except OverflowError:
-        raise ValueError(f"{where}: '{key}' is too large a number") from None
-    if not math.isfinite(f):
-        raise ValueError(f"{where}: '{key}' must be a finite number, got {v}")
-    return f
+    return cli_io.finite_number(obj[key], f"{where}: '{key}'")
 
 
 def _pose(obj: Any, field_name: str) -> np.ndarray:
