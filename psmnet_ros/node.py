@@ -38,7 +38,7 @@ from psmnet_ros.estimator_factory import default_estimator_factory, resolve_devi
 from psmnet_ros.estimator_worker import EstimatorWorker
 from psmnet_ros.msg_types import rclpy_types
 from psmnet_ros.pair_processing import BadInput, MarkerStyle, PairInput, build_outputs, prepare_pair
-from psmnet_ros.sync import ApproximateTimeSynchronizer, stamp_to_ns
+from psmnet_ros.sync import ApproximateTimeSynchronizer, valid_stamp_ns
 
 # estimator_factory(checkpoint or None, device, options) -> object with .estimate(a, b, guess, camera_height)
 EstimatorFactory = Callable[[Optional[str], str, Dict[str, Any]], Any]
@@ -413,7 +413,11 @@ class PsmnetNode(LifecycleNode):
             if sync.note_time(now_ns):
                 self._stats.count("sync_resets")
                 self._warn("clock_jump", "the clock jumped backwards (looped bag?): synchroniser reset")
-            stamp_ns = stamp_to_ns(msg.header.stamp)
+            try:
+                stamp_ns = valid_stamp_ns(msg.header.stamp)
+            except ValueError as exc:
+                self._bad("bad_stamp", f"{name} message: {exc}")
+                return
             ahead_s = (stamp_ns - now_ns) / 1e9
             limit = float(self._p("max_future_stamp_s"))
             # a clock at 0 is sim time before the first /clock message: nothing to compare with yet

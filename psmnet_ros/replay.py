@@ -29,7 +29,7 @@ from psmnet_core.cli_io import (OutputPathError, check_writable_dir, check_writa
 from psmnet_core.estimator_options import add_cli_arguments, from_cli
 from psmnet_ros.msg_types import typestore_types
 from psmnet_ros.pair_processing import BadInput, MarkerStyle, PairInput, build_outputs, prepare_pair
-from psmnet_ros.sync import ApproximateTimeSynchronizer, stamp_to_ns
+from psmnet_ros.sync import ApproximateTimeSynchronizer, stamp_to_ns, valid_stamp_ns
 
 GROUND_TRUTH_FILE = "ground_truth.json"  # optional sidecar in the bag folder (see msg_examples/)
 DEFAULT_TOPICS = {
@@ -138,16 +138,6 @@ def _strict_line(line: Dict[str, Any]) -> str:
         keep = {k: line[k] for k in ("id", "stamp_ns", "frame_id") if k in line}
         return dumps_strict({**keep, "error": "the estimate holds a non-finite number (NaN or infinity)",
                              "error_kind": "estimator"})
-
-
-def _stamp_ns_checked(stamp: Any) -> int:
-    """A header stamp in nanoseconds; ValueError for one no ROS clock makes (nanosec outside [0, 1e9), sec < 0),
-    which would come back as a different stamp on the outputs."""
-    sec, nanosec = int(stamp.sec), int(stamp.nanosec)
-    if not 0 <= nanosec < 1_000_000_000 or sec < 0:
-        raise ValueError(f"header stamp sec={sec} nanosec={nanosec} is not a valid time "
-                         "(nanosec must be in [0, 999999999], sec >= 0)")
-    return stamp_to_ns(stamp)
 
 
 STAGING_MARKER = ".psmnet-replay-staging"  # in each staging folder: the PID of the replay writing it
@@ -333,7 +323,7 @@ def _decode(reader: Any, conn: Any, raw: bytes, n: int, skipped: Dict[str, int])
                    file=sys.stderr)
         return None
     try:
-        return msg, _stamp_ns_checked(msg.header.stamp)
+        return msg, valid_stamp_ns(msg.header.stamp)
     except ValueError as exc:
         skipped["bad_stamp"] = skipped.get("bad_stamp", 0) + 1
         tqdm.write(f"message {n} on {conn.topic} skipped (bad_stamp): {exc}", file=sys.stderr)

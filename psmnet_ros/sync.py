@@ -34,6 +34,16 @@ def stamp_to_ns(stamp: Any) -> int:
     return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
 
 
+def valid_stamp_ns(stamp: Any) -> int:
+    """:func:`stamp_to_ns` of a stamp a ROS clock can make; ValueError otherwise (nanosec outside
+    [0, 1e9) or sec < 0), which would come back as a different stamp on the outputs."""
+    sec, nanosec = int(stamp.sec), int(stamp.nanosec)
+    if not 0 <= nanosec < NS_PER_S or sec < 0:
+        raise ValueError(f"header stamp sec={sec} nanosec={nanosec} is not a valid time "
+                         "(nanosec must be in [0, 999999999], sec >= 0)")
+    return sec * NS_PER_S + nanosec
+
+
 class ApproximateTimeSynchronizer:
     """Match one message from each of ``n_inputs`` streams whose stamps lie within ``slop`` seconds.
 

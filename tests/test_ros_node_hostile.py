@@ -282,6 +282,13 @@ def test_stamps_far_ahead_backwards_and_duplicated(rig_of):
     assert rig.send_pair(_pano(), _pano(), np.array([1.0, 0.0, 0.0]), s)
     assert rig.node.stats.bad_input["duplicate_stamp"] == 1
     np.testing.assert_array_equal(rig.estimator.calls[-1][0], _pano())
+    # a stamp no clock makes (nanosec >= 1e9, which outputs would carry as another stamp): refused, counted
+    bad = rig.image(_pano(), stamps(), "pano_a")
+    bad.header.stamp.nanosec = 2_000_000_000
+    rig.pub_a.publish(bad)
+    assert wait_for(lambda: rig.node.stats.bad_input["bad_stamp"] == 1)
+    assert any("not a valid time" in t for k, t in rig.node.recent_warnings if k == "bad_stamp")
+    _good(rig, stamps)
     # the future limit is a parameter; 0 turns it off
     assert rig.node.set_parameters([Parameter("max_future_stamp_s", value=0.0)])[0].successful
     far = (now_s + 10**6) * NS_PER_S
