@@ -52,6 +52,10 @@ def parse_line(text: str, base: Path) -> Tuple[Any, Dict[str, Any]]:
     missing = [k for k in REQUIRED if k not in rec]
     if missing:
         raise LineError(f"missing field(s): {', '.join(missing)}")
+    try:  # the id comes back on the output line, which is strict JSON
+        dumps_strict(pid)
+    except (ValueError, RecursionError):
+        raise LineError("id must be strict JSON (no NaN or Infinity): it could not be written back") from None
     pg = rec["pose_guess"]
     if not isinstance(pg, dict) or any(k not in pg for k in ("x", "y", "yaw")):
         raise LineError('pose_guess must be an object {"x": m, "y": m, "yaw": rad}')

@@ -334,7 +334,8 @@ def test_resume_repairs_a_line_cut_by_a_hard_kill_and_handles_nan_ids(work):
     rc, out = _run(work, lines)
     assert rc == 0
     full = out.read_text().splitlines()
-    assert _strict(full[1])["id"] is None  # NaN cannot be written back
+    assert _strict(full[1]) == {"id": None, "error": "id must be strict JSON (no NaN or Infinity): it could not "
+                                                     "be written back"}  # not estimated under a missing id
     cut = "\n".join(full[:2]) + "\n" + full[2][:25]  # a kill in the middle of line 3
     out.write_text(cut)
     assert main([str(work / "pairs.jsonl"), "--out", str(out), "--resume", "--checkpoint", str(work / "tiny.pt"),
