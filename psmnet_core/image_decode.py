@@ -36,7 +36,7 @@ class ImageDecodeError(ValueError):
         self.kind = kind
 
 
-def image_header(data: bytes) -> Tuple[str, int, int]:
+def image_header(data: Union[bytes, memoryview]) -> Tuple[str, int, int]:
     """(format, width, height) from a JPEG, PNG or BMP header, without decoding the pixels."""
     if data[:8] == b"\x89PNG\r\n\x1a\n":
         if len(data) < 24 or data[12:16] != b"IHDR":
@@ -118,7 +118,7 @@ def decode_image(data: Union[bytes, bytearray, memoryview, np.ndarray], max_pixe
         raise ImageDecodeError("corrupt_compressed", f"{what} has no data")
     try:
         # the whole buffer: metadata segments (EXIF, XMP, ICC) can put a JPEG's frame header past 64 KiB
-        fmt, w, h = image_header(buf.tobytes())
+        fmt, w, h = image_header(memoryview(buf))  # no copy: only segment headers are read
     except ImageDecodeError as exc:
         raise ImageDecodeError(exc.kind, f"{what} ({buf.size} bytes) could not be decoded: {exc}") from None
     check_image_size(w, h, max_pixels, what)
