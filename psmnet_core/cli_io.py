@@ -104,7 +104,7 @@ def check_writable_file(name: str, path: PathLike) -> None:
     p = Path(path)
     if p.is_dir():
         raise OutputPathError(f"{name} {p} is a folder; give a file path")
-    _check_writable_folder(name, p.parent if str(p.parent) else Path("."), p)
+    _check_writable_folder(name, p.parent, p)  # Path("x").parent is "."
 
 
 def check_writable_dir(name: str, path: PathLike) -> None:

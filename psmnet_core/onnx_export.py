@@ -27,6 +27,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
+from .atomic_io import current_umask
 from .model.psmnet import PoseStageOutput
 
 OPSET = 17  # grid_sample needs >= 16; 17 is what ONNX Runtime and TensorRT 8.6+ both run
@@ -166,17 +167,11 @@ def export_onnx(checkpoint: Union[str, os.PathLike, None], out_dir: Union[str, o
         if check and max(diffs.values()) > PARITY_TOL:
             raise OnnxModelError(f"ONNX Runtime differs from PyTorch by up to {max(diffs.values()):.3g} "
                                  f"(tolerance {PARITY_TOL}): {diffs}")
-        os.chmod(staging, 0o777 & ~_umask())
+        os.chmod(staging, 0o777 & ~current_umask())
         os.replace(staging, out_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return {"files": [str(out_dir / f) for f in files], "max_abs_diff": diffs}
-
-
-def _umask() -> int:
-    from .atomic_io import current_umask
-
-    return current_umask()
 
 
 def _example_inputs(cfg: Any, batch: int = 2) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -492,7 +492,7 @@ def check_outputs(args: argparse.Namespace) -> None:
     refuse_inputs([("--jsonl", args.jsonl), ("--pictures", args.pictures)], [args.out])
     if args.out.exists():
         raise OutputPathError(f"output bag {args.out} already exists; choose a new path (bags are never overwritten)")
-    check_writable_dir("--out", args.out.parent if str(args.out.parent) else Path("."))
+    check_writable_dir("--out", args.out.parent)
     if args.jsonl is not None:
         check_writable_file("--jsonl", args.jsonl)
     if args.pictures is not None:
