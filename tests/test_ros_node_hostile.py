@@ -142,8 +142,11 @@ def _rss_mb() -> float:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def test_invalid_lifecycle_requests_are_refused_and_the_node_stays_up(rig_of, guarded_context):
-    rig = rig_of()
+def lifecycle_caller(rig: Rig):
+    """Ask for transitions through the node's change_state service, as ``ros2 lifecycle set`` does.
+
+    The transition then runs on the executor thread; calling ``trigger_*`` from the test thread instead
+    destroys subscriptions under the executor's wait set (InvalidHandle), which no real caller can do."""
     client = rig.peer.create_client(ChangeState, f"{rig.ns}/psmnet/change_state")
     assert client.wait_for_service(timeout_sec=10.0)
 
@@ -151,6 +154,13 @@ def test_invalid_lifecycle_requests_are_refused_and_the_node_stays_up(rig_of, gu
         future = client.call_async(ChangeState.Request(transition=Transition(id=transition_id, label=label)))
         assert wait_for(future.done, 10.0), "change_state did not answer (the node died?)"
         return future.result().success
+
+    return call
+
+
+def test_invalid_lifecycle_requests_are_refused_and_the_node_stays_up(rig_of, guarded_context):
+    rig = rig_of()
+    call = lifecycle_caller(rig)
 
     stamps = Stamps(1000)
     _good(rig, stamps)
@@ -327,6 +337,7 @@ def test_lifecycle_transitions_while_a_pair_is_in_flight(rig_of):
 
     rig = rig_of(estimator=Slow())
     node = rig.node
+    call = lifecycle_caller(rig)
     stamps = Stamps(6000)
     try:
         # deactivate while the estimator runs: the result is discarded (counted), not published
@@ -334,11 +345,11 @@ def test_lifecycle_transitions_while_a_pair_is_in_flight(rig_of):
         rig.publish(rig.image(_pano(), s, "pano_a"), rig.image(_pano(), s, "pano_b"),
                     make_pose_stamped(TYPES, s, "pano_a", (1, 0, 0)))
         assert started.wait(10.0)
-        node.trigger_deactivate()
+        assert call(label="deactivate")
         gate.set()
         assert wait_for(lambda: node.stats.discarded_inactive == 1)
         assert not rig.layouts
-        node.trigger_activate()
+        assert call(label="activate")
         assert wait_for(lambda: all(p.get_subscription_count() > 0 for p in (rig.pub_a, rig.pub_b, rig.pub_p)))
         _good(rig, stamps)
         # deactivate + cleanup while the estimator runs, then configure + activate again
@@ -349,12 +360,12 @@ def test_lifecycle_transitions_while_a_pair_is_in_flight(rig_of):
                     make_pose_stamped(TYPES, s, "pano_a", (1, 0, 0)))
         assert started.wait(10.0)
         threading.Timer(0.3, gate.set).start()
-        node.trigger_deactivate()
-        node.trigger_cleanup()
+        assert call(label="deactivate")
+        assert call(label="cleanup")
         assert node._worker is None and not node._pubs
         n = len(rig.layouts)
-        node.trigger_configure()
-        node.trigger_activate()
+        assert call(label="configure")
+        assert call(label="activate")
         assert wait_for(lambda: all(p.get_subscription_count() > 0 for p in (rig.pub_a, rig.pub_b, rig.pub_p))
                         and rig.peer.count_publishers(f"{rig.ns}/psmnet/layout") > 0)
         time.sleep(0.5)  # the new publishers are matched by the recorder
