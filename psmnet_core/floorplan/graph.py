@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence
+from typing import Any, List, Optional, Sequence, Tuple
 
 import gtsam
 import numpy as np
@@ -109,6 +109,41 @@ def pair_noise_covariance(m: PairMeasurement, cfg: GraphConfig) -> np.ndarray:
     return cov
 
 
+def robust_kernel(cfg: GraphConfig) -> Any:
+    """The pair factors' robust kernel (Huber or Cauchy at ``robust_k`` sigmas)."""
+    return (gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k) if cfg.robust == "huber"
+            else gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.robust_k))
+
+
+def prior_factor(key: int, guess: Sequence[float], cfg: GraphConfig) -> Any:
+    """The gauge: the first pose held at its guess."""
+    return gtsam.PriorFactorPose2(key, _pose2(guess), gtsam.noiseModel.Isotropic.Sigma(3, cfg.prior_sigma))
+
+
+def odometry_factor(key_a: int, key_b: int, guess_a: Sequence[float], guess_b: Sequence[float],
+                    drift: DriftModel) -> Any:
+    """Odometry between consecutive panoramas: measured by the guessed step, plain Gaussian noise of the drift model."""
+    step = pose2d.compose(pose2d.invert(np.asarray(guess_a, np.float64)), np.asarray(guess_b, np.float64))
+    noise = gtsam.noiseModel.Diagonal.Sigmas(drift.step_sigmas(step))
+    return gtsam.BetweenFactorPose2(key_a, key_b, _pose2(step), noise)
+
+
+def pair_factor(m: PairMeasurement, cfg: GraphConfig, kernel: Any) -> Tuple[Any, Any]:
+    """(the robust pair factor, its base Gaussian noise) of one pair estimate."""
+    base = gtsam.noiseModel.Gaussian.Covariance(pair_noise_covariance(m, cfg))
+    factor = gtsam.BetweenFactorPose2(m.a, m.b, _pose2(m.pose), gtsam.noiseModel.Robust.Create(kernel, base))
+    return factor, base
+
+
+def pair_report(index: int, m: PairMeasurement, factor: Any, base: Any, kernel: Any, values: Any,
+                cfg: GraphConfig) -> PairFactorReport:
+    """A pair factor at ``values``: its residual in sigmas and the kernel's weight there."""
+    # the kernel's weight is a function of the Mahalanobis norm of the residual under the base noise
+    r = float(np.linalg.norm(base.whiten(factor.unwhitenedError(values))))
+    w = float(kernel.weight(r))
+    return PairFactorReport(index, m.a, m.b, r, w, w < cfg.down_weight_threshold)
+
+
 def optimise_tour(guesses: np.ndarray, measurements: Sequence[PairMeasurement], drift: DriftModel = DriftModel(),
                   cfg: GraphConfig = GraphConfig()) -> GraphResult:
     """Optimise the poses (N, 3) of a tour from its guesses (also the initial values) and pair estimates."""
@@ -117,19 +152,15 @@ def optimise_tour(guesses: np.ndarray, measurements: Sequence[PairMeasurement], 
     if n == 0:
         raise ValueError("pose graph: the tour has no panoramas")
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(gtsam.PriorFactorPose2(0, _pose2(guesses[0]), gtsam.noiseModel.Isotropic.Sigma(3, cfg.prior_sigma)))
+    graph.add(prior_factor(0, guesses[0], cfg))
     for k in range(1, n):
-        step = pose2d.compose(pose2d.invert(guesses[k - 1]), guesses[k])
-        noise = gtsam.noiseModel.Diagonal.Sigmas(drift.step_sigmas(step))
-        graph.add(gtsam.BetweenFactorPose2(k - 1, k, _pose2(step), noise))
-    kernel = (gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k) if cfg.robust == "huber"
-              else gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.robust_k))
+        graph.add(odometry_factor(k - 1, k, guesses[k - 1], guesses[k], drift))
+    kernel = robust_kernel(cfg)
     pair_factors = []
     for m in measurements:
         if not (0 <= m.a < n and 0 <= m.b < n) or m.a == m.b:
             raise ValueError(f"pose graph: pair ({m.a}, {m.b}) does not name two panoramas of {n}")
-        base = gtsam.noiseModel.Gaussian.Covariance(pair_noise_covariance(m, cfg))
-        factor = gtsam.BetweenFactorPose2(m.a, m.b, _pose2(m.pose), gtsam.noiseModel.Robust.Create(kernel, base))
+        factor, base = pair_factor(m, cfg, kernel)
         graph.add(factor)
         pair_factors.append((factor, base))
     initial = gtsam.Values()
@@ -140,12 +171,8 @@ def optimise_tour(guesses: np.ndarray, measurements: Sequence[PairMeasurement], 
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
     values = optimizer.optimize()
     poses = np.array([[values.atPose2(k).x(), values.atPose2(k).y(), values.atPose2(k).theta()] for k in range(n)])
-    reports = []
-    for i, ((factor, base), m) in enumerate(zip(pair_factors, measurements)):
-        # the kernel's weight is a function of the Mahalanobis norm of the residual under the base noise
-        r = float(np.linalg.norm(base.whiten(factor.unwhitenedError(values))))
-        w = float(kernel.weight(r))
-        reports.append(PairFactorReport(i, m.a, m.b, r, w, w < cfg.down_weight_threshold))
+    reports = [pair_report(i, m, factor, base, kernel, values, cfg)
+               for i, ((factor, base), m) in enumerate(zip(pair_factors, measurements))]
     return GraphResult(poses, guesses.copy(), reports, int(optimizer.iterations()), float(graph.error(initial)),
                        float(graph.error(values)))
 

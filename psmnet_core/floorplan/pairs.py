@@ -29,20 +29,27 @@ class PairingConfig:
             raise ValueError(f"pairing: max_pairs must be >= 0, got {self.max_pairs}")
 
 
+def pair_distance(tour: Tour, a: int, b: int, cfg: PairingConfig = PairingConfig()) -> Optional[float]:
+    """The guessed distance of panoramas a and b when the rule pairs them, else None."""
+    g_a, g_b = tour.panos[a].pose_guess, tour.panos[b].pose_guess
+    d = float(np.hypot(g_b[0] - g_a[0], g_b[1] - g_a[1]))
+    if d > cfg.max_distance_m:
+        return None
+    if cfg.same_room:
+        ra, rb = tour.panos[a].room_true, tour.panos[b].room_true
+        if ra is None or ra != rb:
+            return None
+    return d
+
+
 def select_pairs(tour: Tour, cfg: PairingConfig = PairingConfig()) -> List[Tuple[int, int]]:
     """Index pairs (a, b) with a < b, sorted by a then b."""
-    g = tour.guesses
     out = []
     for a in range(len(tour)):
         for b in range(a + 1, len(tour)):
-            d = float(np.hypot(*(g[b, :2] - g[a, :2])))
-            if d > cfg.max_distance_m:
-                continue
-            if cfg.same_room:
-                ra, rb = tour.panos[a].room_true, tour.panos[b].room_true
-                if ra is None or ra != rb:
-                    continue
-            out.append((d, a, b))
+            d = pair_distance(tour, a, b, cfg)
+            if d is not None:
+                out.append((d, a, b))
     if cfg.max_pairs is not None:
         out = sorted(out)[: cfg.max_pairs]
     return sorted((a, b) for _, a, b in out)
