@@ -84,6 +84,24 @@ def test_pose_guess_noise_is_uniform_in_magnitude():
     assert abs(np.mean(np.arctan2(*(g[:, 1::-1] - pose[1::-1]).T))) < 0.15  # no preferred direction
 
 
+# Produced by pose_guess as it was before its noise moved to datasets.augment (its own rng stream then);
+# published synthetic sets carry these guesses, so any change to the stream or the formula shows here.
+_PUBLISHED_GUESSES = {
+    0: [0.6777291646276201, 0.18810049973755594, 3.124361951312057],
+    1: [1.2408033499010709, -0.5106465122925127, 2.581683633396929],
+    7: [0.5203725377769458, 0.14678759824908938, 2.7380540869167396],
+    123456: [0.27247674893739715, -0.4842055128294443, 2.587016481089199],
+    2**31 - 1: [2.1533055528317764, -0.8266947737475399, 2.295331476307161],
+}
+
+
+def test_pose_guess_stream_is_pinned():
+    pose = np.array([1.25, -0.5, 2.9])
+    for seed, want in _PUBLISHED_GUESSES.items():
+        assert pose_guess(seed, pose).tolist() == want, seed  # bit for bit: floats' repr round-trips
+    assert pose_guess(42, pose, 0.25, 5.0).tolist() == [1.3013306740918837, -0.4808712241279444, 2.8249761780364095]
+
+
 def test_cli_rejects_bad_arguments(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:  # argparse checks the range
         main(["--out", str(tmp_path), "--pairs", "0"])

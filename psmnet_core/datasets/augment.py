@@ -13,7 +13,8 @@ Derivations (CONVENTIONS 2-3; pose = B in A, p_A = R(yaw) p_B + t):
   i.e. y -> -y in both frames; the pose becomes (x, -y, -yaw) and polygons are
   reflected and reversed to stay counter-clockwise.
 - Pose noise (the paper): translation of uniform length in [0, max] in a uniform
-  direction, rotation uniform in [-max, max]; the guess is pose + noise.
+  direction, rotation uniform in [-max, max]; the guess is pose + noise. This module owns
+  the formula (``sample_pose_noise`` and its other draw order ``sample_pose_noise_signed``).
 - Photometric jitter: brightness, contrast, saturation and gamma, per image.
 """
 from __future__ import annotations
@@ -147,20 +148,54 @@ def mirror(rec: PairRecord) -> PairRecord:
     return out
 
 
+# The paper's pose noise (Sec. 4, Figure 5) has one owner, here: a translation of length
+# U(0, max) in a direction U(-pi, pi), and a rotation of magnitude U(0, max) with a random sign,
+# which is the same as U(-max, max). Two draw orders of it are in use and both stay as they are,
+# because published numbers come from each: the training and evaluation stream draws the rotation
+# in one go (three numbers), the synthetic sets' guesses draw magnitude and sign (four numbers).
+
+
+def _noise(length: float, direction: float, dyaw: float) -> np.ndarray:
+    """(dx, dy, dyaw) for a translation of ``length`` towards azimuth ``direction`` (radians)."""
+    return np.array([length * math.cos(direction), length * math.sin(direction), dyaw])
+
+
+def _direction(rng: np.random.Generator) -> float:
+    return rng.uniform(-math.pi, math.pi)
+
+
+def _sign(rng: np.random.Generator) -> float:
+    return 1.0 if rng.uniform() < 0.5 else -1.0
+
+
 def sample_pose_noise(
     rng: np.random.Generator, max_translation: float, max_rotation_rad: float
 ) -> np.ndarray:
-    """Noise (dx, dy, dyaw): |t| ~ U(0, max) in a uniform direction, dyaw ~ U(-max, max)."""
-    r = rng.uniform(0.0, max_translation)
-    a = rng.uniform(-math.pi, math.pi)
-    return np.array([r * math.cos(a), r * math.sin(a), rng.uniform(-max_rotation_rad, max_rotation_rad)])
+    """The paper's noise (dx, dy, dyaw): |t| ~ U(0, max) in a uniform direction, dyaw ~ U(-max, max).
+
+    The training and evaluation stream: three draws (length, direction, rotation).
+    """
+    length = rng.uniform(0.0, max_translation)
+    direction = _direction(rng)
+    return _noise(length, direction, rng.uniform(-max_rotation_rad, max_rotation_rad))
+
+
+def sample_pose_noise_signed(rng: np.random.Generator, max_translation: float, max_rotation_deg: float) -> np.ndarray:
+    """The paper's noise (dx, dy, dyaw) with the rotation drawn as a magnitude U(0, max_rotation_deg) and a sign.
+
+    Same distribution as :func:`sample_pose_noise`, in the draw order of the synthetic sets' published
+    guesses (``synth.export.pose_guess``): length, direction, magnitude in degrees, sign.
+    """
+    length = rng.uniform(0.0, max_translation)
+    direction = _direction(rng)
+    dyaw = math.radians(rng.uniform(0.0, max_rotation_deg)) * _sign(rng)
+    return _noise(length, direction, dyaw)
 
 
 def fixed_pose_noise(rng: np.random.Generator, translation: float, rotation_rad: float) -> np.ndarray:
     """Noise of fixed size (the paper's Figure 5): |t| = translation in a random direction, dyaw = +-rotation."""
-    a = rng.uniform(-math.pi, math.pi)
-    sign = 1.0 if rng.uniform() < 0.5 else -1.0
-    return np.array([translation * math.cos(a), translation * math.sin(a), sign * rotation_rad])
+    direction = _direction(rng)
+    return _noise(translation, direction, _sign(rng) * rotation_rad)
 
 
 def units_per_metre_at(camera_height: Optional[float]) -> float:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 from typing import Dict, List, Optional
 
@@ -14,6 +13,7 @@ import cv2
 import numpy as np
 
 from ..atomic_io import atomic_write_bytes, atomic_write_text
+from ..datasets.augment import sample_pose_noise_signed
 from ..geometry import pose2d, zind_frames
 from .pair import SynthPair
 
@@ -33,12 +33,12 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
 
 def pose_guess(seed: int, pose: np.ndarray, noise_m: float = 1.0, noise_deg: float = 40.0) -> np.ndarray:
     """The true pose plus the paper's noise: a rotation of uniform magnitude in [0, noise_deg] with a random
-    sign, and a translation of uniform length in [0, noise_m] in a uniformly random direction."""
-    rng = np.random.default_rng([int(seed), 3])
-    mag = rng.uniform(0.0, noise_m)
-    ang = rng.uniform(-math.pi, math.pi)
-    rot = math.radians(rng.uniform(0.0, noise_deg)) * (1.0 if rng.random() < 0.5 else -1.0)
-    out = np.asarray(pose, dtype=np.float64) + np.array([mag * math.cos(ang), mag * math.sin(ang), rot])
+    sign, and a translation of uniform length in [0, noise_m] in a uniformly random direction.
+
+    The noise comes from its owner, ``datasets.augment.sample_pose_noise_signed``, on a stream of the seed's
+    own, so a seed's guess is the same in every set it appears in."""
+    noise = sample_pose_noise_signed(np.random.default_rng([int(seed), 3]), noise_m, noise_deg)
+    out = np.asarray(pose, dtype=np.float64) + noise
     out[2] = pose2d.wrap_angle(float(out[2]))
     return out
 
