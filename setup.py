@@ -40,6 +40,7 @@ setup(
             "psmnet-train = psmnet_core.train:main",
             "psmnet-eval = psmnet_core.evaluate:main",
             "psmnet-floorplan = psmnet_core.floorplan.cli:main",
+            "psmnet-adapt = psmnet_core.adapt.cli:main",
             "psmnet-replay = psmnet_ros.replay:main",
             "psmnet_node = psmnet_ros.node:main",
         ],
