@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from psmnet_core.datasets import toy
 from psmnet_core.geometry import TopDownGrid
 from psmnet_core.geometry import equirect as E
 from psmnet_core.geometry import pose2d as P
@@ -138,40 +139,22 @@ def _floor_texture_rgb(xy: np.ndarray) -> np.ndarray:
     return np.clip(np.stack([r, g, b], -1), 0.0, 1.0)
 
 
-def _ray_box_distance(origin: np.ndarray, phi: np.ndarray, box: Tuple[float, float, float, float]) -> np.ndarray:
-    """Horizontal distance from ``origin`` (inside the box) along azimuth ``phi`` to the box's walls."""
-    x0, x1, y0, y1 = box
-    c, s = np.cos(phi), np.sin(phi)
-    with np.errstate(divide="ignore"):
-        tx = np.where(c > 0, (x1 - origin[0]) / c, np.where(c < 0, (x0 - origin[0]) / c, np.inf))
-        ty = np.where(s > 0, (y1 - origin[1]) / s, np.where(s < 0, (y0 - origin[1]) / s, np.inf))
-    return np.minimum(tx, ty)
+def _demo_shade(rays: toy.BoxRoomRays, ceiling: float) -> np.ndarray:
+    """Smooth colourful floor, white ceiling, softly striped walls (RGB in [0, 1])."""
+    floor_xy = rays.floor_xy
+    floor_rgb = _floor_texture_rgb(np.where(np.isfinite(floor_xy), floor_xy, 0.0))
+    z_wall = np.clip(rays.wall_z, 0.0, ceiling)
+    stripes = 0.5 + 0.5 * np.cos(rays.phi * 12.0)
+    wall_rgb = np.stack([0.75 + 0.1 * stripes, 0.72 + 0.05 * z_wall / ceiling, 0.65 + 0.0 * z_wall], -1)
+    ceil_rgb = np.full(rays.eps.shape + (3,), 0.93)
+    return np.where(rays.floor[..., None], floor_rgb, np.where(rays.ceiling[..., None], ceil_rgb, wall_rgb))
 
 
 def render_box_room(height: int, pose: np.ndarray, box, ceiling: float, supersample: int = 2) -> np.ndarray:
     """Equirectangular RGB (H, 2H) uint8 of a box room (world frame, camera heights) from a camera at ``pose``."""
-    width = 2 * height
-    ii, jj = E.pixel_grid(width, height)
-    offs = (np.arange(supersample) + 0.5) / supersample - 0.5
-    acc = np.zeros((height, width, 3))
-    for dj in offs:
-        for di in offs:
-            phi_cam, eps = E.pixel_to_angles(ii + di, jj + dj, width, height)
-            phi = phi_cam + pose[2]  # azimuth in the world frame
-            d_wall = _ray_box_distance(pose[:2], phi, box)
-            tan_e = np.tan(eps)
-            d_floor = np.where(eps < 0, -1.0 / np.minimum(tan_e, -1e-9), np.inf)
-            d_ceil = np.where(eps > 0, (ceiling - 1.0) / np.maximum(tan_e, 1e-9), np.inf)
-            floor_pt = pose[:2] + d_floor[..., None] * np.stack([np.cos(phi), np.sin(phi)], -1)
-            floor_rgb = _floor_texture_rgb(np.where(np.isfinite(floor_pt), floor_pt, 0.0))
-            z_wall = np.clip(1.0 + d_wall * tan_e, 0.0, ceiling)  # height above the floor where the ray hits
-            stripes = 0.5 + 0.5 * np.cos(phi * 12.0)
-            wall_rgb = np.stack([0.75 + 0.1 * stripes, 0.72 + 0.05 * z_wall / ceiling, 0.65 + 0.0 * z_wall], -1)
-            ceil_rgb = np.full(eps.shape + (3,), 0.93)
-            pix = np.where((d_floor < d_wall)[..., None], floor_rgb,
-                           np.where((d_ceil < d_wall)[..., None], ceil_rgb, wall_rgb))
-            acc += pix
-    return np.clip(acc / supersample**2 * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    rgb = toy.render_box_room(box, pose, height, ceiling, lambda rays: _demo_shade(rays, ceiling),
+                              supersample=supersample)
+    return toy.to_uint8(rgb)
 
 
 def synthetic_pair(width: int) -> DemoPair:

@@ -1,4 +1,4 @@
-"""An analytic two-view scene for the model tests: a textured box room rendered with the equirect formulas.
+"""An analytic two-view scene for the model tests: a textured box room cast by ``datasets.toy.cast_box_room``.
 
 The room is the axis-aligned rectangle [x0, x1] x [y0, y1] of the anchor frame
 (camera-height units, floor z = -1, ceiling z = +ceiling). Both cameras see the
@@ -9,41 +9,35 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from psmnet_core.datasets import toy
 from psmnet_core.geometry import equirect, pose2d
 from psmnet_core.geometry.topdown import TopDownGrid
 
 
-def render_box_view(rect, pose, height: int, ceiling: float = 1.8):
-    """RGB float (H, 2H, 3) in [0, 1] and floor mask (H, 2H) of the room seen by a camera at ``pose`` (in A)."""
-    x0, x1, y0, y1 = rect
-    w = 2 * height
-    ii, jj = equirect.pixel_grid(w, height)
-    ray_b = equirect.pixel_to_ray(ii, jj, w, height)                       # (H, W, 3) in B's frame
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    dx = c * ray_b[..., 0] - s * ray_b[..., 1]                               # ray direction in A's frame
-    dy = s * ray_b[..., 0] + c * ray_b[..., 1]
-    dz = ray_b[..., 2]
-    ox, oy = pose[0], pose[1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tx = np.where(dx > 0, (x1 - ox) / dx, (x0 - ox) / dx)
-        ty = np.where(dy > 0, (y1 - oy) / dy, (y0 - oy) / dy)
-        tz = np.where(dz < 0, -1.0 / dz, ceiling / dz)
-    tx, ty, tz = [np.where(np.isfinite(t) & (t > 0), t, np.inf) for t in (tx, ty, tz)]
-    t = np.minimum(np.minimum(tx, ty), tz)
-    px, py = ox + t * dx, oy + t * dy
-    floor = (tz <= np.minimum(tx, ty)) & (dz < 0)
-    ceil = (tz <= np.minimum(tx, ty)) & (dz > 0)
-    img = np.zeros((height, w, 3))
-    checker = ((np.floor(px * 2) + np.floor(py * 2)) % 2)[..., None]
+def _shade(rays: toy.BoxRoomRays) -> np.ndarray:
+    """Checkered floor, white ceiling, blue x walls and green y walls with stripes, the far sides darker."""
+    img = np.zeros(rays.floor.shape + (3,))
+    floor, ceil = rays.floor, rays.ceiling
+    fx, fy = rays.floor_xy[..., 0], rays.floor_xy[..., 1]
+    hx, hy = rays.wall_xy[..., 0], rays.wall_xy[..., 1]
+    checker = ((np.floor(fx * 2) + np.floor(fy * 2)) % 2)[..., None]
     img[floor] = (np.array([0.55, 0.35, 0.2]) + 0.25 * checker[floor])
     img[ceil] = 0.92
-    wall_x = ~floor & ~ceil & (tx <= ty)
-    wall_y = ~floor & ~ceil & ~wall_x
-    stripe_x = (0.5 + 0.4 * np.sin(py * 6.0 + 1.0 * np.sign(dx)))[..., None]
-    stripe_y = (0.5 + 0.4 * np.sin(px * 5.0 + 2.0 * np.sign(dy)))[..., None]
-    img[wall_x] = (np.array([0.2, 0.5, 0.8]) * stripe_x + 0.1)[wall_x] * np.where(dx > 0, 1.0, 0.7)[wall_x, None]
-    img[wall_y] = (np.array([0.3, 0.75, 0.35]) * stripe_y + 0.1)[wall_y] * np.where(dy > 0, 1.0, 0.7)[wall_y, None]
-    return np.clip(img, 0, 1).astype(np.float32), floor
+    wall_x = rays.walls & (rays.wall <= 1)
+    wall_y = rays.walls & (rays.wall >= 2)
+    stripe_x = (0.5 + 0.4 * np.sin(hy * 6.0 + 1.0 * np.sign(rays.dx)))[..., None]
+    stripe_y = (0.5 + 0.4 * np.sin(hx * 5.0 + 2.0 * np.sign(rays.dy)))[..., None]
+    img[wall_x] = (np.array([0.2, 0.5, 0.8]) * stripe_x + 0.1)[wall_x] * np.where(rays.dx > 0, 1.0, 0.7)[wall_x, None]
+    img[wall_y] = (np.array([0.3, 0.75, 0.35]) * stripe_y + 0.1)[wall_y] * np.where(rays.dy > 0, 1.0, 0.7)[wall_y, None]
+    return img
+
+
+def render_box_view(rect, pose, height: int, ceiling: float = 1.8):
+    """RGB float (H, 2H, 3) in [0, 1] and floor mask (H, 2H) of the room seen by a camera at ``pose`` (in A).
+
+    ``ceiling`` is the ceiling's height above the cameras (camera heights)."""
+    rays = toy.cast_box_room(rect, pose, height, ceiling + 1.0)
+    return np.clip(_shade(rays), 0, 1).astype(np.float32), rays.floor
 
 
 def box_pair(seed: int, height: int, grid: TopDownGrid):
@@ -91,3 +85,20 @@ def test_box_room_secondary_view_is_the_room_seen_through_the_pose():
     pts_a = pose2d.apply(pose, pts_b)
     assert (pts_a[:, 0] >= rect[0] - 1e-6).all() and (pts_a[:, 0] <= rect[1] + 1e-6).all()
     assert (pts_a[:, 1] >= rect[2] - 1e-6).all() and (pts_a[:, 1] <= rect[3] + 1e-6).all()
+
+
+def test_box_room_rays_meet_the_named_wall_and_the_ceiling_above_it():
+    """Each ray's wall hit lies on the wall it names; ceiling pixels are those whose wall hit is above the ceiling."""
+    rect = (-2.0, 2.5, -1.5, 3.0)
+    pose = np.array([0.8, 1.0, 0.6])
+    rays = toy.cast_box_room(rect, pose, 32, ceiling=2.2, camera_height=1.0)
+    on = [rays.wall_xy[..., 0] - rect[1], rays.wall_xy[..., 0] - rect[0],
+          rays.wall_xy[..., 1] - rect[3], rays.wall_xy[..., 1] - rect[2]]
+    for k in range(4):
+        assert np.abs(on[k][rays.wall == k]).max() < 1e-9
+    assert np.array_equal(rays.ceiling, rays.wall_z > 2.2) and np.array_equal(rays.floor, rays.wall_z < 0.0)
+    assert rays.ceiling.any() and rays.floor.any() and rays.walls.any()
+    # supersampling averages the samples: a shade of 1 where a sample sees the floor gives its coverage
+    cover = toy.render_box_room(rect, pose, 32, 2.2, lambda r: np.repeat(r.floor[..., None], 3, -1).astype(float),
+                                supersample=2)[..., 0]
+    assert set(np.unique(cover)) <= {0.0, 0.25, 0.5, 0.75, 1.0} and ((cover > 0) & (cover < 1)).any()
