@@ -38,6 +38,7 @@ class EstimatorOptions:
     backend: str = "torch"
     onnx_dir: str = ""  # empty: the checkpoint exported once into a cache folder
     pose_refinement: str = DEFAULT_POSE_REFINEMENT
+    yaw_from_lines: bool = False
     two_way: bool = False
     mask_threshold: float = 0.5
     polygon_method: str = "mostly_manhattan"
@@ -77,6 +78,8 @@ SPECS: Dict[str, OptionSpec] = {
                            "exported once into ~/.cache/psmnet-ros/onnx)"),
     "pose_refinement": OptionSpec("sp2: the network's pose; sp2+align: then register the predicted floor boundaries "
                                   "(docs/pose_align.md); none: the pose guess is exact", choices=POSE_REFINEMENTS),
+    "yaw_from_lines": OptionSpec("fix the yaw's remainder modulo 90 deg from both images' wall lines and keep the "
+                                 "multiple of 90 deg nearest the guess (psmnet_core.manhattan; docs/pose_align.md)"),
     "two_way": OptionSpec("a second network pass with B as the anchor; the layout comes from a top-down view twice "
                           "as wide, so big rooms are not cut at its edge (twice the network time)"),
     "mask_threshold": OptionSpec("probability above which a top-down pixel is floor", range=(0.0, 1.0), lo_open=True,
@@ -106,7 +109,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser, skip: Iterable[str] = ())
         default = getattr(defaults, name)
         names = [_flag(name), *spec.cli_aliases]
         if isinstance(default, bool):
-            parser.add_argument(*names, dest=name, action="store_true", help=spec.help)
+            # an option that is on by default needs its --no- form to be turned off
+            action = argparse.BooleanOptionalAction if default else "store_true"
+            parser.add_argument(*names, dest=name, action=action, default=default, help=spec.help)
         elif isinstance(default, float):
             lo, hi = spec.range
             parser.add_argument(*names, dest=name, default=default,

@@ -66,6 +66,7 @@ from .datasets.augment import fixed_pose_noise, sample_pose_noise, units_per_met
 from .datasets.common import batch_to_device, polygon_union
 from .datasets.zind_split import PARTS, part_indices
 from .geometry import pose2d
+from .estimator_options import EstimatorOptions
 from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, run_stages
 from .two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
 from .geometry.topdown import TopDownGrid
@@ -127,18 +128,20 @@ class PSMNetPredictor:
     """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference)."""
 
     def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT,
-                 two_way: bool = False):
+                 two_way: bool = False, yaw_from_lines: bool = False):
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
         self.model, self.device, self.pose_refinement = model, device, pose_refinement
         self.two_way = bool(two_way)
+        self.yaw_from_lines = bool(yaw_from_lines)
         self.grid = model.cfg.grid
         self.canvas = canvas_grid(self.grid) if self.two_way else None  # the grid two-way maps live on
 
     @torch.no_grad()
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
         b = batch_to_device(batch, self.device)
-        out, _ = run_stages(self.model, b["anchor"], b["secondary"], b["pose_guess"], self.pose_refinement)
+        out, _ = run_stages(self.model, b["anchor"], b["secondary"], b["pose_guess"], self.pose_refinement,
+                            yaw_from_lines=self.yaw_from_lines)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
         if self.two_way:
@@ -575,6 +578,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a flag, as on psmnet-infer and psmnet-replay (on/off also accepted): PSMNet also run with B "
                         "as the anchor, layouts from a canvas twice as wide as A's view, the union merged on it too "
                         "(psmnet_core.two_way; default off, as in the estimator)")
+    p.add_argument("--yaw-from-lines", nargs="?", const="on", choices=("on", "off"),
+                   default="on" if EstimatorOptions().yaw_from_lines else "off",
+                   help="the yaw from both images' wall lines before the refinement, as the estimator's option "
+                        "(psmnet_core.manhattan; default as in the estimator)")
     p.add_argument("--mask-threshold", type=float, default=0.5,  # range checked below, naming only this option
                    help="probability above which a top-down pixel is floor, both rows (default 0.5, as the estimator)")
     p.add_argument("--threshold-table", default=",".join(f"{t:g}" for t in THRESHOLDS),
@@ -628,8 +635,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             model = load_model(ck, args.device, single_view=False)
             cfg = model.cfg
             two_way = args.two_way == "on"
-            psm = PSMNetPredictor(model, args.device, args.pose_refinement, two_way)
-            psm_true = PSMNetPredictor(model, args.device, args.true_pose_refinement, two_way)
+            lines = args.yaw_from_lines == "on"
+            psm = PSMNetPredictor(model, args.device, args.pose_refinement, two_way, lines)
+            psm_true = PSMNetPredictor(model, args.device, args.true_pose_refinement, two_way, lines)
             sv = args.single_view_checkpoint or str(weights / "single_view_default.pt")
             uni = None
             if sv and Path(sv).is_file() or args.single_view_checkpoint:
@@ -665,6 +673,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     meta = {"data": str(args.data), "kind": kind, "zind_half": args.zind_half, "pairs": res["pairs"], "oracle": bool(args.oracle), "pose_refinement": None if args.oracle else args.pose_refinement,
             "true_pose_refinement": None if args.oracle else args.true_pose_refinement,
             "two_way": None if args.oracle else psm.two_way,
+            "yaw_from_lines": None if args.oracle else psm.yaw_from_lines,
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "mask_threshold": args.mask_threshold, "seed": args.seed, "seconds": round(time.time() - t0, 1)}

@@ -10,6 +10,7 @@ units; poses, covariances and polygons are converted to metres here.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -28,7 +29,7 @@ from .estimator_options import (BACKENDS, DEFAULT_POSE_REFINEMENT, MAX_POSE_TRAN
                                 POLYGON_METHODS, POSE_REFINEMENTS, EstimatorOptions)
 from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
-from .pose_align import BoundaryPoseRefiner
+from .pose_align import AlignConfig, BoundaryPoseRefiner
 from .two_way import canvas_grid, two_way_probs
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
@@ -36,6 +37,12 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_defau
 # ground-truth-pose setting); "sp2": the network's pose; "sp2+align": then register the two predicted floor
 # boundaries (psmnet_core.pose_align), starting from the network's pose, keeping it when the registration is
 # unreliable. The option names, defaults and ranges live in estimator_options.
+
+# with the yaw set from the wall lines (median error under 1 deg on the real tour), the registration keeps
+# to a few degrees around it instead of searching +-40 deg, where low-overlap pairs find wrong fits
+LINE_YAW_ALIGN = {"yaw_offsets_deg": (-3.0, 0.0, 3.0), "max_change_yaw_deg": 6.0}
+# the line yaw's error on the real tour: median 0.8 deg, 90th percentile about 2 deg (docs/pose_align.md)
+LINE_YAW_SIGMA_RAD = math.radians(1.5)
 
 
 def exported_onnx_dir(ckpt: Checkpoint) -> Path:
@@ -57,32 +64,90 @@ def exported_onnx_dir(ckpt: Checkpoint) -> Path:
     return folder
 
 
+def line_yaw_candidates(anchor: torch.Tensor, secondary: torch.Tensor) -> List[Optional[np.ndarray]]:
+    """Per pair, the four yaws of B in A that line up the wall lines of both images (psmnet_core.manhattan),
+    or None where either image has no clear wall direction. Images are (N, 3, H, W) in [0, 1]."""
+    from .manhattan import manhattan_yaw, relative_yaw_candidates
+
+    def rgb(t: torch.Tensor) -> np.ndarray:
+        return (t.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
+
+    return [relative_yaw_candidates(manhattan_yaw(rgb(a)), manhattan_yaw(rgb(b))) for a, b in zip(anchor, secondary)]
+
+
+def _snap_to_lines(pose: torch.Tensor, guess: torch.Tensor, candidates: Sequence[Optional[np.ndarray]]) -> torch.Tensor:
+    """``pose`` with its yaw replaced by the line candidate nearest the guess's yaw (the paper's guesses are
+    within 40 deg, so the nearest multiple of 90 deg is the right one; SP2's yaw measured worse as the
+    reference on real pairs, docs/pose_align.md)."""
+    from .manhattan import snap_yaw
+
+    out = pose.detach().clone()
+    g = guess.detach().double().cpu().numpy()
+    for k, cand in enumerate(candidates):
+        if cand is not None:
+            out[k, 2] = snap_yaw(float(g[k, 2]), cand)
+    return out
+
+
+def _align(refiner_for, pose: torch.Tensor, stage: Any, use_lines: Sequence[bool]) -> Tuple[torch.Tensor, list]:
+    """The boundary registration of every pair, those with a line yaw under the narrow-yaw configuration."""
+    out = pose.clone()
+    results: list = [None] * len(pose)
+    for flag in (False, True):
+        idx = [k for k, u in enumerate(use_lines) if u == flag]
+        if not idx:
+            continue
+        refiner = refiner_for(flag)
+        sel = torch.as_tensor(idx, device=pose.device)
+        out[sel] = refiner(pose[sel], stage.equi_logits_anchor[sel], stage.equi_logits_secondary[sel])
+        for j, k in enumerate(idx):
+            results[k] = refiner.results[j]
+    return out, results
+
+
 def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose_guess: torch.Tensor,
-               pose_refinement: str, align_config: Optional[Any] = None) -> Tuple[dict, list]:
+               pose_refinement: str, align_config: Optional[Any] = None,
+               yaw_from_lines: bool = False) -> Tuple[dict, list]:
     """The network as the estimator and the evaluation run it: pose stage -> refinement -> layout stage.
 
     ``pose_refinement``: "none" (the layout through the guess, taken as exact), "sp2" (through SP2's pose)
     or "sp2+align" (SP2's pose registered by the floor boundaries of both views where that is reliable,
-    psmnet_core.pose_align). Returns the output dict (``pose`` is the pose the layout used) and, for
+    psmnet_core.pose_align). ``yaw_from_lines`` (with "sp2" or "sp2+align"): the yaw is first set from the
+    wall lines of both images (psmnet_core.manhattan) where both have a clear direction; the registration
+    then starts there and may move the yaw only a few degrees (``LINE_YAW_ALIGN``). Returns the output dict
+    (``pose`` is the pose the layout used, ``line_yaw`` per pair whether the line yaw was used) and, for
     "sp2+align", the (AlignResult, milliseconds) of each pair."""
     if pose_refinement not in POSE_REFINEMENTS:
         raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
     stage = model.pose_stage(anchor, secondary, pose_guess)
     align: list = []
+    use_lines = [False] * len(pose_guess)
+    line_ms = 0.0
     if pose_refinement == "none":
         pose = pose_guess.to(stage.pose.dtype)
-    elif pose_refinement == "sp2":
-        pose = stage.pose
     else:
-        refiner = BoundaryPoseRefiner(align_config)
-        pose = refiner(stage.pose.detach(), stage.equi_logits_anchor, stage.equi_logits_secondary)
-        align = refiner.results
+        pose = stage.pose
+        if yaw_from_lines:
+            t0 = time.perf_counter()
+            candidates = line_yaw_candidates(anchor, secondary)
+            use_lines = [c is not None for c in candidates]
+            pose = _snap_to_lines(pose, pose_guess, candidates)
+            line_ms = (time.perf_counter() - t0) * 1e3 / max(len(candidates), 1)
+        if pose_refinement == "sp2+align":
+            base = align_config or AlignConfig()
+
+            def refiner_for(lines: bool) -> BoundaryPoseRefiner:
+                return BoundaryPoseRefiner(dataclasses.replace(base, **LINE_YAW_ALIGN) if lines else base)
+
+            pose, align = _align(refiner_for, pose.detach(), stage, use_lines)
     out = {
         "equi_logits_anchor": stage.equi_logits_anchor,
         "equi_logits_secondary": stage.equi_logits_secondary,
         "topdown_logits": model.layout_stage(stage, secondary, pose),
         "pose": pose,
         "pose_log_scale": stage.pose_log_scale,
+        "line_yaw": use_lines,
+        "line_yaw_ms": line_ms,  # per pair
     }
     return out, align
 
@@ -215,6 +280,7 @@ class PSMNetEstimator:
         pose_refinement: str = DEFAULT_POSE_REFINEMENT,
         align_config: Optional[Any] = None,
         two_way: bool = False,
+        yaw_from_lines: bool = False,
         max_pose_translation_m: float = MAX_POSE_TRANSLATION_M,
         backend: str = "torch",
         onnx_dir: Union[str, os.PathLike, None] = None,
@@ -276,6 +342,7 @@ class PSMNetEstimator:
         self.pose_refinement = pose_refinement
         self.align_config = align_config
         self.two_way = bool(two_way)
+        self.yaw_from_lines = bool(yaw_from_lines)
         self.max_pose_translation_m = float(max_pose_translation_m)
         # the grid the layout is read from: A's view, or the two-way canvas (an odd size is refused here)
         self.layout_grid = canvas_grid(self.grid) if self.two_way else self.grid
@@ -312,7 +379,8 @@ class PSMNetEstimator:
         guess = torch.as_tensor(np.stack([p.pose_units for p in pairs]), dtype=torch.float32, device=self.device)
         with torch.inference_mode():
             # the alignment runs between SP2 and the layout branch, so the layout uses the aligned pose
-            out, align = run_stages(self.model, a, b, guess, self.pose_refinement, self.align_config)
+            out, align = run_stages(self.model, a, b, guess, self.pose_refinement, self.align_config,
+                                    yaw_from_lines=self.yaw_from_lines)
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
@@ -320,7 +388,8 @@ class PSMNetEstimator:
             if self.two_way:
                 layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)
         self._sync()
-        model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs)
+        line_ms = out["line_yaw_ms"]
+        model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs) - line_ms
         results = []
         for k, p in enumerate(pairs):
             t1 = time.perf_counter()
@@ -343,7 +412,16 @@ class PSMNetEstimator:
             if align:
                 cov, refinement = self._alignment_report(align[k][0], cov, h)
                 timing["align"] = align[k][1]
-            timing["total_ms"] = p.preprocess_ms + model_ms + post_ms + timing.get("align", 0.0)
+            if self.yaw_from_lines and self.pose_refinement != "none":
+                refinement = dict(refinement or {"method": "sp2"})
+                refinement["line_yaw"] = bool(out["line_yaw"][k])
+                timing["line_yaw"] = line_ms
+                if out["line_yaw"][k] and not (align and align[k][0].reliable):
+                    cov = cov.copy()  # the yaw came from the lines, not from the network's yaw head
+                    cov[2, :] = cov[:, 2] = 0.0
+                    cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
+            timing["total_ms"] = (p.preprocess_ms + model_ms + post_ms + timing.get("align", 0.0)
+                                  + timing.get("line_yaw", 0.0))
             if len(pairs) > 1:
                 timing["batch_size"] = float(len(pairs))
             results.append(
