@@ -1,20 +1,40 @@
-"""Floor plans of a ZInD tour over several drift seeds: guess-only baseline against the pose graph.
+"""Floor-plan benchmark: synthetic multi-room tours with ground truth and the real ZInD sample tour.
+
+    OMP_NUM_THREADS=1 nice -n 10 python scripts/bench_floorplan.py --synthetic 20 \
+        --zind ../shared/data/zind_sample_000 --out runs/bench_floorplan_synth --num-threads 1 [--width 512]
+
+Synthetic tour k (k = 0 .. N-1) is ``floorplan.synth_tour`` seed k with 8 + k % 9 cameras in 3 + k % 3 rooms
+(drift seed k, the default DriftModel), rendered at --width x --width/2 and written once into
+--out/tours/seed_KK (reused when present); the ZInD tour is read with drift seed 0 (evaluation only).
+Every pair within --max-pair-distance of guessed position is estimated once with the shipped PSMNet
+(cached as JSON in --out), each panorama once with the shipped single-view model, and each tour is scored
+as psmnet-floorplan scores it (cli.solve, cli.score):
+
+- odometry + single-view layouts: each panorama's own layout (single_view_default.pt) placed through its
+  guessed pose, grouped and merged as rooms.py does;
+- odometry + PSMNet pair layouts: the pair layouts placed through the guessed poses (cli.solve's baseline);
+- pose graph + PSMNet pair layouts: psmnet-floorplan (pair factors, Huber, rooms without the rejected pairs);
+- two controls: the same pair layouts through the true poses (the layouts' own limit) and the graph with
+  exact pair poses on the same pairs (what a perfect estimator would give).
+
+A pair factor is "truly wrong" when its measurement is off the truth by more than --wrong-m metres or
+--wrong-deg degrees. Prints Markdown tables and writes --out/bench_synthetic.json.
 
     nice -n 10 python scripts/bench_floorplan.py --tour ../shared/data/zind_sample_000 --seeds 0 1 2 \
         --out runs/bench_floorplan --num-threads 1 [--same-room] [--checkpoint P]
 
-Per seed the tour's guesses are drawn (psmnet_core.floorplan.tour.drift_poses), the pairs estimated once
-with the shipped model (cached as JSON in --out, so variants of the graph and the rooms cost no network
-time), and every variant is solved and scored as psmnet-floorplan does (cli.solve, cli.score). Prints a
-Markdown table and writes --out/bench_<pose refinement>.json.
+(--tour) is the earlier ZInD study: per drift seed the graph and room-grouping variants and the controls
+of docs/floorplan.md, "Measured on the ZInD sample tour".
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -22,13 +42,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from psmnet_core.atomic_io import atomic_write_text  # noqa: E402
 from psmnet_core.floorplan import cli  # noqa: E402
+from psmnet_core.floorplan import metrics as fp_metrics  # noqa: E402
+from psmnet_core.floorplan import synth_tour  # noqa: E402
 from psmnet_core.floorplan.graph import (GraphConfig, PairMeasurement, measurement_from_truth,  # noqa: E402
                                         optimise_tour)
-from psmnet_core.geometry import pose2d  # noqa: E402
 from psmnet_core.floorplan.pairs import PairingConfig, select_pairs  # noqa: E402
-from psmnet_core.floorplan import metrics as fp_metrics  # noqa: E402
 from psmnet_core.floorplan.rooms import RoomConfig, build_rooms  # noqa: E402
-from psmnet_core.floorplan.tour import DriftModel, read_zind_tour, relative_guess  # noqa: E402
+from psmnet_core.floorplan.tour import DriftModel, Tour, read_tour_jsonl, read_zind_tour, relative_guess  # noqa: E402
+from psmnet_core.geometry import pose2d  # noqa: E402
+
+WEIGHTS = Path(__file__).resolve().parents[1] / "psmnet_core" / "weights"
 
 # (graph, room grouping IoU threshold)
 VARIANTS = {
@@ -36,6 +59,14 @@ VARIANTS = {
     "huber, rooms 0.5": (GraphConfig(), 0.5),
     "cauchy, rooms 0.5": (GraphConfig(robust="cauchy"), 0.5),
 }
+SV, ODO, GRAPH, TRUE_POSES, EXACT = ("odometry + single-view layouts", "odometry + PSMNet pair layouts",
+                                     "pose graph + PSMNet pair layouts",
+                                     "control: true poses + PSMNet pair layouts",
+                                     "control: pose graph, exact pair poses")
+# variants of the graph scored from the same estimates (no network time): another kernel, fewer pairs
+CAUCHY, SAME_ROOM = "pose graph (Cauchy) + PSMNet pair layouts", "pose graph, same-room pairs only + PSMNet layouts"
+METHODS = (SV, ODO, GRAPH, CAUCHY, SAME_ROOM, TRUE_POSES, EXACT)
+GRAPHS = (GRAPH, CAUCHY, SAME_ROOM)
 
 
 def _to_json(ms):
@@ -48,17 +79,234 @@ def _from_json(rows):
                             np.array(r["layout"], np.float64).reshape(-1, 2)) for r in rows]
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--tour", type=Path, required=True)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--same-room", action="store_true")
-    ap.add_argument("--max-pair-distance", type=float, default=PairingConfig.max_distance_m)
-    ap.add_argument("--checkpoint", type=Path, default=None)
-    ap.add_argument("--pose-refinement", choices=("sp2", "sp2+align"), default="sp2+align")
-    ap.add_argument("--num-threads", type=int, default=1)
-    args = ap.parse_args()
+class SingleViewLayouts:
+    """Each panorama's own visible layout from the single-view model, post-processed as the estimator does
+    (mostly Manhattan, threshold 0.5, 10 degrees), as a measurement of the panorama with itself."""
+
+    def __init__(self, checkpoint: Path, num_threads: int):
+        import torch
+
+        from psmnet_core.evaluate import load_model
+
+        torch.set_num_threads(num_threads)
+        self.torch = torch
+        self.model = load_model(str(checkpoint), "cpu", single_view=True)
+        self.grid = self.model.cfg.grid
+
+    def __call__(self, tour: Tour, i: int) -> PairMeasurement:
+        from psmnet_core.image_decode import read_image_file
+        from psmnet_core.inference import prepare_panorama
+        from psmnet_core.postprocess import mask_to_polygon
+
+        p = tour.panos[i]
+        x = prepare_panorama(read_image_file(p.image, what="panorama"), self.model.cfg.equi_height)[None]
+        with self.torch.inference_mode():
+            prob = self.torch.sigmoid(self.model(x)["topdown_logits"].float())[0, 0].numpy()
+        poly = mask_to_polygon(prob, self.grid, "mostly_manhattan", threshold=0.5, gamma_deg=10.0)
+        layout = np.asarray(poly.polygon, np.float64).reshape(-1, 2) * p.camera_height
+        return PairMeasurement(i, i, np.zeros(3), np.eye(3), layout)
+
+
+def _cached(path: Path, make):
+    if path.is_file():
+        return json.loads(path.read_text())
+    t0 = time.time()
+    data = make()
+    data["seconds"] = time.time() - t0
+    atomic_write_text(path, json.dumps(data))
+    return data
+
+
+def _plan(tour: Tour, polys: Sequence[np.ndarray], poses: np.ndarray) -> Dict[str, float]:
+    """Floor-plan and mean per-room IoU of rooms built in the frame of ``poses``, compared in the true frame
+    (the alignment cli.score uses)."""
+    polys = fp_metrics.align_polygons(polys, fp_metrics.first_pose_alignment(poses, tour.true_poses))
+    per_room = fp_metrics.per_room_iou(polys, tour.rooms_true)
+    return {"iou": fp_metrics.floorplan_iou(polys, list(tour.rooms_true.values())),
+            "room_iou": float(np.mean([v["iou"] for v in per_room.values()])), "rooms": len(polys)}
+
+
+def _ate(poses: np.ndarray, tour: Tour) -> Dict[str, float]:
+    te = fp_metrics.trajectory_error(poses, tour.true_poses)
+    return {"ate_m": te["translation_rmse_m"], "ate_deg": te["rotation_rmse_deg"]}
+
+
+def _graph_row(tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasurement], cfg: GraphConfig,
+               wrong: Sequence[bool]) -> Dict[str, Any]:
+    """psmnet-floorplan's graph and rooms on these pairs: ATE, floor plan, and which factors it rejected."""
+    result, rooms, _ = cli.solve(tour, ms, singles, DriftModel(), cfg, RoomConfig())
+    s = cli.score(tour, result, rooms, [])
+    rejected = [r.down_weighted for r in result.pairs]
+    return {"ate_m": s["trajectory_error"]["optimised"]["translation_rmse_m"],
+            "ate_deg": s["trajectory_error"]["optimised"]["rotation_rmse_deg"],
+            "iou": s["floorplan"]["optimised"]["iou"], "room_iou": s["floorplan"]["optimised"]["mean_room_iou"],
+            "rooms": len(rooms), "pairs": len(ms), "rejected": int(sum(rejected)), "wrong": int(sum(wrong)),
+            "rejected_wrong": int(sum(x and y for x, y in zip(rejected, wrong)))}
+
+
+def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasurement],
+               sv: List[PairMeasurement], wrong_m: float, wrong_deg: float) -> Dict[str, Any]:
+    """Every method of METHODS on one tour."""
+    room_cfg = RoomConfig()
+    h = float(np.median([p.camera_height for p in tour.panos]))
+    true = tour.true_poses
+    errors = []
+    for m in ms:
+        rel = pose2d.compose(pose2d.invert(true[m.a]), true[m.b])
+        t_err, r_err = pose2d.pose_error(np.asarray(m.pose), rel)
+        errors.append((float(t_err), float(r_err)))
+    wrong = [t > wrong_m or r > wrong_deg for t, r in errors]
+    same = [tour.panos[m.a].room_true == tour.panos[m.b].room_true for m in ms]
+    exact = [measurement_from_truth(true, m.a, m.b) for m in ms]
+    guess_ate = _ate(tour.guesses, tour)
+    odo = build_rooms(list(ms) + list(singles), tour.guesses, h, room_cfg)  # cli.solve's baseline
+    methods = {
+        SV: {**guess_ate, **_plan(tour, [r.polygon for r in build_rooms(sv, tour.guesses, h, room_cfg)], tour.guesses)},
+        ODO: {**guess_ate, **_plan(tour, [r.polygon for r in odo], tour.guesses)},
+        GRAPH: _graph_row(tour, ms, singles, GraphConfig(), wrong),
+        CAUCHY: _graph_row(tour, ms, singles, GraphConfig(robust="cauchy"), wrong),
+        SAME_ROOM: _graph_row(tour, [m for m, k in zip(ms, same) if k], singles, GraphConfig(),
+                              [w for w, k in zip(wrong, same) if k]),
+        TRUE_POSES: {"ate_m": 0.0, "ate_deg": 0.0,
+                     **_plan(tour, [r.polygon for r in build_rooms(list(ms) + list(singles), true, h, room_cfg)], true)},
+        EXACT: _ate(optimise_tour(tour.guesses, exact, DriftModel(), GraphConfig()).poses, tour),
+    }
+    cross = [e for e, k in zip(errors, same) if not k]
+    return {"tour": name, "panoramas": len(tour), "rooms_true": len(tour.rooms_true), "pairs": len(ms),
+            "same_room_pairs": int(sum(same)), "single_views": len(singles),
+            "median_pair_error": [float(np.median([e[i] for e in errors])) for i in (0, 1)] if errors else None,
+            "median_cross_room_pair_error": [float(np.median([e[i] for e in cross])) for i in (0, 1)] if cross else None,
+            "methods": methods}
+
+
+def measure_tour(tour: Tour, cache: Path, pairs, psmnet, single_view, args) -> tuple:
+    """PSMNet pairs (+ PSMNet single views for panoramas in no pair with a layout) and single-view layouts,
+    each cached."""
+    def pairs_and_singles():
+        est = psmnet()
+        ms = [est(tour, a, b, relative_guess(tour, a, b)) for a, b in pairs]
+        seen = {i for m in ms if len(m.layout) >= 3 for i in (m.a, m.b)}
+        singles = [est(tour, i, i, np.zeros(3)) for i in range(len(tour)) if i not in seen]
+        return {"pairs": _to_json(ms), "singles": _to_json(singles)}
+
+    d = _cached(cache.with_name(cache.name + "_psmnet.json"), pairs_and_singles)
+    sv = _cached(cache.with_name(cache.name + "_single_view.json"),
+                 lambda: {"layouts": _to_json([single_view()(tour, i) for i in range(len(tour))])})
+    return _from_json(d["pairs"]), _from_json(d["singles"]), _from_json(sv["layouts"]), d["seconds"] + sv["seconds"]
+
+
+def synthetic_tour(k: int, folder: Path, width: int) -> Tour:
+    cameras, rooms = 8 + k % 9, 3 + k % 3
+    if (folder / synth_tour.TOUR_FILE).is_file():
+        return read_tour_jsonl(folder / synth_tour.TOUR_FILE)
+    synth_tour.make_tour(k, cameras, rooms, width, out=folder)
+    return read_tour_jsonl(folder / synth_tour.TOUR_FILE)
+
+
+def _mean(rows: List[Dict[str, Any]], method: str, key: str) -> float:
+    return float(np.mean([r["methods"][method][key] for r in rows]))
+
+
+def print_tables(rows: List[Dict[str, Any]], zind: Optional[Dict[str, Any]], args) -> str:
+    lines = []
+    sets = ([(f"synthetic, mean of {len(rows)}", rows)] if rows else []) + ([("ZInD sample tour", [zind])] if zind else [])
+    lines.append("| tours | method | ATE RMSE (m / deg) | pair factors rejected | of those truly wrong | "
+                 "mean room IoU | floor-plan IoU | rooms (true) |")
+    lines.append("|---|---|---|---|---|---|---|---|")
+    for label, rs in sets:
+        for m in METHODS:
+            ate = "(true)" if m == TRUE_POSES else f"{_mean(rs, m, 'ate_m'):.3f} / {_mean(rs, m, 'ate_deg'):.2f}"
+            rej_s = wr_s = ""
+            if m in GRAPHS:
+                n, rej, rw, wrong = (sum(r["methods"][m][k] for r in rs) for k in ("pairs", "rejected", "rejected_wrong",
+                                                                                  "wrong"))
+                rej_s = f"{rej} of {n} ({100 * rej / max(n, 1):.1f} %)"
+                wr_s = f"{rw} of {rej} (all pairs: {wrong} of {n} wrong)"
+            plan = ["", "", ""]
+            if "iou" in rs[0]["methods"][m]:
+                plan = [f"{_mean(rs, m, 'room_iou'):.3f}", f"{_mean(rs, m, 'iou'):.3f}",
+                        f"{_mean(rs, m, 'rooms'):.1f} ({np.mean([r['rooms_true'] for r in rs]):.1f})"]
+            lines.append(f"| {label} | {m} | {ate} | {rej_s} | {wr_s} | " + " | ".join(plan) + " |")
+    lines.append("")
+    lines.append("| tour | panoramas / rooms | pairs (same room) | ATE odometry -> graph (m) | ratio | floor-plan IoU "
+                 "single view / odometry / graph | graph - single view (points) |")
+    lines.append("|---|---|---|---|---|---|---|")
+    for r in rows + ([zind] if zind else []):
+        mm = r["methods"]
+        a0, a1 = mm[ODO]["ate_m"], mm[GRAPH]["ate_m"]
+        i0, i1, i2 = (mm[k]["iou"] for k in (SV, ODO, GRAPH))
+        lines.append(f"| {r['tour']} | {r['panoramas']} / {r['rooms_true']} | {r['pairs']} ({r['same_room_pairs']}) | "
+                     f"{a0:.3f} -> {a1:.3f} | {a1 / max(a0, 1e-9):.2f} | {i0:.3f} / {i1:.3f} / {i2:.3f} | "
+                     f"{100 * (i2 - i0):+.1f} |")
+    ratios = [r["methods"][GRAPH]["ate_m"] / max(r["methods"][ODO]["ate_m"], 1e-9) for r in rows]
+    gains = [100 * (r["methods"][GRAPH]["iou"] - r["methods"][SV]["iou"]) for r in rows]
+    lines.append("")
+    if rows:
+        lines.append(f"Synthetic: ATE graph / odometry: mean of the tours {_mean(rows, GRAPH, 'ate_m'):.3f} / "
+                     f"{_mean(rows, ODO, 'ate_m'):.3f} m = {_mean(rows, GRAPH, 'ate_m') / _mean(rows, ODO, 'ate_m'):.2f}; "
+                     f"per tour median {np.median(ratios):.2f} (target <= 0.33: met in {sum(x <= 1 / 3 for x in ratios)} of "
+                     f"{len(rows)}). Floor-plan IoU graph - odometry+single-view: mean {np.mean(gains):+.1f} points "
+                     f"(target >= +10: met in {sum(g >= 10 for g in gains)} of {len(rows)}).")
+    text = "\n".join(lines)
+    print(text)
+    return text
+
+
+def synthetic_main(args) -> int:
+    args.out.mkdir(parents=True, exist_ok=True)
+    state: Dict[str, Any] = {}
+
+    def psmnet():
+        if "psmnet" not in state:
+            state["psmnet"] = cli.EstimatorMeasure(args.checkpoint, "cpu", args.num_threads,
+                                                   pose_refinement=args.pose_refinement)
+        return state["psmnet"]
+
+    def single_view():
+        if "sv" not in state:
+            state["sv"] = SingleViewLayouts(args.single_view_checkpoint, args.num_threads)
+        return state["sv"]
+
+    pairing = PairingConfig(args.max_pair_distance)
+    tag = f"{args.max_pair_distance:g}_{args.pose_refinement}"
+    rows = []
+    t_start = time.time()
+    for k in range(args.synthetic):
+        t0 = time.time()
+        name = f"seed_{k:02d}"
+        tour = synthetic_tour(k, args.out / "tours" / name, args.width)
+        t_render = time.time() - t0
+        ms, singles, sv, secs = measure_tour(tour, args.out / f"{name}_{args.width}_{tag}", select_pairs(tour, pairing),
+                                             psmnet, single_view, args)
+        row = score_tour(name, tour, ms, singles, sv, args.wrong_m, args.wrong_deg)
+        row.update({"render_seconds": t_render, "estimate_seconds": secs})
+        rows.append(row)
+        g = row["methods"]
+        print(f"{name}: {len(tour)} panoramas, {len(tour.rooms_true)} rooms, {len(ms)} pairs ({secs:.0f} s): ATE "
+              f"{g[ODO]['ate_m']:.3f} -> {g[GRAPH]['ate_m']:.3f} m, floor-plan IoU sv "
+              f"{g[SV]['iou']:.3f} / odo {g[ODO]['iou']:.3f} / graph {g[GRAPH]['iou']:.3f}",
+              flush=True)
+        if args.budget_s and time.time() - t_start > args.budget_s:
+            print(f"stopping after {k + 1} tours: --budget-s {args.budget_s:g} s spent", flush=True)
+            break
+    zind = None
+    if args.zind:
+        tour = read_zind_tour(args.zind, DriftModel(), 0)
+        ms, singles, sv, secs = measure_tour(tour, args.out / f"zind_seed0_{tag}", select_pairs(tour, pairing),
+                                             psmnet, single_view, args)
+        zind = score_tour("ZInD sample (drift seed 0)", tour, ms, singles, sv, args.wrong_m, args.wrong_deg)
+        zind["estimate_seconds"] = secs
+    text = print_tables(rows, zind, args)
+    meta = {"command": " ".join(sys.argv), "width": args.width, "max_pair_distance_m": args.max_pair_distance,
+            "pose_refinement": args.pose_refinement, "wrong_m": args.wrong_m, "wrong_deg": args.wrong_deg,
+            "load_average": os.getloadavg(), "seconds": time.time() - t_start}
+    atomic_write_text(args.out / "bench_synthetic.json",
+                      json.dumps({"meta": meta, "synthetic": rows, "zind": zind, "table": text}, indent=1) + "\n")
+    return 0
+
+
+def zind_study(args) -> int:
+    """The earlier ZInD study (--tour): graph and room-grouping variants and controls per drift seed."""
     args.out.mkdir(parents=True, exist_ok=True)
     drift = DriftModel()
     measure = None
@@ -138,6 +386,31 @@ def main() -> int:
               f"{r['rooms_guess']} / {r['rooms_opt']} |")
     atomic_write_text(args.out / f"bench_{args.pose_refinement}.json", json.dumps(rows, indent=2) + "\n")
     return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--synthetic", type=int, default=0, help="benchmark N synthetic tours (seeds 0 .. N-1)")
+    ap.add_argument("--zind", type=Path, default=None, help="with --synthetic: also this ZInD tour (evaluation only)")
+    ap.add_argument("--width", type=int, default=512, help="synthetic panorama width (height = width / 2)")
+    ap.add_argument("--wrong-m", type=float, default=0.5, help="a pair measurement off by more is truly wrong")
+    ap.add_argument("--wrong-deg", type=float, default=10.0, help="a pair measurement off by more is truly wrong")
+    ap.add_argument("--budget-s", type=float, default=0.0, help="stop starting synthetic tours after this many s")
+    ap.add_argument("--single-view-checkpoint", type=Path, default=WEIGHTS / "single_view_default.pt")
+    ap.add_argument("--tour", type=Path, default=None, help="the earlier ZInD study: this ZInD tour over --seeds")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--same-room", action="store_true")
+    ap.add_argument("--max-pair-distance", type=float, default=PairingConfig.max_distance_m)
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--pose-refinement", choices=("sp2", "sp2+align"), default="sp2+align")
+    ap.add_argument("--num-threads", type=int, default=1)
+    args = ap.parse_args()
+    if args.synthetic > 0 or args.zind is not None:
+        return synthetic_main(args)
+    if args.tour is None:
+        ap.error("give --synthetic N (with --zind DIR) or --tour DIR")
+    return zind_study(args)
 
 
 if __name__ == "__main__":
