@@ -3,7 +3,8 @@
     psmnet-floorplan INPUT --out DIR [--seed S] [--max-pair-distance M] [--same-room] [--max-pairs N]
                      [--num-threads N] [--checkpoint P] [--device D] [--robust huber|cauchy] ...
 
-INPUT is a tour JSONL file (CONVENTIONS 8) or a ZInD tour folder. Writes DIR/poses.jsonl,
+INPUT is a tour JSONL file (CONVENTIONS 8), a ZInD tour folder or a rosbag (a panorama image topic and an
+odometry topic; its keyframe panoramas go to DIR/keyframes/). Writes DIR/poses.jsonl,
 DIR/floorplan.geojson, DIR/floorplan.png and DIR/summary.json (docs/floorplan.md).
 Exit codes: 0 done, 1 no pair could be estimated, 2 a bad command line or input.
 """
@@ -23,6 +24,7 @@ from ..cli_io import OutputPathError, float_in, int_in
 from ..geometry import pose2d
 from . import metrics as fp_metrics
 from .graph import GraphConfig, PairMeasurement, optimise_tour, pair_noise_covariance
+from .incremental import KeyframeRule
 from .output import write_geojson, write_json, write_picture, write_poses_jsonl
 from .pairs import PairingConfig, select_pairs
 from .rooms import RoomConfig, build_rooms
@@ -68,7 +70,8 @@ class EstimatorMeasure:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="psmnet-floorplan", description=__doc__.split("\n\n")[0])
-    ap.add_argument("input", type=Path, help="a tour JSONL file (CONVENTIONS 8) or a ZInD tour folder")
+    ap.add_argument("input", type=Path, help="a tour JSONL file (CONVENTIONS 8), a ZInD tour folder or a rosbag "
+                    "(folder, .mcap or .db3)")
     ap.add_argument("--out", type=Path, required=True, help="output folder (poses.jsonl, floorplan.*, summary.json)")
     ap.add_argument("--seed", type=int_in(0, 2 ** 32 - 1), default=0,
                     help="seed of the odometry drift drawn for a ZInD tour (default 0)")
@@ -97,7 +100,31 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     ap.add_argument("--num-threads", type=int_in(1, 1024), default=None, help="torch threads (default: torch's)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    bag = ap.add_argument_group("rosbag input (docs/floorplan.md, 'Bag input')")
+    bag.add_argument("--image-topic", default=None, help="panorama topic, Image or CompressedImage (default: the one)")
+    bag.add_argument("--odom-topic", default=None, help="Odometry or PoseStamped topic (default: the one)")
+    bag.add_argument("--keyframe-distance", type=float_in(0.0, 100.0), default=KeyframeRule.distance_m,
+                     help="a keyframe after this many metres travelled (default %(default)g)")
+    bag.add_argument("--keyframe-turn-deg", type=float_in(0.0, 3600.0), default=KeyframeRule.turn_deg,
+                     help="... or this many degrees turned (default %(default)g)")
+    bag.add_argument("--camera-height", type=float_in(0.0, 10.0, lo_open=True), default=1.6,
+                     help="camera height above the floor, metres (default %(default)g)")
     return ap
+
+
+def _read_input(args: argparse.Namespace, drift: DriftModel) -> Tour:
+    """The tour: a rosbag through psmnet_ros.floorplan_bag (imported only then: psmnet_core runs without rosbags
+    and rclpy), else a tour JSONL or a ZInD folder."""
+    path = Path(args.input)
+    if not ((path.is_dir() and (path / "metadata.yaml").is_file()) or path.suffix in (".mcap", ".db3")):
+        return read_tour(path, drift, args.seed, args.floor)
+    try:
+        from psmnet_ros.floorplan_bag import BagTourOptions, read_bag_tour
+    except ImportError as exc:
+        raise ValueError(f"{path} is a rosbag; reading one needs rosbags ({exc})") from exc
+    options = BagTourOptions(args.image_topic, args.odom_topic,
+                             KeyframeRule(args.keyframe_distance, args.keyframe_turn_deg), args.camera_height)
+    return read_bag_tour(path, args.out / "keyframes", options)
 
 
 def _err(msg: str) -> None:
@@ -168,7 +195,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         return 2
     drift = DriftModel(args.drift_translation, args.drift_yaw_deg)
     try:
-        tour = read_tour(args.input, drift, args.seed, args.floor)
+        tour = _read_input(args, drift)
     except (FileNotFoundError, ValueError) as exc:
         _err(str(exc))
         return 2
