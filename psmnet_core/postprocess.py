@@ -26,7 +26,7 @@ raise ``ValueError``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import List, Optional, Sequence
 
 import cv2
@@ -292,48 +292,84 @@ def _merge_one(walls: List[_Wall], cos_par: float, merge_dist: float) -> bool:
     return False
 
 
+@dataclass(frozen=True)
+class MostlyManhattanConfig:
+    """Options of :func:`mostly_manhattan`; lengths and areas in the polygon's unit.
+
+    gamma_deg:        walls within gamma of the dominant axes are snapped to them; the others kept.
+    offset:           push every wall out by this distance (e.g. half a pixel for mask contours).
+    merge_dist:       consecutive parallel walls closer than this are merged into one
+                      (None: 1 % of the perimeter); farther ones get a connecting wall.
+    min_wall:         walls that end up shorter than this are dropped (mask noise), shortest first.
+    snap_dist:        a wall beyond gamma is still snapped when that moves its ends by less
+                      than this (short noisy walls).
+    min_cut_area:     a non-Manhattan wall whose removal (neighbours extended to meet) changes the
+                      area by less than this is a rounded corner and is dropped.
+    trim:             contour points within this distance of a corner are left out of the fit.
+    parallel_deg:     walls within this angle count as parallel.
+    max_corner_shift: a corner that lands farther than this from where the two walls met
+                      is bevelled instead (None: 10 % of the perimeter).
+    theta0:           force the dominant orientation (radians) instead of estimating it.
+    """
+
+    gamma_deg: float = 10.0
+    offset: float = 0.0
+    merge_dist: Optional[float] = None
+    min_wall: float = 0.0
+    snap_dist: float = 0.0
+    min_cut_area: float = 0.0
+    trim: float = 0.0
+    parallel_deg: float = 3.0
+    max_corner_shift: Optional[float] = None
+    theta0: Optional[float] = None
+
+
 def mostly_manhattan(
     polygon_xy: np.ndarray,
-    gamma_deg: float = 10.0,
+    config: MostlyManhattanConfig = MostlyManhattanConfig(),
     *,
     contour: Optional[np.ndarray] = None,
     contour_indices: Optional[Sequence[int]] = None,
-    offset: float = 0.0,
-    merge_dist: Optional[float] = None,
-    min_wall: float = 0.0,
-    snap_dist: float = 0.0,
-    min_cut_area: float = 0.0,
-    trim: float = 0.0,
-    parallel_deg: float = 3.0,
-    max_corner_shift: Optional[float] = None,
-    theta0: Optional[float] = None,
 ) -> np.ndarray:
     """The paper's "Mostly Manhattan" regularisation of a simplified polygon (M, 2).
 
     polygon_xy:      Douglas-Peucker vertices of the ring (either orientation).
-    gamma_deg:       walls within gamma of the dominant axes are snapped to them; the others kept.
+    config:          the options (:class:`MostlyManhattanConfig`).
     contour:         optional dense ring (N, 2) the polygon was simplified from, with
     contour_indices: the index of each polygon vertex in it; each wall's line is then
                      fitted through its contour points (else through its end points).
-    offset:          push every wall out by this distance (e.g. half a pixel for mask contours).
-    merge_dist:      consecutive parallel walls closer than this are merged into one
-                     (default 1 % of the perimeter); farther ones get a connecting wall.
-    min_wall:        walls that end up shorter than this are dropped (mask noise), shortest first.
-    snap_dist:       a wall beyond gamma is still snapped when that moves its ends by less
-                     than this (short noisy walls).
-    min_cut_area:    a non-Manhattan wall whose removal (neighbours extended to meet) changes the
-                     area by less than this is a rounded corner and is dropped.
-    trim:            contour points within this distance of a corner are left out of the fit.
-    parallel_deg:    walls within this angle count as parallel.
-    max_corner_shift: a corner that lands farther than this from where the two walls met
-                     is bevelled instead (default 10 % of the perimeter).
-    theta0:          force the dominant orientation (radians) instead of estimating it.
 
     Returns a CCW ring (K, 2) in the input's unit, no repeated vertices; (0, 2) if degenerate.
     """
+    if not isinstance(config, MostlyManhattanConfig):
+        raise TypeError(f"mostly_manhattan: config must be a MostlyManhattanConfig, got {type(config).__name__}")
     poly = np.asarray(polygon_xy, dtype=np.float64).reshape(-1, 2)
     if len(poly) < 3 or not np.isfinite(poly).all():
         return np.zeros((0, 2), np.float64)
+    poly, contour, cidx = _ccw_ring_with_contour(poly, contour, contour_indices)
+    perim = _perimeter(poly)
+    if perim <= 0:
+        return np.zeros((0, 2), np.float64)
+    merge_dist = 0.01 * perim if config.merge_dist is None else config.merge_dist
+    max_corner_shift = 0.1 * perim if config.max_corner_shift is None else config.max_corner_shift
+
+    walls = _fit_walls(poly, contour, cidx, config.trim)
+    if len(walls) < 3:
+        return np.zeros((0, 2), np.float64)
+    _snap_walls(walls, config)
+    _simplify_walls(walls, config, merge_dist, max_corner_shift)
+    if len(walls) < 3:
+        return np.zeros((0, 2), np.float64)
+    return _corners_of(walls, config.offset, max_corner_shift, perim)
+
+
+def _ccw_ring_with_contour(poly: np.ndarray, contour: Optional[np.ndarray],
+                           contour_indices: Optional[Sequence[int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(polygon, dense contour, index of each polygon vertex in it), all counter-clockwise.
+
+    Without a contour the polygon is its own contour. Working on the CCW ring makes "outwards" the
+    right-hand side of every wall.
+    """
     if contour is not None:
         if contour_indices is None or len(contour_indices) != len(poly):
             raise ValueError("mostly_manhattan: contour_indices must give one contour index per polygon vertex")
@@ -343,20 +379,18 @@ def mostly_manhattan(
         contour = poly
         cidx = np.arange(len(poly))
     n = len(contour)
-    if signed_area(poly) < 0:  # work on the CCW ring so that "outwards" is the right-hand side
+    if signed_area(poly) < 0:
         contour = contour[::-1].copy()
         cidx = (n - 1 - cidx)[::-1]
         poly = poly[::-1].copy()
         order = np.argsort((cidx - cidx[0]) % n, kind="stable")
         cidx, poly = cidx[order], poly[order]
-    perim = _perimeter(poly)
-    if perim <= 0:
-        return np.zeros((0, 2), np.float64)
-    merge_dist = 0.01 * perim if merge_dist is None else merge_dist
-    max_corner_shift = 0.1 * perim if max_corner_shift is None else max_corner_shift
+    return poly, contour, cidx
 
-    # 1. one wall per simplified edge, fitted to its contour points
-    m = len(poly)
+
+def _fit_walls(poly: np.ndarray, contour: np.ndarray, cidx: np.ndarray, trim: float) -> List[_Wall]:
+    """Step 1: one wall per simplified edge, its line fitted to the edge's contour points."""
+    n, m = len(contour), len(poly)
     walls: List[_Wall] = []
     for k in range(m):
         a, b = poly[k], poly[(k + 1) % m]
@@ -371,26 +405,31 @@ def mostly_manhattan(
         support = _trim_support(seg, a, b, trim)
         fitted = _pca_direction(support, edge_dir) if len(support) >= 5 else edge_dir
         walls.append(_Wall(point=support.mean(0), direction=fitted, support=support, start=a.copy(), length=length))
-    if len(walls) < 3:
-        return np.zeros((0, 2), np.float64)
+    return walls
 
-    # 2. dominant orientation and snapping
+
+def _snap_walls(walls: List[_Wall], config: MostlyManhattanConfig) -> None:
+    """Step 2: the dominant orientation, and every wall near its axes (or short enough) snapped to them."""
     dirs = np.stack([w.direction for w in walls])
     lens = np.array([w.length for w in walls])
-    th0 = dominant_orientation(dirs, lens, gamma_deg) if theta0 is None else float(theta0) % (math.pi / 2.0)
+    gamma_deg = config.gamma_deg
+    th0 = dominant_orientation(dirs, lens, gamma_deg) if config.theta0 is None else float(config.theta0) % (math.pi / 2.0)
     gamma = math.radians(gamma_deg)
     for w in walls:
         ang = _angle(w.direction)
         dev = float(_wrap_period(ang - th0, math.pi / 2.0))
-        if abs(dev) <= gamma or w.length * abs(math.sin(dev)) < snap_dist:
+        if abs(dev) <= gamma or w.length * abs(math.sin(dev)) < config.snap_dist:
             snapped = ang - dev
             w.direction = np.array([math.cos(snapped), math.sin(snapped)])
             w.snapped = True
             w.axis = int(round((snapped - th0) / (math.pi / 2.0))) % 2
 
-    # 3. merge parallel neighbours on one line, join parallel neighbours on different lines
-    #    with a perpendicular wall, drop the shortest wall below min_wall; until none applies
-    cos_par = math.cos(math.radians(parallel_deg))
+
+def _simplify_walls(walls: List[_Wall], config: MostlyManhattanConfig, merge_dist: float,
+                    max_corner_shift: float) -> None:
+    """Step 3: merge parallel neighbours on one line, join parallel neighbours on different lines with a
+    perpendicular wall, drop the shortest wall below min_wall or a rounded corner; until none applies."""
+    cos_par = math.cos(math.radians(config.parallel_deg))
     for _ in range(4 * len(walls) + 8):
         if len(walls) <= 3:
             break
@@ -398,23 +437,29 @@ def mostly_manhattan(
             continue
         if _connect_one(walls, cos_par):
             continue
-        lengths = _wall_lengths(walls, max_corner_shift)
-        cand = [i for i in range(len(walls)) if lengths[i] < min_wall and not walls[i].connector]
-        if cand:
-            i = min(cand, key=lambda j: lengths[j])
-        else:
-            # a non-Manhattan wall cutting a corner by less than min_cut_area is a rounded corner
-            cuts = _corner_cut_areas(walls, max_corner_shift) if min_cut_area > 0 else np.full(len(walls), np.inf)
-            i = int(np.argmin(cuts))
-            if not cuts[i] < min_cut_area:
-                break
+        i = _wall_to_drop(walls, config, max_corner_shift)
+        if i is None:
+            break
         nxt = walls[(i + 1) % len(walls)]
         nxt.start = 0.5 * (walls[i].start + nxt.start)  # the neighbours now meet mid-way
         del walls[i]
-    if len(walls) < 3:
-        return np.zeros((0, 2), np.float64)
 
-    # 4. push the walls out and put the corners where consecutive wall lines meet
+
+def _wall_to_drop(walls: List[_Wall], config: MostlyManhattanConfig, max_corner_shift: float) -> Optional[int]:
+    """The shortest wall below min_wall, else a non-Manhattan wall cutting a corner by less than
+    min_cut_area (a rounded corner); None when there is neither."""
+    lengths = _wall_lengths(walls, max_corner_shift)
+    cand = [i for i in range(len(walls)) if lengths[i] < config.min_wall and not walls[i].connector]
+    if cand:
+        return min(cand, key=lambda j: lengths[j])
+    min_cut_area = config.min_cut_area
+    cuts = _corner_cut_areas(walls, max_corner_shift) if min_cut_area > 0 else np.full(len(walls), np.inf)
+    i = int(np.argmin(cuts))
+    return i if cuts[i] < min_cut_area else None
+
+
+def _corners_of(walls: List[_Wall], offset: float, max_corner_shift: float, perim: float) -> np.ndarray:
+    """Step 4: push the walls out by ``offset`` and put the corners where consecutive wall lines meet."""
     if offset:
         for w in walls:
             w.point = w.point + offset * np.array([w.direction[1], -w.direction[0]])
@@ -488,6 +533,36 @@ def _largest_contour(binary: np.ndarray) -> tuple[Optional[np.ndarray], int, flo
     return contours[k].reshape(-1, 2), len(contours), float(areas[k])
 
 
+@dataclass(frozen=True)
+class MaskPolygonConfig:
+    """Options of :func:`mask_to_polygon` beyond the method, threshold and gamma; sizes in mask pixels.
+
+    epsilon_px / epsilon_rel: Douglas-Peucker tolerance in pixels, or relative to the
+                  contour's perimeter. Defaults (both None): douglas_peucker 0.005 x perimeter;
+                  mostly_manhattan max(4 px, 0.005 x perimeter) (walls are refitted to
+                  the contour afterwards, so a coarse tolerance costs no accuracy).
+    min_area_px:  a largest blob smaller than this (pixels) gives no polygon.
+    boundary_offset_px: walls are pushed out by this much (contours run through
+                  boundary pixel centres, half a pixel inside the region).
+    min_wall_px, merge_px, snap_px, min_cut_px2 (mostly_manhattan only): walls
+                  shorter than min_wall_px are dropped; parallel neighbours closer than
+                  merge_px merged; walls beyond gamma snapped anyway when that moves their
+                  ends by less than snap_px; non-Manhattan walls cutting a corner by less
+                  than min_cut_px2 (rounded corners) dropped.
+    open_px:      radius of a morphological opening before the contour (0: none).
+    """
+
+    epsilon_px: Optional[float] = None
+    epsilon_rel: Optional[float] = None
+    min_area_px: float = 20.0
+    boundary_offset_px: float = 0.5
+    min_wall_px: float = 5.0
+    merge_px: float = 2.0
+    snap_px: float = 1.5
+    min_cut_px2: float = 20.0
+    open_px: int = 0
+
+
 def mask_to_polygon(
     mask_or_prob: np.ndarray,
     grid: TopDownGrid,
@@ -495,15 +570,7 @@ def mask_to_polygon(
     threshold: float = 0.5,
     gamma_deg: float = 10.0,
     *,
-    epsilon_px: Optional[float] = None,
-    epsilon_rel: Optional[float] = None,
-    min_area_px: float = 20.0,
-    boundary_offset_px: float = 0.5,
-    min_wall_px: float = 5.0,
-    merge_px: float = 2.0,
-    snap_px: float = 1.5,
-    min_cut_px2: float = 20.0,
-    open_px: int = 0,
+    config: MaskPolygonConfig = MaskPolygonConfig(),
 ) -> PolygonResult:
     """Layout polygon of the largest floor region of a top-down mask or probability map.
 
@@ -513,25 +580,50 @@ def mask_to_polygon(
     grid:         the top-down view the mask lives in (pixel <-> floor conversion).
     method:       "mostly_manhattan" (the paper's) or "douglas_peucker" (AtlantaNet's).
     gamma_deg:    Manhattan snapping threshold (mostly_manhattan only).
-    epsilon_px / epsilon_rel: Douglas-Peucker tolerance in pixels, or relative to the
-                  contour's perimeter. Defaults: douglas_peucker 0.005 x perimeter;
-                  mostly_manhattan max(4 px, 0.005 x perimeter) (walls are refitted to
-                  the contour afterwards, so a coarse tolerance costs no accuracy).
-    min_area_px:  a largest blob smaller than this (pixels) gives no polygon.
-    boundary_offset_px: walls are pushed out by this much (contours run through
-                  boundary pixel centres, half a pixel inside the region).
-    min_wall_px, merge_px, snap_px, min_cut_px2 (mostly_manhattan only, pixels): walls
-                  shorter than min_wall_px are dropped; parallel neighbours closer than
-                  merge_px merged; walls beyond gamma snapped anyway when that moves their
-                  ends by less than snap_px; non-Manhattan walls cutting a corner by less
-                  than min_cut_px2 (rounded corners) dropped.
-    open_px:      radius of a morphological opening before the contour (0: none).
+    config:       the other options (:class:`MaskPolygonConfig`).
 
     Returns PolygonResult: polygon (N, 2) in camera-height units, anchor frame, CCW,
     no repeated vertex; or an empty (0, 2) polygon and the reason.
     """
     if method not in METHODS:
         raise ValueError(f"mask_to_polygon: unknown method {method!r}; expected one of {METHODS}")
+    if not isinstance(config, MaskPolygonConfig):
+        raise TypeError(f"mask_to_polygon: config must be a MaskPolygonConfig, got {type(config).__name__}")
+    binary = _floor_binary(_as_square_map(mask_or_prob, grid), threshold, config.open_px)
+    if isinstance(binary, PolygonResult):
+        return binary
+
+    contour_cr, n_comp, area_px = _largest_contour(binary)
+    if contour_cr is None:
+        return _empty(f"no floor pixel above threshold {threshold}")
+    # contourArea of a blob is measured between boundary pixel centres; count pixels instead
+    label_area = area_px + 0.5 * len(contour_cr) + 1.0
+    if label_area < config.min_area_px or len(contour_cr) < 3 or area_px <= 0:
+        return _empty(
+            f"largest floor blob is too small (about {label_area:.0f} px, minimum {config.min_area_px:g} px)", n_comp
+        )
+    s = grid.size
+    touches = bool(
+        (contour_cr[:, 0].min() == 0) or (contour_cr[:, 1].min() == 0) or (contour_cr[:, 0].max() == s - 1) or (contour_cr[:, 1].max() == s - 1)
+    )
+    # OpenCV gives (x = column, y = row); to floor points (x forward, y left) in camera heights
+    dense = grid.mask_contour_to_floor(contour_cr[:, ::-1].astype(np.float64))
+    if signed_area(dense) < 0:  # image -> floor is a reflection; work on the CCW ring
+        dense = dense[::-1].copy()
+    if method == "douglas_peucker":
+        poly = _douglas_peucker_layout(dense, grid.pixel_size, config)
+    else:
+        poly = _mostly_manhattan_layout(dense, grid.pixel_size, gamma_deg, config)
+        if poly is None:
+            return _empty("floor contour collapses to fewer than 3 vertices after simplification", n_comp)
+    poly = _clip_to_view(poly, grid)
+    if len(poly) < 3:
+        return _empty("floor contour degenerates to a polygon without area", n_comp)
+    return PolygonResult(poly, None, touches, n_comp)
+
+
+def _as_square_map(mask_or_prob: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+    """The (S, S) map of a mask given as (S, S), (1, S, S) or (S, S, 1); ValueError for any other shape."""
     arr = np.asarray(mask_or_prob)
     if arr.ndim == 3 and 1 in (arr.shape[0], arr.shape[-1]):
         arr = arr.reshape(arr.shape[:2] if arr.shape[-1] == 1 else arr.shape[1:])
@@ -539,6 +631,12 @@ def mask_to_polygon(
         raise ValueError(
             f"mask_to_polygon: mask has shape {arr.shape}, expected ({grid.size}, {grid.size}) for this TopDownGrid"
         )
+    return arr
+
+
+def _floor_binary(arr: np.ndarray, threshold: float, open_px: int) -> np.ndarray | PolygonResult:
+    """The floor pixels (uint8 0/1) of a bool mask or a probability map, opened by ``open_px``; or the
+    empty result that says why there are none."""
     if arr.dtype == bool:
         binary = arr.astype(np.uint8)
     else:
@@ -552,61 +650,59 @@ def mask_to_polygon(
         binary = cv2.morphologyEx(binary, cv2.MORPH_OPEN, k)
     if not binary.any():
         return _empty(f"no floor pixel above threshold {threshold}")
+    return binary
 
-    contour_cr, n_comp, area_px = _largest_contour(binary)
-    if contour_cr is None:
-        return _empty(f"no floor pixel above threshold {threshold}")
-    # contourArea of a blob is measured between boundary pixel centres; count pixels instead
-    label_area = area_px + 0.5 * len(contour_cr) + 1.0
-    if label_area < min_area_px or len(contour_cr) < 3 or area_px <= 0:
-        return _empty(
-            f"largest floor blob is too small (about {label_area:.0f} px, minimum {min_area_px:g} px)", n_comp
-        )
-    s = grid.size
-    touches = bool(
-        (contour_cr[:, 0].min() == 0) or (contour_cr[:, 1].min() == 0) or (contour_cr[:, 0].max() == s - 1) or (contour_cr[:, 1].max() == s - 1)
-    )
-    # OpenCV gives (x = column, y = row); to floor points (x forward, y left) in camera heights
-    dense = grid.mask_contour_to_floor(contour_cr[:, ::-1].astype(np.float64))
-    if signed_area(dense) < 0:  # image -> floor is a reflection; work on the CCW ring
-        dense = dense[::-1].copy()
-    px = grid.pixel_size
-    perim = _perimeter(dense)
-    if method == "douglas_peucker":
-        eps = epsilon_px * px if epsilon_px is not None else (0.005 if epsilon_rel is None else epsilon_rel) * perim
-        poly = douglas_peucker(dense, eps)
-        poly = finalize_ring(poly, tol=1e-6 * px)
-        if len(poly) >= 3 and boundary_offset_px:
-            poly = finalize_ring(offset_ring(poly, boundary_offset_px * px), tol=1e-6 * px)
+
+def _douglas_peucker_layout(dense: np.ndarray, px: float, config: MaskPolygonConfig) -> np.ndarray:
+    """AtlantaNet's post-processing of a CCW contour: Douglas-Peucker, then the boundary offset."""
+    if config.epsilon_px is not None:
+        eps = config.epsilon_px * px
     else:
-        if epsilon_px is not None:
-            eps = epsilon_px * px
-        elif epsilon_rel is not None:
-            eps = epsilon_rel * perim
-        else:
-            eps = max(4.0 * px, 0.005 * perim)
+        eps = (0.005 if config.epsilon_rel is None else config.epsilon_rel) * _perimeter(dense)
+    poly = finalize_ring(douglas_peucker(dense, eps), tol=1e-6 * px)
+    if len(poly) >= 3 and config.boundary_offset_px:
+        poly = finalize_ring(offset_ring(poly, config.boundary_offset_px * px), tol=1e-6 * px)
+    return poly
+
+
+def _mostly_manhattan_layout(dense: np.ndarray, px: float, gamma_deg: float,
+                             config: MaskPolygonConfig) -> Optional[np.ndarray]:
+    """The paper's post-processing of a CCW contour: a coarse Douglas-Peucker, then :func:`mostly_manhattan`
+    with the walls refitted to the contour; None when the simplification leaves fewer than 3 vertices."""
+    if config.epsilon_px is not None:
+        eps = config.epsilon_px * px
+    elif config.epsilon_rel is not None:
+        eps = config.epsilon_rel * _perimeter(dense)
+    else:
+        eps = max(4.0 * px, 0.005 * _perimeter(dense))
+    idx = _dp_indices(dense, eps)
+    while len(idx) < 3 and eps > 0.5 * px and config.epsilon_px is None and config.epsilon_rel is None:
+        eps *= 0.5  # small blobs: the default tolerance can swallow the whole shape
         idx = _dp_indices(dense, eps)
-        while len(idx) < 3 and eps > 0.5 * px and epsilon_px is None and epsilon_rel is None:
-            eps *= 0.5  # small blobs: the default tolerance can swallow the whole shape
-            idx = _dp_indices(dense, eps)
-        if len(idx) < 3:
-            return _empty("floor contour collapses to fewer than 3 vertices after simplification", n_comp)
-        poly = mostly_manhattan(
-            dense[idx], gamma_deg, contour=dense, contour_indices=idx, offset=boundary_offset_px * px,
-            merge_dist=merge_px * px, min_wall=min_wall_px * px, snap_dist=snap_px * px,
-            min_cut_area=min_cut_px2 * px * px, trim=1.5 * px,
-        )
-        if len(poly) < 3:  # regularisation degenerated: fall back to the plain simplification
-            poly = finalize_ring(offset_ring(finalize_ring(dense[idx]), boundary_offset_px * px))
-    if len(poly) >= 3:
-        # the view's edge bounds what the mask can say: corners snapped or offset past it are cut back
-        e = grid.half_extent
-        if np.abs(poly).max() > e * (1.0 + 1e-9):
-            clipped = largest_polygon(Polygon(poly).intersection(box(-e, -e, e, e)))
-            poly = finalize_ring(np.asarray(clipped.exterior.coords)[:-1], tol=1e-6 * px) if clipped is not None else poly[:0]
+    if len(idx) < 3:
+        return None
+    options = MostlyManhattanConfig(
+        gamma_deg=gamma_deg, offset=config.boundary_offset_px * px, merge_dist=config.merge_px * px,
+        min_wall=config.min_wall_px * px, snap_dist=config.snap_px * px, min_cut_area=config.min_cut_px2 * px * px,
+        trim=1.5 * px,
+    )
+    poly = mostly_manhattan(dense[idx], options, contour=dense, contour_indices=idx)
+    if len(poly) < 3:  # regularisation degenerated: fall back to the plain simplification
+        poly = finalize_ring(offset_ring(finalize_ring(dense[idx]), config.boundary_offset_px * px))
+    return poly
+
+
+def _clip_to_view(poly: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+    """The polygon cut back to the top-down view: the view's edge bounds what the mask can say, so corners
+    snapped or offset past it go."""
     if len(poly) < 3:
-        return _empty("floor contour degenerates to a polygon without area", n_comp)
-    return PolygonResult(poly, None, touches, n_comp)
+        return poly
+    e = grid.half_extent
+    if np.abs(poly).max() > e * (1.0 + 1e-9):
+        clipped = largest_polygon(Polygon(poly).intersection(box(-e, -e, e, e)))
+        px = grid.pixel_size
+        return finalize_ring(np.asarray(clipped.exterior.coords)[:-1], tol=1e-6 * px) if clipped is not None else poly[:0]
+    return poly
 
 
 def polygon_to_mostly_manhattan(
@@ -628,6 +724,7 @@ def polygon_to_mostly_manhattan(
         return _empty("input polygon has fewer than 3 vertices")
     f = int(supersample)
     fine = TopDownGrid(grid.size * f, grid.fov_deg)
-    return mask_to_polygon(fine.rasterize(poly), fine, "mostly_manhattan", gamma_deg=gamma_deg,
-                           min_area_px=20.0 * f * f, min_wall_px=5.0 * f, merge_px=2.0 * f, snap_px=1.5 * f,
-                           min_cut_px2=20.0 * f * f)
+    base = MaskPolygonConfig()
+    config = replace(base, min_area_px=base.min_area_px * f * f, min_wall_px=base.min_wall_px * f,
+                     merge_px=base.merge_px * f, snap_px=base.snap_px * f, min_cut_px2=base.min_cut_px2 * f * f)
+    return mask_to_polygon(fine.rasterize(poly), fine, "mostly_manhattan", gamma_deg=gamma_deg, config=config)

@@ -11,6 +11,8 @@ from shapely.geometry import Polygon
 from psmnet_core.geometry import TopDownGrid
 from psmnet_core.geometry.pose2d import rot2
 from psmnet_core.postprocess import (
+    MaskPolygonConfig,
+    MostlyManhattanConfig,
     PolygonResult,
     douglas_peucker,
     mask_to_polygon,
@@ -144,13 +146,29 @@ def test_douglas_peucker_on_points_keeps_corners() -> None:
 def test_mostly_manhattan_on_points() -> None:
     # a slightly wobbly rectangle given as a point list snaps to a clean rectangle
     poly = np.array([[0.0, 0.0], [2.0, 0.05], [2.02, 1.0], [0.0, 1.03]])
-    out = mostly_manhattan(poly, gamma_deg=10.0)
+    out = mostly_manhattan(poly, MostlyManhattanConfig(gamma_deg=10.0))
     assert len(out) == 4 and signed_area(out) > 0
     dev = (_edge_angles_deg(out) + 45.0) % 90.0
     dev = dev - dev.mean()
     assert np.abs(dev).max() < 1e-6
     # clockwise input comes back counter-clockwise
     assert signed_area(mostly_manhattan(poly[::-1])) > 0
+
+
+def test_options_come_in_their_config() -> None:
+    # the regularisation's options: a forced orientation 30 degrees off the walls, within gamma = 35, turns them
+    poly = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [0.0, 1.0]])
+    out = mostly_manhattan(poly, MostlyManhattanConfig(gamma_deg=35.0, theta0=math.radians(30.0)))
+    assert np.allclose((_edge_angles_deg(out) - 30.0 + 45.0) % 90.0, 45.0)
+    with pytest.raises(TypeError, match="MostlyManhattanConfig"):
+        mostly_manhattan(poly, 10.0)
+    # the mask options: a minimum area above the blob's refuses it, and says so
+    mask = GRID.rasterize(SHAPES["rect"])
+    assert mask_to_polygon(mask, GRID).ok
+    res = mask_to_polygon(mask, GRID, config=MaskPolygonConfig(min_area_px=float(mask.sum()) * 2))
+    assert not res.ok and "too small" in res.reason
+    with pytest.raises(TypeError, match="MaskPolygonConfig"):
+        mask_to_polygon(mask, GRID, config={"min_area_px": 1.0})
 
 
 # ----------------------------------------------------------------------------- robustness
