@@ -128,6 +128,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.out.exists() and not args.resume:
             raise OutputPathError(f"--out {args.out} already exists; pass --resume to continue that run, or choose a "
                                   "new path (checkpoints are never overwritten by a new run)")
+        if args.out.exists() and not paths.state.is_file():
+            raise OutputPathError(f"--resume: --out {args.out} exists but its state {paths.state} does not, so it is "
+                                  "not a run to continue; choose a new path")
         if synthetic is not None and options.synthetic_batch and not synthetic.is_dir():
             raise OutputPathError(f"--synthetic {synthetic}: no such folder (give a pair cache, a psmnet-synth set or "
                                   "'render')")

@@ -1,0 +1,158 @@
+"""Measure psmnet-adapt: 2D IoU and pose error before and after adapting, with psmnet-eval.
+
+    python scripts/bench_adapt.py synthetic --out runs/bench_adapt [--steps 100] [--pairs 50]
+    python scripts/bench_adapt.py zind --out runs/bench_adapt [--steps 100] [--tour ../shared/data/zind_sample_000]
+
+``synthetic``: adapt the shipped model on the unlabeled pairs 50..99 of the synthetic test set (their noisy
+guesses, no labels) and evaluate on its pairs 0..49 (held out), before and after.
+``zind``: the real tour's two fixed halves (psmnet_core/datasets/zind_split.py): adapt on the pairs of one
+half (same room), evaluate on the other half, and the other way round; the adapted models are also
+evaluated on the synthetic test set (it must stay within a point). Adapted models go under ``--out``
+(keep it under runs/, which git ignores): a ZInD-adapted model is for measurement only.
+
+Every command runs with one torch thread (OMP_NUM_THREADS=1); the summary (summary.json, summary.md)
+gives the figures, the adaptation's seconds per step and the exact commands.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def run(cmd: List[str], log: Path) -> float:
+    """Run a command (its output to ``log``); seconds it took; exits on failure."""
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, env=ENV, cwd=REPO)
+    if rc != 0:
+        sys.exit(f"{' '.join(cmd)} failed with {rc}; see {log}")
+    return time.perf_counter() - t0
+
+
+def figures(results: Path) -> Dict[str, float]:
+    r = json.loads((results / "results.json").read_text())
+    t, p = r["table1"], r["pose"]
+    return {
+        "iou_noisy": 100 * t["psmnet/noisy"]["iou"]["overall"]["mean"],
+        "iou_true": 100 * t["psmnet/gt"]["iou"]["overall"]["mean"],
+        "pose_t_m": p["noisy"]["refined_t_m"], "pose_r_deg": p["noisy"]["refined_r_deg"],
+        "pairs": r["meta"]["pairs"],
+    }
+
+
+def evaluate(name: str, data: str, out: Path, checkpoint: str | None, extra: List[str], commands: List[str]) -> Dict[str, float]:
+    dst = out / f"eval_{name}"
+    if not (dst / "results.json").is_file():
+        cmd = [str(BIN / "psmnet-eval"), "--data", data, "--out", str(dst), "--sweep-levels", "0", "--no-delta",
+               "--threads", "1"] + (["--checkpoint", checkpoint] if checkpoint else []) + extra
+        commands.append(" ".join(cmd))
+        run(cmd, out / f"eval_{name}.log")
+    return figures(dst)
+
+
+def adapt(name: str, inp: str, out: Path, args: argparse.Namespace, extra: List[str], commands: List[str]) -> Dict:
+    ck = out / f"{name}.pt"
+    cmd = [str(BIN / "psmnet-adapt"), inp, "--out", str(ck), "--steps", str(args.steps), "--num-threads", "1",
+           "--no-progress", "--synthetic", args.synthetic, "--resume"] + extra
+    commands.append(" ".join(cmd))
+    seconds = run(cmd, out / f"{name}.log")
+    summary = json.loads((out / f"{name}.log").read_text().strip().splitlines()[-1])
+    return {"checkpoint": str(ck), "seconds": seconds, "seconds_per_step": summary["seconds_per_step"]}
+
+
+def synthetic(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
+    test = Path(args.test_set)
+    lines = (test / "pairs.jsonl").read_text().splitlines()
+    n = args.pairs
+    if len(lines) < 2 * n:
+        sys.exit(f"{test} has {len(lines)} pairs; --pairs {n} needs {2 * n}")
+    unlabeled = out / "synthetic_unlabeled.jsonl"
+    rows = []
+    for line in lines[n:2 * n]:  # the unlabeled pairs; their labels are never read
+        rec = json.loads(line)
+        for k in ("anchor_image", "secondary_image"):
+            rec[k] = str((test / rec[k]).resolve())
+        rows.append(json.dumps(rec))
+    unlabeled.write_text("\n".join(rows) + "\n")
+    held = ["--max-pairs", str(n)]
+    before = evaluate("synthetic_before", str(test), out, None, held, commands)
+    ad = adapt("synthetic_adapted", str(unlabeled), out, args, [], commands)
+    after = evaluate("synthetic_after", str(test), out, ad["checkpoint"], held, commands)
+    return {"adapt": ad, "before": before, "after": after}
+
+
+def zind(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
+    res = {}
+    synth_held = ["--max-pairs", str(args.pairs)]
+    res["synthetic_before"] = evaluate("synthetic_before", args.test_set, out, None, synth_held, commands)
+    for half, other in (("select", "report"), ("report", "select")):
+        before = evaluate(f"zind_{other}_before", args.tour, out, None, ["--zind-half", other], commands)
+        ad = adapt(f"zind_adapted_on_{half}", args.tour, out, args, ["--zind-half", half, "--same-room"], commands)
+        after = evaluate(f"zind_{other}_after_{half}", args.tour, out, ad["checkpoint"], ["--zind-half", other], commands)
+        synth = evaluate(f"synthetic_after_{half}", args.test_set, out, ad["checkpoint"], synth_held, commands)
+        res[f"adapt_on_{half}"] = {"adapt": ad, "eval_on": other, "before": before, "after": after,
+                                   "synthetic_after": synth}
+    return res
+
+
+def table(res: Dict) -> str:
+    rows = ["| adapted on | evaluated on | model | 2D IoU % noisy pose | 2D IoU % true pose | refined t (m) | "
+            "refined rot (deg) | s/step |", "|---|---|---|---|---|---|---|---|"]
+
+    def row(a: str, e: str, m: str, f: Dict, sps: str = "") -> None:
+        rows.append(f"| {a} | {e} ({f['pairs']} pairs) | {m} | {f['iou_noisy']:.2f} | {f['iou_true']:.2f} | "
+                    f"{f['pose_t_m']:.3f} | {f['pose_r_deg']:.2f} | {sps} |")
+
+    if "before" in res:
+        sps = f"{res['adapt']['seconds_per_step']:.2f}"
+        row("synthetic 50..", "synthetic 0..", "shipped", res["before"])
+        row("synthetic 50..", "synthetic 0..", "adapted", res["after"], sps)
+    for k, v in res.items():
+        if not k.startswith("adapt_on_"):
+            continue
+        half, sps = k[len("adapt_on_"):], f"{v['adapt']['seconds_per_step']:.2f}"
+        row(half, v["eval_on"], "shipped", v["before"])
+        row(half, v["eval_on"], "adapted", v["after"], sps)
+        row(half, "synthetic test", "shipped", res["synthetic_before"])
+        row(half, "synthetic test", "adapted", v["synthetic_after"], sps)
+    return "\n".join(rows) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("mode", choices=("synthetic", "zind"))
+    ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_adapt")
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--pairs", type=int, default=50, help="held-out synthetic test pairs (the first N)")
+    ap.add_argument("--test-set", default=str(REPO / "runs" / "test_synth_v6"))
+    ap.add_argument("--synthetic", default=str(REPO / "runs" / "cache_128_v6"),
+                    help="labelled synthetic pairs mixed in (a training pair cache, or 'render')")
+    ap.add_argument("--tour", default=str(REPO.parent / "shared" / "data" / "zind_sample_000"))
+    args = ap.parse_args()
+    out = args.out / args.mode
+    out.mkdir(parents=True, exist_ok=True)
+    commands: List[str] = []
+    t0 = time.time()
+    res = synthetic(args, out, commands) if args.mode == "synthetic" else zind(args, out, commands)
+    load = os.getloadavg()
+    summary = {"mode": args.mode, "steps": args.steps, "results": res, "commands": commands,
+               "wall_s": time.time() - t0, "load_average": load}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    md = table(res) + "\nCommands:\n\n" + "\n".join(f"    {c}" for c in commands) + "\n"
+    (out / "summary.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
