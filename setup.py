@@ -43,6 +43,7 @@ setup(
             "psmnet-adapt = psmnet_core.adapt.cli:main",
             "psmnet-replay = psmnet_ros.replay:main",
             "psmnet_node = psmnet_ros.node:main",
+            "psmnet_floorplan_node = psmnet_ros.floorplan_node:main",
         ],
     },
 )
