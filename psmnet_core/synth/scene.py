@@ -332,26 +332,61 @@ def _blocked(decor: np.ndarray, walls: np.ndarray) -> List[Tuple[LineString, flo
     return out
 
 
-def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_boundary: int,
-                     decor: np.ndarray, ceiling: float) -> Prisms:
-    pb = _PrismBuilder()
-    inner = fp.polygon.buffer(-0.01)
-    occupied: List[Polygon] = [LineString([p[:2], p[2:]]).buffer(0.05) for p in fp.partitions]
-    blocked = _blocked(decor, walls)
-    lens = np.linalg.norm(walls[:n_boundary, 2:] - walls[:n_boundary, :2], axis=1)
+class _FloorSpace:
+    """Where furniture may stand: inside the room, clear of partitions and of what stands already, and
+    not in front of a door or under a window (unless it fits below the sill)."""
 
-    def free(quad: np.ndarray, height: float, z0: float = 0.0) -> bool:
+    def __init__(self, fp: Footprint, walls: np.ndarray, decor: np.ndarray) -> None:
+        self.inner = fp.polygon.buffer(-0.01)
+        self.occupied: List[Polygon] = [LineString([p[:2], p[2:]]).buffer(0.05) for p in fp.partitions]
+        self.blocked = _blocked(decor, walls)
+
+    def clear(self, quad: np.ndarray) -> bool:
+        """Inside the room and touching nothing that stands."""
         q = Polygon(quad)
-        if not inner.contains(q):
+        return self.inner.contains(q) and not any(q.intersects(o) for o in self.occupied)
+
+    def free(self, quad: np.ndarray, height: float, z0: float = 0.0) -> bool:
+        """Clear, and not blocking a door, an opening or a window a prism of ``height`` would reach."""
+        if not self.clear(quad):
             return False
-        if any(q.intersects(o) for o in occupied):
-            return False
-        for seg, zb in blocked:
+        q = Polygon(quad)
+        for seg, zb in self.blocked:
             if q.distance(seg) < 0.35 and (z0 < 0.01 and height > zb - 0.03 or zb == 0.0):
                 return False
         return True
 
-    # lintels over openings are part of the architecture
+    def take(self, quad: np.ndarray) -> None:
+        self.occupied.append(Polygon(quad).buffer(0.05))
+
+
+# furniture against the walls: kind, its share, and (length, depth, height) ranges in metres
+_WALL_ITEMS = ["sofa", "cabinet", "tall", "bed", "counter", "low", "armchair", "appliance", "box"]
+_WALL_ITEM_SHARES = np.array([0.14, 0.18, 0.13, 0.09, 0.11, 0.12, 0.07, 0.06, 0.1])
+_WALL_ITEM_DIMS = {
+    "sofa": ((1.5, 2.4), (0.8, 1.0), (0.75, 0.9)), "cabinet": ((0.6, 1.6), (0.4, 0.6), (0.7, 1.05)),
+    "tall": ((0.6, 2.0), (0.35, 0.6), (1.7, 2.2)), "bed": ((0.9, 1.8), (1.9, 2.1), (0.45, 0.6)),
+    "counter": ((1.5, 4.0), (0.58, 0.65), (0.88, 0.94)), "low": ((1.0, 2.0), (0.35, 0.5), (0.4, 0.6)),
+    "armchair": ((0.7, 0.95), (0.7, 0.9), (0.75, 0.95)), "appliance": ((0.6, 0.9), (0.6, 0.75), (0.85, 1.8)),
+    "box": ((0.25, 0.6), (0.25, 0.5), (0.2, 0.6)),
+}
+
+
+def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_boundary: int,
+                     decor: np.ndarray, ceiling: float) -> Prisms:
+    """Lintels, open door leaves, furniture against the walls, then free-standing pieces, in that order
+    (each draws from ``rng`` in turn)."""
+    pb = _PrismBuilder()
+    space = _FloorSpace(fp, walls, decor)
+    _add_lintels(pb, fp, ceiling)
+    _add_door_leaves(rng, pb, space, walls, decor)
+    _add_wall_furniture(rng, cfg, pb, space, walls, n_boundary, ceiling)
+    _add_free_standing(rng, cfg, pb, space, fp)
+    return pb.build()
+
+
+def _add_lintels(pb: _PrismBuilder, fp: Footprint, ceiling: float) -> None:
+    """Lintels over openings: part of the architecture."""
     for x0, y0, x1, y1, zb in fp.lintels:
         a, b = np.array([x0, y0]), np.array([x1, y1])
         e = (b - a) / np.linalg.norm(b - a)
@@ -359,7 +394,9 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
         pb.add(_rect(a - n * 0.06, e, float(np.linalg.norm(b - a)), 0.12), zb, ceiling, LINTEL,
                np.array([0.9, 0.9, 0.88]), 2)
 
-    # open doors: the leaf stands in the room, swung about its hinge
+
+def _add_door_leaves(rng, pb: _PrismBuilder, space: _FloorSpace, walls: np.ndarray, decor: np.ndarray) -> None:
+    """Open doors: the leaf stands in the room, swung about its hinge."""
     for k, s0, s1, z0, z1, kind in decor:
         if kind != DOORWAY or rng.random() < 0.3:
             continue
@@ -372,28 +409,25 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
         base = e if hinge_at_start else -e
         d = base * math.cos(swing) + nrm * math.sin(swing)
         quad = _rect(hinge, d, width * 0.95, 0.04 if hinge_at_start else -0.04)
-        if inner.contains(Polygon(quad)) and not any(Polygon(quad).intersects(o) for o in occupied):
+        if space.clear(quad):
             color = _WOODS[0] * rng.uniform(0.9, 1.2) if rng.random() < 0.6 else np.array([0.92, 0.92, 0.9])
             pb.add(quad, 0.0, z1 - 0.01, FURNITURE, np.clip(color, 0, 1), 0 if color[0] < 0.8 else 2)
-            occupied.append(Polygon(quad).buffer(0.05))
+            space.take(quad)
 
-    # against the walls
+
+def _add_wall_furniture(rng, cfg: SynthConfig, pb: _PrismBuilder, space: _FloorSpace, walls: np.ndarray,
+                        n_boundary: int, ceiling: float) -> None:
+    """Sofas, cabinets, beds, counters and the like against the boundary walls (few in an empty room)."""
+    lens = np.linalg.norm(walls[:n_boundary, 2:] - walls[:n_boundary, :2], axis=1)
     lo, hi = cfg.furniture_count_range
     n_items = int(rng.integers(lo, hi + 1)) if hi > lo else lo
     if rng.random() < cfg.empty_room_prob:  # many tours are of empty homes for sale
         n_items = min(n_items, int(rng.integers(0, 3)))
-    catalogue = ["sofa", "cabinet", "tall", "bed", "counter", "low", "armchair", "appliance", "box"]
-    cat_p = np.array([0.14, 0.18, 0.13, 0.09, 0.11, 0.12, 0.07, 0.06, 0.1])
     for _ in range(n_items * 3):
         if n_items <= 0:
             break
-        kind = catalogue[int(rng.choice(len(catalogue), p=cat_p))]
-        dims = {"sofa": ((1.5, 2.4), (0.8, 1.0), (0.75, 0.9)), "cabinet": ((0.6, 1.6), (0.4, 0.6), (0.7, 1.05)),
-                "tall": ((0.6, 2.0), (0.35, 0.6), (1.7, 2.2)), "bed": ((0.9, 1.8), (1.9, 2.1), (0.45, 0.6)),
-                "counter": ((1.5, 4.0), (0.58, 0.65), (0.88, 0.94)), "low": ((1.0, 2.0), (0.35, 0.5), (0.4, 0.6)),
-                "armchair": ((0.7, 0.95), (0.7, 0.9), (0.75, 0.95)), "appliance": ((0.6, 0.9), (0.6, 0.75), (0.85, 1.8)),
-                "box": ((0.25, 0.6), (0.25, 0.5), (0.2, 0.6))}[kind]
-        length, depth, height = (rng.uniform(*d) for d in dims)
+        kind = _WALL_ITEMS[int(rng.choice(len(_WALL_ITEMS), p=_WALL_ITEM_SHARES))]
+        length, depth, height = (rng.uniform(*d) for d in _WALL_ITEM_DIMS[kind])
         height = min(height, ceiling - 0.1)
         k = int(rng.choice(n_boundary, p=lens / lens.sum()))
         if lens[k] < length + 0.1:
@@ -404,28 +438,37 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
         gap = rng.uniform(0.005, 0.06)
         s = rng.uniform(0.02, lens[k] - length - 0.02)
         quad = _rect(a + e * s + nrm * gap, e, length, depth)
-        if not free(quad, height):
+        if not space.free(quad, height):
             continue
-        color, mat = _material(rng, kind)
-        if kind == "sofa":  # seat and back
-            pb.add(_rect(a + e * s + nrm * gap, e, length, 0.22), 0.0, height, FURNITURE, color, mat)
-            pb.add(_rect(a + e * s + nrm * (gap + 0.22), e, length, depth - 0.22), 0.0, 0.45, FURNITURE, color, mat)
-        elif kind == "bed":
-            pb.add(_rect(a + e * s + nrm * gap, e, length, 0.08), 0.0, rng.uniform(0.9, 1.2), FURNITURE, *_material(rng, "cabinet"))
-            pb.add(_rect(a + e * s + nrm * (gap + 0.08), e, length, depth - 0.08), 0.0, height, FURNITURE,
-                   np.clip(rng.uniform(0.6, 0.95) * np.ones(3) * rng.uniform(0.9, 1.1, 3), 0, 1), 1)
-        elif kind == "counter":
-            pb.add(quad, 0.0, height - 0.04, FURNITURE, color, mat)
-            pb.add(quad, height - 0.04, height, FURNITURE, *_countertop(rng))
-            if rng.random() < 0.6 and ceiling > 2.3:  # upper cabinets: their underside is visible
-                pb.add(_rect(a + e * s + nrm * gap, e, length, 0.35), rng.uniform(1.4, 1.55), min(2.25, ceiling - 0.02),
-                       FURNITURE, color, mat)
-        else:
-            pb.add(quad, 0.0, height, FURNITURE, color, mat)
-        occupied.append(Polygon(quad).buffer(0.05))
+        _add_wall_item(rng, pb, kind, a + e * s, e, nrm, gap, length, depth, height, ceiling)
+        space.take(quad)
         n_items -= 1
 
-    # free-standing: tables, islands, half walls
+
+def _add_wall_item(rng, pb: _PrismBuilder, kind: str, foot: np.ndarray, e: np.ndarray, nrm: np.ndarray, gap: float,
+                   length: float, depth: float, height: float, ceiling: float) -> None:
+    """The prisms of one wall piece standing ``gap`` off the wall from ``foot`` along ``e`` (``nrm`` into the room)."""
+    quad = _rect(foot + nrm * gap, e, length, depth)
+    color, mat = _material(rng, kind)
+    if kind == "sofa":  # seat and back
+        pb.add(_rect(foot + nrm * gap, e, length, 0.22), 0.0, height, FURNITURE, color, mat)
+        pb.add(_rect(foot + nrm * (gap + 0.22), e, length, depth - 0.22), 0.0, 0.45, FURNITURE, color, mat)
+    elif kind == "bed":
+        pb.add(_rect(foot + nrm * gap, e, length, 0.08), 0.0, rng.uniform(0.9, 1.2), FURNITURE, *_material(rng, "cabinet"))
+        pb.add(_rect(foot + nrm * (gap + 0.08), e, length, depth - 0.08), 0.0, height, FURNITURE,
+               np.clip(rng.uniform(0.6, 0.95) * np.ones(3) * rng.uniform(0.9, 1.1, 3), 0, 1), 1)
+    elif kind == "counter":
+        pb.add(quad, 0.0, height - 0.04, FURNITURE, color, mat)
+        pb.add(quad, height - 0.04, height, FURNITURE, *_countertop(rng))
+        if rng.random() < 0.6 and ceiling > 2.3:  # upper cabinets: their underside is visible
+            pb.add(_rect(foot + nrm * gap, e, length, 0.35), rng.uniform(1.4, 1.55), min(2.25, ceiling - 0.02),
+                   FURNITURE, color, mat)
+    else:
+        pb.add(quad, 0.0, height, FURNITURE, color, mat)
+
+
+def _add_free_standing(rng, cfg: SynthConfig, pb: _PrismBuilder, space: _FloorSpace, fp: Footprint) -> None:
+    """Tables, kitchen islands (likelier in big rooms) and half walls, away from the walls."""
     big = fp.polygon.area > 25 or fp.kind == "open_plan"
     extras = []
     if rng.random() < (cfg.island_prob * (2 if big else 0.5)):
@@ -435,35 +478,47 @@ def _place_furniture(rng, cfg: SynthConfig, fp: Footprint, walls: np.ndarray, n_
     extras += ["table"] * int(rng.integers(0, 3))
     minx, miny, maxx, maxy = fp.polygon.bounds
     for kind in extras:
-        for _ in range(15):
+        for _ in range(15):  # tries at a spot for it
             c = np.array([rng.uniform(minx, maxx), rng.uniform(miny, maxy)])
             ang = rng.choice([0.0, math.pi / 2]) + (rng.uniform(-0.6, 0.6) if rng.random() < 0.2 else 0.0)
             e = np.array([math.cos(ang), math.sin(ang)])
-            if kind == "island":
-                L, D, H = rng.uniform(1.2, 2.6), rng.uniform(0.8, 1.1), rng.uniform(0.88, 0.95)
-            elif kind == "half_wall":
-                L, D, H = rng.uniform(1.0, 3.0), rng.uniform(0.1, 0.16), rng.uniform(0.85, 1.15)
-            else:
-                L, D, H = rng.uniform(0.8, 2.0), rng.uniform(0.6, 1.0), rng.choice([rng.uniform(0.4, 0.48), rng.uniform(0.72, 0.77)])
+            L, D, H = _free_standing_size(rng, kind)
             n = np.array([-e[1], e[0]])
             p0 = c - e * L / 2 - n * D / 2
             quad = _rect(p0, e, L, D)
-            if not free(quad, H) or Polygon(quad).distance(fp.polygon.exterior) < (0.0 if kind == "half_wall" else 0.5):
+            if not space.free(quad, H) or Polygon(quad).distance(fp.polygon.exterior) < (0.0 if kind == "half_wall" else 0.5):
                 continue
-            if kind == "table":
-                color, mat = _material(rng, "table")
-                pb.add(quad, H - 0.04, H, FURNITURE, color, mat)
-                for fx, fy in ((0.04, 0.04), (L - 0.09, 0.04), (L - 0.09, D - 0.09), (0.04, D - 0.09)):
-                    pb.add(_rect(p0 + e * fx + n * fy, e, 0.05, 0.05), 0.0, H - 0.04, FURNITURE, color, mat)
-            elif kind == "island":
-                color, mat = _material(rng, "island")
-                pb.add(quad, 0.0, H - 0.04, ISLAND, color, mat)
-                pb.add(quad, H - 0.04, H, ISLAND, *_countertop(rng))
-            else:
-                pb.add(quad, 0.0, H, HALF_WALL, np.array([0.9, 0.9, 0.88]), 2)
-            occupied.append(Polygon(quad).buffer(0.05))
+            _add_free_standing_item(rng, pb, kind, p0, e, L, D, H)
+            space.take(quad)
             break
-    return pb.build()
+
+
+def _free_standing_size(rng, kind: str) -> Tuple[float, float, float]:
+    """Length, depth and height (m) of an island, a half wall or a table (low or dining)."""
+    if kind == "island":
+        return rng.uniform(1.2, 2.6), rng.uniform(0.8, 1.1), rng.uniform(0.88, 0.95)
+    if kind == "half_wall":
+        return rng.uniform(1.0, 3.0), rng.uniform(0.1, 0.16), rng.uniform(0.85, 1.15)
+    return rng.uniform(0.8, 2.0), rng.uniform(0.6, 1.0), rng.choice([rng.uniform(0.4, 0.48), rng.uniform(0.72, 0.77)])
+
+
+def _add_free_standing_item(rng, pb: _PrismBuilder, kind: str, p0: np.ndarray, e: np.ndarray,
+                            L: float, D: float, H: float) -> None:
+    """The prisms of one free-standing piece whose footprint starts at ``p0`` along ``e``: a table top on four
+    legs, an island with its countertop, or a half wall."""
+    n = np.array([-e[1], e[0]])
+    quad = _rect(p0, e, L, D)
+    if kind == "table":
+        color, mat = _material(rng, "table")
+        pb.add(quad, H - 0.04, H, FURNITURE, color, mat)
+        for fx, fy in ((0.04, 0.04), (L - 0.09, 0.04), (L - 0.09, D - 0.09), (0.04, D - 0.09)):
+            pb.add(_rect(p0 + e * fx + n * fy, e, 0.05, 0.05), 0.0, H - 0.04, FURNITURE, color, mat)
+    elif kind == "island":
+        color, mat = _material(rng, "island")
+        pb.add(quad, 0.0, H - 0.04, ISLAND, color, mat)
+        pb.add(quad, H - 0.04, H, ISLAND, *_countertop(rng))
+    else:
+        pb.add(quad, 0.0, H, HALF_WALL, np.array([0.9, 0.9, 0.88]), 2)
 
 
 def _lights(rng, poly: Polygon) -> np.ndarray:
