@@ -28,11 +28,11 @@ from test_floorplan_bag import (NS, ROOMS, RULE, STEP_NS, T0, TruthEstimator, ex
 try:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseArray
+    from geometry_msgs.msg import PoseArray, PoseStamped
     from nav_msgs.msg import OccupancyGrid, Odometry
     from rclpy.parameter import Parameter
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import Image
+    from sensor_msgs.msg import CompressedImage, Image
     from std_srvs.srv import Trigger
     from visualization_msgs.msg import MarkerArray
 
@@ -210,7 +210,8 @@ class Rig:
 
     count = 0
 
-    def __init__(self, ros_context, estimator, **params: Any) -> None:
+    def __init__(self, ros_context, estimator, compressed: bool = False, pose_stamped: bool = False,
+                 **params: Any) -> None:
         from psmnet_ros.floorplan_node import FloorplanNode
         from psmnet_ros.msg_types import rclpy_types
 
@@ -220,15 +221,19 @@ class Rig:
         self.types = rclpy_types()
         overrides = {"qos_reliability": "reliable", "warn_throttle": 0.0, "diagnostics_period": 0.2,
                      "keyframe_distance": RULE.distance_m, "keyframe_turn_deg": RULE.turn_deg, "camera_height": 1.4,
-                     "grid_resolution": 0.1, "grid_margin": 0.5, "grid_wall_cells": 1}
+                     "grid_resolution": 0.1, "grid_margin": 0.5, "grid_wall_cells": 1,
+                     "image_transport": "compressed" if compressed else "raw",
+                     "odom_type": "pose_stamped" if pose_stamped else "odometry"}
+        self.compressed, self.pose_stamped = compressed, pose_stamped
         overrides.update(params)
         self.estimator = estimator
         self.node = FloorplanNode(namespace=self.ns, context=ctx,
                                   estimator_factory=lambda checkpoint, device, options: estimator,
                                   parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
         self.peer = rclpy.create_node(f"fppeer{Rig.count}", namespace=self.ns, context=ctx)
-        self.pub_img = self.peer.create_publisher(Image, "panorama/image", RELIABLE)
-        self.pub_odom = self.peer.create_publisher(Odometry, "odom", RELIABLE)
+        self.pub_img = self.peer.create_publisher(CompressedImage if compressed else Image,
+                                                  "panorama/image" + ("/compressed" if compressed else ""), RELIABLE)
+        self.pub_odom = self.peer.create_publisher(PoseStamped if pose_stamped else Odometry, "odom", RELIABLE)
         self.markers: List[Any] = []
         self.grids: List[Any] = []
         self.poses: List[Any] = []
@@ -252,17 +257,22 @@ class Rig:
             self.diagnostics.append(msg)
 
     def odom_msg(self, stamp: int, pose) -> Any:
-        from psmnet_ros.pose_conversion import make_header, make_pose
+        from psmnet_ros.pose_conversion import make_header, make_pose, make_pose_stamped
 
+        if self.pose_stamped:
+            return make_pose_stamped(self.types, stamp, "odom", pose)
         msg = Odometry(header=make_header(self.types, stamp, "odom"), child_frame_id="pano")
         msg.pose.pose = make_pose(self.types, pose)
         return msg
 
     def image_msg(self, stamp: int, rgb: np.ndarray, **fields) -> Any:
-        from psmnet_ros.image_conversion import rgb_to_image_fields
+        from psmnet_ros.image_conversion import rgb_to_compressed_fields, rgb_to_image_fields
         from psmnet_ros.pose_conversion import make_header
 
-        msg = Image(**{**rgb_to_image_fields(rgb), **fields})
+        if self.compressed:
+            msg = CompressedImage(**{**rgb_to_compressed_fields(rgb, "jpeg", 95), **fields})
+        else:
+            msg = Image(**{**rgb_to_image_fields(rgb), **fields})
         msg.header = make_header(self.types, stamp, "pano")
         return msg
 
@@ -290,12 +300,14 @@ def _xyyaw(p) -> List[float]:
 
 
 @needs_ros
-def test_node_maps_a_played_tour(ros_context, tmp_path):
+@pytest.mark.parametrize("compressed,pose_stamped", [(False, False), (True, True)],
+                         ids=["raw-odometry", "jpeg-posestamped"])
+def test_node_maps_a_played_tour(ros_context, tmp_path, compressed, pose_stamped):
     true = tour_truth()
     odom = odometry(true)
     keys = expected_keyframes(odom)
     est = TruthEstimator(true)
-    rig = Rig(ros_context, est, geojson_path=str(tmp_path / "plan.geojson"))
+    rig = Rig(ros_context, est, compressed, pose_stamped, geojson_path=str(tmp_path / "plan.geojson"))
     try:
         assert rig.call().success is False  # no room yet: a clear refusal, not an empty file
         assert not (tmp_path / "plan.geojson").exists()
