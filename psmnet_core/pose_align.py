@@ -188,29 +188,46 @@ def _sigma(rng: np.ndarray, height: int, cfg: AlignConfig) -> np.ndarray:
 
 
 class _NearestGrid:
-    """Nearest boundary point of any query (distance transform with labels over a fixed grid)."""
+    """Nearest boundary point of any query (distance transform with labels on a grid of ``cell``).
 
-    def __init__(self, pts: np.ndarray, cell: float, extent: float):
+    The grid spans the points' bounding box widened by ``reach`` (within +-``extent``): a query
+    outside it is farther than ``reach`` from every point, so the caller, which gates matches
+    at ``reach``, would reject it anyway and gets -1. The labels inside that window are those of a
+    transform over the whole +-extent square (all the sources lie inside the window), at a fraction
+    of the pixels."""
+
+    def __init__(self, pts: np.ndarray, cell: float, extent: float, reach: float = math.inf):
         self.cell, self.extent = cell, extent
-        self.size = int(math.ceil(2 * extent / cell))
+        size = int(math.ceil(2 * extent / cell))
         ij = np.floor((pts + extent) / cell).astype(np.int64)
-        inside = ((ij >= 0) & (ij < self.size)).all(1)
-        src = np.full((self.size, self.size), 255, np.uint8)
-        src[ij[inside, 1], ij[inside, 0]] = 0
-        owner = np.full((self.size, self.size), -1, np.int64)
-        owner[ij[inside, 1], ij[inside, 0]] = np.nonzero(inside)[0]
-        _, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
-        # labels number the zero pixels in raster order: map each label back to its point
-        zr, zc = np.nonzero(src == 0)
-        lut = np.concatenate([[-1], owner[zr, zc]])
-        self.index = lut[labels]
+        inside = np.nonzero(((ij >= 0) & (ij < size)).all(1))[0]
+        ij = ij[inside]
+        # two cells more than reach: a query's cell and its point's cell each round by up to one cell
+        pad = int(math.ceil(reach / cell)) + 2 if math.isfinite(reach) else size
+        if len(ij):
+            lo = np.maximum(ij.min(0) - pad, 0)
+            hi = np.minimum(ij.max(0) + pad + 1, size)
+        else:
+            lo, hi = np.zeros(2, np.int64), np.ones(2, np.int64)
+        self.origin = lo
+        self.shape = (int(hi[1] - lo[1]), int(hi[0] - lo[0]))  # rows (y), columns (x)
+        ix, iy = ij[:, 0] - lo[0], ij[:, 1] - lo[1]
+        src = np.full(self.shape, 255, np.uint8)
+        src[iy, ix] = 0
+        _, self.labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+        # labels number the zero pixels in raster order: map each label back to its point (the last
+        # point of a cell holding several, as a plain fancy assignment would keep)
+        lin = (iy * self.shape[1] + ix)[::-1]
+        _, first = np.unique(lin, return_index=True)
+        self.lut = np.concatenate([[-1], inside[::-1][first]])
 
     def query(self, q: np.ndarray) -> np.ndarray:
         """Index of the nearest point for queries (..., 2); -1 outside the grid."""
-        ix = np.floor((q[..., 0] + self.extent) / self.cell).astype(np.int64)
-        iy = np.floor((q[..., 1] + self.extent) / self.cell).astype(np.int64)
-        inside = (ix >= 0) & (ix < self.size) & (iy >= 0) & (iy < self.size)
-        out = self.index[np.clip(iy, 0, self.size - 1), np.clip(ix, 0, self.size - 1)]
+        ix = np.floor((q[..., 0] + self.extent) / self.cell).astype(np.int64) - self.origin[0]
+        iy = np.floor((q[..., 1] + self.extent) / self.cell).astype(np.int64) - self.origin[1]
+        rows, cols = self.shape
+        inside = (ix >= 0) & (ix < cols) & (iy >= 0) & (iy < rows)
+        out = self.lut[self.labels[np.clip(iy, 0, rows - 1), np.clip(ix, 0, cols - 1)]]
         return np.where(inside, out, -1)
 
 
@@ -353,8 +370,10 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
         which = "anchor" if n[0] < cfg.min_points else "secondary"
         return _unreliable(pose_init, f"{which} view has only {min(n)} floor-boundary points (need {cfg.min_points})", n)
     extent = cfg.max_distance + 1.0
-    grid_a = _NearestGrid(bnd_a.points, cfg.grid_cell, extent)
-    grid_b = _NearestGrid(bnd_b.points, cfg.grid_cell, extent)
+    # no match is ever accepted farther than the widest gate or inlier_sigmas combined sigmas
+    reach = max(max(cfg.gates), cfg.inlier_sigmas * math.hypot(bnd_a.sigma.max(), bnd_b.sigma.max()))
+    grid_a = _NearestGrid(bnd_a.points, cfg.grid_cell, extent, reach)
+    grid_b = _NearestGrid(bnd_b.points, cfg.grid_cell, extent, reach)
     # coarse pass: every start with a thinned point set; fine pass: the best few with all points
     sub_a = bnd_a.subset(slice(None, None, max(1, len(bnd_a.points) // cfg.coarse_points)))
     sub_b = bnd_b.subset(slice(None, None, max(1, len(bnd_b.points) // cfg.coarse_points)))

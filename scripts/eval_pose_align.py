@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import io
 import math
 import shutil
 import sys
@@ -140,8 +141,13 @@ def run_synth_model(args, cfg: AlignConfig) -> None:
 
     from psmnet_core.synth import make_pair
 
-    model = _load_model(args.checkpoint)
-    width = 2 * model.cfg.equi_height
+    cache = _load_probs(args.probs_cache) if args.probs_cache else None
+    if cache is not None and int(cache["seed_offset"]) != args.seed_offset:
+        raise SystemExit(f"--probs-cache {args.probs_cache} was made with --seed-offset {int(cache['seed_offset'])}, "
+                         f"not {args.seed_offset}")
+    model = _load_model(args.checkpoint) if cache is None else None
+    width = 2 * model.cfg.equi_height if model is not None else int(cache["width"])
+    saved: Dict[str, list] = {k: [] for k in ("pa", "pb", "sp2")}
     t_sp2 = Table(f"synthetic, model SP2 only, {args.pairs} pairs")
     t_al = Table(f"synthetic, model floor probabilities, align from SP2 (falls back), {args.pairs} pairs")
     t_gu = Table(f"synthetic, model floor probabilities, align from the guess, {args.pairs} pairs")
@@ -152,15 +158,40 @@ def run_synth_model(args, cfg: AlignConfig) -> None:
         guess = pose_guess(seed, pair.pose)
         true_u = np.array([pair.pose[0] / h, pair.pose[1] / h, pair.pose[2]])
         init_u = np.array([guess[0] / h, guess[1] / h, guess[2]])
-        pa, pb, sp2 = _run_model(model, pair.anchor_rgb, pair.secondary_rgb, init_u)
+        if cache is not None:
+            if k >= len(cache["sp2"]):
+                raise SystemExit(f"--probs-cache {args.probs_cache} holds {len(cache['sp2'])} pairs, asked for {args.pairs}")
+            pa, pb, sp2 = cache["pa"][k].astype(np.float32), cache["pb"][k].astype(np.float32), cache["sp2"][k]
+        else:
+            pa, pb, sp2 = _run_model(model, pair.anchor_rgb, pair.secondary_rgb, init_u)
+            for key, v in (("pa", pa), ("pb", pb), ("sp2", sp2)):
+                saved[key].append(v)
         before = _errors(init_u, true_u, h)
         t_sp2.add(pair.stratum, before, _errors(sp2, true_u, h), True, 0.0)
         res, ms = _timed_align(pa, pb, sp2, cfg)
         t_al.add(pair.stratum, before, _errors(res.pose, true_u, h), res.reliable, ms)
         res, ms = _timed_align(pa, pb, init_u, cfg)
         t_gu.add(pair.stratum, before, _errors(res.pose, true_u, h), res.reliable, ms)
+    if args.probs_cache and cache is None:
+        from psmnet_core.atomic_io import atomic_write_bytes
+
+        buf = io.BytesIO()
+        np.savez_compressed(buf, width=width, seed_offset=args.seed_offset, checkpoint=str(args.checkpoint),
+                            **{k: np.stack(v) for k, v in saved.items()})
+        atomic_write_bytes(args.probs_cache, buf.getvalue())
+        print(f"wrote the model's floor probabilities and SP2 poses of {args.pairs} pairs to {args.probs_cache}")
     for t in (t_sp2, t_al, t_gu):
         t.print()
+
+
+def _load_probs(path: str) -> Optional[Dict[str, np.ndarray]]:
+    """A --probs-cache file of an earlier run, or None when it does not exist yet."""
+    if not Path(path).is_file():
+        return None
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    print(f"model floor probabilities from {path} ({len(data['sp2'])} pairs, seed offset {int(data['seed_offset'])})")
+    return data
 
 
 def _polygon_mask(layout: np.ndarray, width: int) -> np.ndarray:
@@ -222,6 +253,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--zind", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "zind_sample_000"))
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override an AlignConfig field (Python literal), e.g. --set translation_offsets=0.0")
+    ap.add_argument("--probs-cache", default=None, metavar="NPZ",
+                    help="synth-model: save the model's floor probabilities and SP2 poses here, or reuse them when "
+                         "the file exists (same --seed-offset), to compare registration variants on the same inputs")
     ap.add_argument("--no-progress", dest="progress", action="store_false")
     args = ap.parse_args(argv)
     args.width = args.width or [256]
