@@ -203,14 +203,85 @@ def _decorate_walls(rng, scene: Scene, walls: np.ndarray, offs_px: np.ndarray, t
             _paint_rect(walls, c0, c1, r0, r1, (wall_color * 0.97 + 0.03).astype(np.float32))
 
 
+@dataclass(frozen=True)
+class _AtlasGrid:
+    """The floor and ceiling atlases' grid: ``texel`` metres per texel, corner (x0, y0), ny rows by nx columns."""
+
+    texel: float
+    x0: float
+    y0: float
+    nx: int
+    ny: int
+
+    def texel_of(self, x: float, y: float) -> Tuple[int, int]:
+        """(column, row) of the texel at (x, y), metres."""
+        return int(round((x - self.x0) / self.texel)), int(round((y - self.y0) / self.texel))
+
+
+@dataclass
+class _WallAtlas:
+    """The wall atlas (every wall side by side; row = height from the ceiling down) and what was chosen for it."""
+
+    image: np.ndarray  # (hz, wsum, 3) reflectance, then radiance
+    offsets: np.ndarray  # (S,) start of each wall along the atlas, metres
+    hz: int
+    wsum: int
+    color: np.ndarray  # the paint
+    baseboard_height: float
+    baseboard_color: np.ndarray
+    window_radiance: float
+    emissive: np.ndarray  # (hz, wsum) bool: window views, which keep their own brightness
+
+
+@dataclass(frozen=True)
+class _Lighting:
+    """The light of the room: point sources, their tints (fixtures, windows) and the ambient level."""
+
+    sources: np.ndarray  # (L, 8), see _light_sources
+    colors: np.ndarray  # (2, 3)
+    ambient: float
+    ambient_rgb: np.ndarray  # (3,) float32
+
+
 def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: float = 0.35) -> Atlas:
-    """Materials, decoration and baked light of ``scene`` at ``texel`` metres per texel."""
-    poly = scene.polygon
-    hc = scene.ceiling_height
+    """Materials, decoration and baked light of ``scene`` at ``texel`` metres per texel.
+
+    The steps draw from ``rng`` in a fixed order (the annexes from a stream of their own), so a seed
+    keeps its atlas.
+    """
     arng = rng.spawn(1)[0]  # the annexes' looks: their own stream, so rooms without one look as before
     quads = scene.annex_quads()
+    grid = _atlas_grid(scene, quads, texel)
+    texel = grid.texel
+    floor, masks = _floor_reflectance(scene, rng, arng, quads, grid)
+    ceiling = tx.ceiling_surface(rng, (grid.ny, grid.nx), texel)
+    frames = _wall_frames(scene)
+    wall = _wall_reflectance(scene, rng, frames[3], texel)
+    _add_rug(scene, rng, floor, grid)
+
+    light = _lighting(scene, rng, wall.window_radiance)
+    floor, ceiling, floor_light, e_floor = _bake_floor_and_ceiling(scene, light, floor, ceiling, grid)
+    if rng.random() < sun_prob:
+        floor = _sun_patch(scene, rng, arng, frames, light, floor, floor_light, grid)
+    annex = _annex_looks(arng, quads, masks, floor, ceiling,
+                         tx.wall_paint_color(arng) if arng.random() < 0.5 else wall.color, wall.baseboard_color,
+                         (light.ambient_rgb + e_floor).reshape(-1, 3).mean(0), wall.window_radiance)
+    _ceiling_fixtures(scene, rng, ceiling, grid)
+    _air_vents(scene, rng, ceiling, floor, grid)
+    walls = _bake_walls(scene, light, wall, frames, texel)
+    tile_m = 1.0
+    size_px = max(8, int(round(tile_m / texel)))
+    objects = {m: tx.object_material(rng, m, size_px, texel) for m in range(4)}
+    return Atlas(texel, floor.astype(np.float32), ceiling.astype(np.float32), (grid.x0, grid.y0), walls.astype(np.float32),
+                 wall.offsets, floor_light, objects, tile_m, wall.color, *annex, baseboard_height=float(wall.baseboard_height))
+
+
+def _atlas_grid(scene: Scene, quads: np.ndarray, texel: float) -> _AtlasGrid:
+    """The floor and ceiling atlases' grid: the room and its annexes with a margin, at ``texel`` or coarser
+    where the wall atlas would outgrow OpenCV's image sides (< 32767)."""
+    poly = scene.polygon
     perimeter = float(np.linalg.norm(scene.walls[:, 2:] - scene.walls[:, :2], axis=1).sum())
-    texel = max(texel, (perimeter + 4 * texel * len(scene.walls)) / 30000.0, 17.0 / 30000.0)  # OpenCV image sides < 32767
+    texel = max(texel, (perimeter + 4 * texel * len(scene.walls)) / 30000.0, 17.0 / 30000.0)
     minx, miny, maxx, maxy = poly.bounds
     if len(quads):  # the floor and ceiling atlases reach into the annexes
         minx, miny = min(minx, quads[..., 0].min()), min(miny, quads[..., 1].min())
@@ -219,8 +290,15 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     x0, y0 = minx - pad, miny - pad
     nx = int(math.ceil((maxx - minx + 2 * pad) / texel))
     ny = int(math.ceil((maxy - miny + 2 * pad) / texel))
+    return _AtlasGrid(texel, x0, y0, nx, ny)
 
-    # ---- materials
+
+def _floor_reflectance(scene: Scene, rng: np.random.Generator, arng: np.random.Generator, quads: np.ndarray,
+                       grid: _AtlasGrid) -> Tuple[np.ndarray, list]:
+    """The floor's material, a second one beyond a partition now and then, and the annexes' floors.
+    Returns the floor atlas and the annex masks (:func:`_annex_masks`)."""
+    poly = scene.polygon
+    texel, x0, y0, nx, ny = grid.texel, grid.x0, grid.y0, grid.nx, grid.ny
     floor_name, floor = tx.floor_material(rng, (ny, nx), texel)
     # a second floor beyond a partition line or across the room (carpet meets planks or tiles)
     parts = scene.footprint.partitions
@@ -244,8 +322,13 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
             r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
             other = tx.floor_material(arng, (r1 - r0, c1 - c0), texel)[1]
             floor[r0:r1, c0:c1] = np.where(inside[r0:r1, c0:c1, None], other, floor[r0:r1, c0:c1])
-    ceiling = tx.ceiling_surface(rng, (ny, nx), texel)
-    a, e, n, lens = _wall_frames(scene)
+    return floor, masks
+
+
+def _wall_reflectance(scene: Scene, rng: np.random.Generator, lens: np.ndarray, texel: float) -> _WallAtlas:
+    """The wall atlas: paint or wallpaper, an accent wall now and then, baseboards, then the doors,
+    windows, pictures and outlets (:func:`_decorate_walls`)."""
+    hc = scene.ceiling_height
     gap = 4 * texel
     offsets = np.concatenate([[0.0], np.cumsum(lens + gap)[:-1]])
     wsum = int(math.ceil((offsets[-1] + lens[-1] + gap) / texel))
@@ -268,25 +351,43 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     walls = np.minimum(walls, 0.97)  # reflectance: paint never reflects more than it receives
     emissive = np.zeros(walls.shape[:2], bool)
     _decorate_walls(rng, scene, walls, offs_px, texel, wall_color, window_radiance, emissive)
-    # rugs
+    return _WallAtlas(walls, offsets, hz, wsum, wall_color, bb_h, bb_col, window_radiance, emissive)
+
+
+def _add_rug(scene: Scene, rng: np.random.Generator, floor: np.ndarray, grid: _AtlasGrid) -> None:
+    """A rug on the floor now and then (painted into ``floor``)."""
     if rng.random() < 0.3:
-        cx, cy = poly.representative_point().coords[0]
+        texel = grid.texel
+        cx, cy = scene.polygon.representative_point().coords[0]
         rw, rh = rng.uniform(1.2, 3.0), rng.uniform(0.8, 2.2)
-        i0, j0 = int((cx - rw / 2 - x0) / texel), int((cy - rh / 2 - y0) / texel)
+        i0, j0 = int((cx - rw / 2 - grid.x0) / texel), int((cy - rh / 2 - grid.y0) / texel)
         tint = (rng.uniform(0.5, 1.2) * np.array([1.0, rng.uniform(0.85, 1.0), rng.uniform(0.7, 1.0)])).astype(np.float32)
         rug = tx.carpet(rng, (int(rh / texel), int(rw / texel)), texel) * tint
         _paint_rect(floor, i0, i0 + rug.shape[1], j0, j0 + rug.shape[0], rug.clip(0, 1))
 
-    # ---- light
+
+def _lighting(scene: Scene, rng: np.random.Generator, window_radiance: float) -> _Lighting:
+    """Light sources, ambient level and colour temperatures: warm lamps, daylight from the windows,
+    ambient in between."""
     lights = _light_sources(scene, rng, window_radiance * 0.25)
     ambient = rng.uniform(0.25, 0.6)
-    # colour temperatures: warm lamps, daylight from the windows, ambient in between
     warm, cool = rng.uniform(0.0, 0.25), rng.uniform(0.0, 0.12)
     colors = np.array([[1 + warm, 1.0, 1 - 1.6 * warm], [1 - cool, 1.0, 1 + cool]])
     colors /= colors.mean(1, keepdims=True)
     n_win = int((lights[:, 4] == 1).sum())
     amb = ambient * (colors[0] * 0.5 + colors[1] * 0.5 if n_win else colors[0]).astype(np.float32)
-    cs = max(texel, 0.06)  # coarse lighting grid
+    return _Lighting(lights, colors, ambient, amb)
+
+
+def _bake_floor_and_ceiling(scene: Scene, light: _Lighting, floor: np.ndarray, ceiling: np.ndarray,
+                            grid: _AtlasGrid) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Floor and ceiling radiance: reflectance x (ambient + the sources' irradiance) x darkening near walls
+    and under furniture, on a coarse grid resized to the atlas. Returns (floor, ceiling, the floor's
+    light at atlas resolution, the coarse floor irradiance)."""
+    texel, x0, y0, nx, ny = grid.texel, grid.x0, grid.y0, grid.nx, grid.ny
+    hc = scene.ceiling_height
+    lights, colors, amb = light.sources, light.colors, light.ambient_rgb
+    cs = _light_cell(texel)  # coarse lighting grid
     cnx, cny = max(2, int(math.ceil(nx * texel / cs))), max(2, int(math.ceil(ny * texel / cs)))
     gx = x0 + (np.arange(cnx) + 0.5) * (nx * texel / cnx)
     gy = y0 + (np.arange(cny) + 0.5) * (ny * texel / cny)
@@ -295,8 +396,25 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     e_floor = _irradiance(pts, np.tile([0, 0, 1.0], (len(pts), 1)), lights, colors).reshape(cny, cnx, 3)
     pts[:, 2] = hc
     e_ceil = _irradiance(pts, np.tile([0, 0, -1.0], (len(pts), 1)), lights, colors).reshape(cny, cnx, 3)
-    # darkening near walls (floor and ceiling) and contact shadows under furniture
-    scale = 1.0 / (nx * texel / cnx)
+    ao_floor, ao_ceil = _occlusion(scene, x0, y0, (cny, cnx), 1.0 / (nx * texel / cnx))
+    light_floor = (amb + e_floor).astype(np.float32)
+    lf_full = cv2.resize(light_floor, (nx, ny), interpolation=cv2.INTER_LINEAR)
+    floor = floor * cv2.resize((light_floor * ao_floor[..., None]).astype(np.float32), (nx, ny),
+                               interpolation=cv2.INTER_LINEAR)
+    ceiling = ceiling * cv2.resize(((amb * 1.25 + 0.8 * e_ceil) * ao_ceil[..., None]).astype(np.float32), (nx, ny),
+                                   interpolation=cv2.INTER_LINEAR)
+    return floor, ceiling, lf_full, e_floor
+
+
+def _light_cell(texel: float) -> float:
+    """Side (m) of the coarse grid the light is baked on."""
+    return max(texel, 0.06)
+
+
+def _occlusion(scene: Scene, x0: float, y0: float, shape: Tuple[int, int], scale: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Darkening near walls (floor and ceiling) and contact shadows under furniture, on the coarse grid
+    ``shape`` whose cells are 1 / ``scale`` metres from (x0, y0)."""
+    cny, cnx = shape
     wall_img = np.full((cny, cnx), 255, np.uint8)
     for s in scene.solid_segments():  # not across the gaps of openings
         p0 = (int(round((s[0] - x0) * scale)), int(round((s[1] - y0) * scale)))
@@ -315,55 +433,58 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
     under = cv2.GaussianBlur(under, (0, 0), max(0.15 * scale, 0.5))
     ao_floor = (1 - 0.35 * np.exp(-d_wall / 0.35)) * (1 - 0.55 * np.exp(-d_furn / 0.12)) * (1 - 0.4 * under)
     ao_ceil = 1 - 0.3 * np.exp(-d_wall / 0.4)
-    light_floor = (amb + e_floor).astype(np.float32)
-    lf_full = cv2.resize(light_floor, (nx, ny), interpolation=cv2.INTER_LINEAR)
-    floor = floor * cv2.resize((light_floor * ao_floor[..., None]).astype(np.float32), (nx, ny),
-                               interpolation=cv2.INTER_LINEAR)
-    ceiling = ceiling * cv2.resize(((amb * 1.25 + 0.8 * e_ceil) * ao_ceil[..., None]).astype(np.float32), (nx, ny),
-                                   interpolation=cv2.INTER_LINEAR)
-    # sun patches through a window
-    if rng.random() < sun_prob:
-        wins = [d for d in scene.decor if d[5] == WINDOW]
-        if wins:
-            k, s0, s1, z0, z1, _ = wins[int(rng.integers(len(wins)))]
-            k = int(k)
-            el = math.radians(rng.uniform(20, 55))
-            rot = math.radians(rng.uniform(-50, 50))
-            dh = np.array([n[k, 0] * math.cos(rot) - n[k, 1] * math.sin(rot), n[k, 0] * math.sin(rot) + n[k, 1] * math.cos(rot)])
-            # one patch per pane: the frame and mullions cast sharp dark bars across the light
-            n_v, n_h = int(arng.integers(1, 4)), int(arng.integers(1, 3))
-            bar = arng.uniform(0.03, 0.08)
-            panes = []
-            for iv in range(n_v):
-                for ih in range(n_h):
-                    ps0 = s0 + (s1 - s0) * iv / n_v + bar / 2
-                    ps1 = s0 + (s1 - s0) * (iv + 1) / n_v - bar / 2
-                    pz0 = z0 + (z1 - z0) * ih / n_h + bar / 2
-                    pz1 = z0 + (z1 - z0) * (ih + 1) / n_h - bar / 2
-                    if ps1 - ps0 > 0.05 and pz1 - pz0 > 0.05:
-                        panes.append(Polygon([a[k] + e[k] * s_ + dh * (z_ / math.tan(el))
-                                              for s_, z_ in ((ps0, pz0), (ps1, pz0), (ps1, pz1), (ps0, pz1))]).buffer(0))
-            patch = unary_union(panes).intersection(poly) if panes else Polygon()
-            if not patch.is_empty and patch.area > 0.05:
-                m = np.zeros((ny, nx), np.float32)
-                geoms = getattr(patch, "geoms", [patch])
-                for g in geoms:
-                    if g.geom_type == "Polygon":
-                        pp = np.round((np.asarray(g.exterior.coords) - [x0, y0]) / texel * 16).astype(np.int32)
-                        cv2.fillPoly(m, [pp], 1.0, lineType=cv2.LINE_AA, shift=4)
-                m = cv2.GaussianBlur(m, (0, 0), max(0.01 / texel, 0.5))
-                sun = rng.uniform(0.8, 2.5) * ambient * (arng.uniform(1.0, 2.5) if arng.random() < 0.5 else 1.0)  # often blown out
-                sun_col = (colors[1] * np.array([1.08, 1.0, 0.9])).astype(np.float32)  # direct sun is warmer than sky
-                floor = floor + (floor / np.maximum(lf_full, 1e-3)) * m[..., None] * sun * sun_col
-    annex = _annex_looks(arng, quads, masks, floor, ceiling,
-                         tx.wall_paint_color(arng) if arng.random() < 0.5 else wall_color, bb_col,
-                         (amb + e_floor).reshape(-1, 3).mean(0), window_radiance)
-    # ceiling fixtures (emissive): flush domes, small recessed cans, fans with a light kit
-    px = lambda x, y: (int(round((x - x0) / texel)), int(round((y - y0) / texel)))  # noqa: E731
+    return ao_floor, ao_ceil
+
+
+def _sun_patch(scene: Scene, rng: np.random.Generator, arng: np.random.Generator, frames, light: _Lighting,
+               floor: np.ndarray, floor_light: np.ndarray, grid: _AtlasGrid) -> np.ndarray:
+    """Sun through one window onto the floor, one patch per pane (the frame and mullions cast sharp dark
+    bars across the light). Returns the new floor."""
+    a, e, n, _ = frames
+    texel, x0, y0, nx, ny = grid.texel, grid.x0, grid.y0, grid.nx, grid.ny
+    wins = [d for d in scene.decor if d[5] == WINDOW]
+    if not wins:
+        return floor
+    k, s0, s1, z0, z1, _ = wins[int(rng.integers(len(wins)))]
+    k = int(k)
+    el = math.radians(rng.uniform(20, 55))
+    rot = math.radians(rng.uniform(-50, 50))
+    dh = np.array([n[k, 0] * math.cos(rot) - n[k, 1] * math.sin(rot), n[k, 0] * math.sin(rot) + n[k, 1] * math.cos(rot)])
+    n_v, n_h = int(arng.integers(1, 4)), int(arng.integers(1, 3))
+    bar = arng.uniform(0.03, 0.08)
+    panes = []
+    for iv in range(n_v):
+        for ih in range(n_h):
+            ps0 = s0 + (s1 - s0) * iv / n_v + bar / 2
+            ps1 = s0 + (s1 - s0) * (iv + 1) / n_v - bar / 2
+            pz0 = z0 + (z1 - z0) * ih / n_h + bar / 2
+            pz1 = z0 + (z1 - z0) * (ih + 1) / n_h - bar / 2
+            if ps1 - ps0 > 0.05 and pz1 - pz0 > 0.05:
+                panes.append(Polygon([a[k] + e[k] * s_ + dh * (z_ / math.tan(el))
+                                      for s_, z_ in ((ps0, pz0), (ps1, pz0), (ps1, pz1), (ps0, pz1))]).buffer(0))
+    patch = unary_union(panes).intersection(scene.polygon) if panes else Polygon()
+    if patch.is_empty or not patch.area > 0.05:
+        return floor
+    m = np.zeros((ny, nx), np.float32)
+    geoms = getattr(patch, "geoms", [patch])
+    for g in geoms:
+        if g.geom_type == "Polygon":
+            pp = np.round((np.asarray(g.exterior.coords) - [x0, y0]) / texel * 16).astype(np.int32)
+            cv2.fillPoly(m, [pp], 1.0, lineType=cv2.LINE_AA, shift=4)
+    m = cv2.GaussianBlur(m, (0, 0), max(0.01 / texel, 0.5))
+    sun = rng.uniform(0.8, 2.5) * light.ambient * (arng.uniform(1.0, 2.5) if arng.random() < 0.5 else 1.0)  # often blown out
+    sun_col = (light.colors[1] * np.array([1.08, 1.0, 0.9])).astype(np.float32)  # direct sun is warmer than sky
+    return floor + (floor / np.maximum(floor_light, 1e-3)) * m[..., None] * sun * sun_col
+
+
+def _ceiling_fixtures(scene: Scene, rng: np.random.Generator, ceiling: np.ndarray, grid: _AtlasGrid) -> None:
+    """Emissive ceiling fixtures at the scene's lights (drawn into ``ceiling``): flush domes, small recessed
+    cans, or fans with a light kit."""
+    texel = grid.texel
     glow = lambda: tuple(float(v) for v in np.array([6.0, 5.8, 5.2]) * rng.uniform(0.7, 1.3))  # noqa: E731
     style = int(rng.choice(3, p=[0.6, 0.25, 0.15]))
     for lx, ly in scene.lights:
-        c = px(lx, ly)
+        c = grid.texel_of(lx, ly)
         if style == 1:
             r = rng.uniform(0.05, 0.08)
             cv2.circle(ceiling, c, int(round((r + 0.02) / texel)), (0.75, 0.75, 0.75), -1)
@@ -378,11 +499,16 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
                 nrm = np.array([-d[1], d[0]])
                 quad = np.array([[lx, ly] + d * 0.15 + nrm * 0.06, [lx, ly] + d * 0.65 + nrm * 0.07,
                                  [lx, ly] + d * 0.65 - nrm * 0.07, [lx, ly] + d * 0.15 - nrm * 0.06])
-                cv2.fillPoly(ceiling, [np.round((quad - [x0, y0]) / texel).astype(np.int32)], blade_col)
+                cv2.fillPoly(ceiling, [np.round((quad - [grid.x0, grid.y0]) / texel).astype(np.int32)], blade_col)
         r = rng.uniform(0.1, 0.25)
         cv2.circle(ceiling, c, int(round((r + 0.03) / texel)), (0.6, 0.6, 0.6), -1)
         cv2.circle(ceiling, c, int(round(r / texel)), glow(), -1)
-    # air vents on the ceiling and the floor
+
+
+def _air_vents(scene: Scene, rng: np.random.Generator, ceiling: np.ndarray, floor: np.ndarray, grid: _AtlasGrid) -> None:
+    """A few air vents on the ceiling and the floor (drawn into them)."""
+    poly = scene.polygon
+    texel = grid.texel
     for target, n_v, col in ((ceiling, int(rng.integers(0, 3)), 0.55), (floor, int(rng.integers(0, 3)), 0.25)):
         for _ in range(n_v):
             p = np.asarray(poly.buffer(-0.3).representative_point().coords[0]) if not poly.buffer(-0.3).is_empty else None
@@ -391,12 +517,21 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
             p = p + rng.uniform(-2, 2, 2)
             if not poly.buffer(-0.2).contains(Polygon([p, p + [0.3, 0], p + [0.3, 0.15], p + [0, 0.15]])):
                 continue
-            c0, r0 = px(*p)
-            c1, r1 = px(*(p + [0.3, 0.15]))
+            c0, r0 = grid.texel_of(*p)
+            c1, r1 = grid.texel_of(*(p + [0.3, 0.15]))
             target[r0:r1, c0:c1] = target[r0:r1, c0:c1] * col
             for rr in range(r0, r1, max(int(0.02 / texel), 2)):
                 target[rr, c0:c1] *= 0.6
-    # walls: light from fixtures and windows on a coarse (s, z) grid per wall
+
+
+def _bake_walls(scene: Scene, light: _Lighting, wall: _WallAtlas, frames, texel: float) -> np.ndarray:
+    """Wall radiance: reflectance x light from the fixtures and windows on a coarse (s, z) grid per wall,
+    darker into the corners; window views keep their own brightness."""
+    a, e, n, lens = frames
+    hc, hz, wsum = scene.ceiling_height, wall.hz, wall.wsum
+    lights, colors, amb = light.sources, light.colors, light.ambient_rgb
+    cs = _light_cell(texel)
+    offs_px = wall.offsets / texel
     chz = max(2, int(math.ceil(hc / cs)))
     zc = hc - (np.arange(chz) + 0.5) * hc / chz
     wall_light = np.zeros((hz, wsum, 3), np.float32)
@@ -418,12 +553,7 @@ def build_atlas(scene: Scene, rng: np.random.Generator, texel: float, sun_prob: 
         c0 = int(round(offs_px[k]))
         w_px = min(w_px, wsum - c0)
         wall_light[:, c0:c0 + w_px] = cv2.resize(lk, (w_px, hz), interpolation=cv2.INTER_LINEAR)
-    walls = np.where(emissive[..., None], walls, walls * wall_light)  # window views keep their own brightness
-    tile_m = 1.0
-    size_px = max(8, int(round(tile_m / texel)))
-    objects = {m: tx.object_material(rng, m, size_px, texel) for m in range(4)}
-    return Atlas(texel, floor.astype(np.float32), ceiling.astype(np.float32), (x0, y0), walls.astype(np.float32),
-                 offsets, lf_full, objects, tile_m, wall_color, *annex, baseboard_height=float(bb_h))
+    return np.where(wall.emissive[..., None], wall.image, wall.image * wall_light)
 
 
 def _annex_masks(quads: np.ndarray, origin, texel: float, shape) -> list:
