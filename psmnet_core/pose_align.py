@@ -78,6 +78,8 @@ class Boundary:
     sigma: np.ndarray = None  # (N,) noise of each point (camera heights)
 
     def __post_init__(self):
+        if self.free_lo is not None and self.free_hi is not None:  # a subset shares its view's free space
+            return
         # a point next to a depth discontinuity counts neither as occluded nor as a contradiction;
         # no boundary at all (nan) means nothing to contradict and nothing visible
         stack = np.stack([np.roll(self.free_range, o) for o in (-1, 0, 1)], -1)
@@ -209,26 +211,27 @@ class _NearestGrid:
             hi = np.minimum(ij.max(0) + pad + 1, size)
         else:
             lo, hi = np.zeros(2, np.int64), np.ones(2, np.int64)
-        self.origin = lo
-        self.shape = (int(hi[1] - lo[1]), int(hi[0] - lo[0]))  # rows (y), columns (x)
+        rows, cols = int(hi[1] - lo[1]), int(hi[0] - lo[0])
         ix, iy = ij[:, 0] - lo[0], ij[:, 1] - lo[1]
-        src = np.full(self.shape, 255, np.uint8)
+        src = np.full((rows, cols), 255, np.uint8)
         src[iy, ix] = 0
-        _, self.labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+        _, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
         # labels number the zero pixels in raster order: map each label back to its point (the last
         # point of a cell holding several, as a plain fancy assignment would keep)
-        lin = (iy * self.shape[1] + ix)[::-1]
+        lin = (iy * cols + ix)[::-1]
         _, first = np.unique(lin, return_index=True)
-        self.lut = np.concatenate([[-1], inside[::-1][first]])
+        lut = np.concatenate([[-1], inside[::-1][first]])
+        # point indices per cell, with a border of -1: a query clipped onto the border is outside
+        self.index = np.full((rows + 2, cols + 2), -1, np.int64)
+        self.index[1:-1, 1:-1] = lut[labels]
+        self.origin = lo - 1
+        self.hi = np.array([cols + 1, rows + 1])
 
     def query(self, q: np.ndarray) -> np.ndarray:
         """Index of the nearest point for queries (..., 2); -1 outside the grid."""
         ix = np.floor((q[..., 0] + self.extent) / self.cell).astype(np.int64) - self.origin[0]
         iy = np.floor((q[..., 1] + self.extent) / self.cell).astype(np.int64) - self.origin[1]
-        rows, cols = self.shape
-        inside = (ix >= 0) & (ix < cols) & (iy >= 0) & (iy < rows)
-        out = self.lut[self.labels[np.clip(iy, 0, rows - 1), np.clip(ix, 0, cols - 1)]]
-        return np.where(inside, out, -1)
+        return self.index[np.clip(iy, 0, self.hi[1]), np.clip(ix, 0, self.hi[0])]
 
 
 def _correspond(poses, bnd_b, bnd_a, grid, sig_b, sig_a):
