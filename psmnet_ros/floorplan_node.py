@@ -77,6 +77,9 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
                                "(interpolated between the samples around it)", float_range=(0.0, 60.0))),
     "max_pending_images": (5, _d("Panoramas held waiting for the odometry of their stamp; beyond this the oldest is "
                                  "answered with what has arrived", int_range=(1, 1000))),
+    "odom_wait_s": (0.5, _d("A panorama newer than the newest odometry waits this long (s, steady clock) for the "
+                            "odometry after its stamp, then is answered with what has arrived", read_only=True,
+                            float_range=(0.01, 60.0))),
     "max_pair_distance": (PairingConfig.max_distance_m, _d("Pair a keyframe with the earlier ones whose guessed "
                                                            "positions lie within this many metres", read_only=True,
                                                            float_range=(0.01, 100.0))),
@@ -165,6 +168,44 @@ class _Keyframe:
     queued_at: float  # time.monotonic()
 
 
+class _Session:
+    """What one configuration builds up, owned by the worker: the keyframes, their images and the incremental floor
+    plan. A cleanup while an update runs leaves that update to finish on its old session, which then publishes
+    nothing; the next configure starts a new one."""
+
+    def __init__(self, estimator: Any, max_pixels: int, make_floorplan: Callable[..., IncrementalFloorplan]) -> None:
+        self.estimator = estimator
+        self.max_pixels = max_pixels
+        self.queue: Deque[_Keyframe] = deque()  # keyframes waiting for the worker (guarded by the node's lock)
+        self.keyframes: List[_Keyframe] = []  # by tour index
+        self.decoded: "OrderedDict[int, np.ndarray]" = OrderedDict()  # a few compressed keyframes, decoded
+        self.floorplan = make_floorplan(self.measure)
+        # tour, rooms, poses, stamp of the last keyframe, pair factors down-weighted
+        self.latest: Optional[Tuple[Tour, List[Room], np.ndarray, int, int]] = None
+        self.pairs_failed = 0
+
+    def image(self, k: int) -> np.ndarray:
+        img = self.keyframes[k].image
+        if isinstance(img, np.ndarray):
+            return img
+        if k in self.decoded:
+            self.decoded.move_to_end(k)
+            return self.decoded[k]
+        rgb = compressed_msg_to_rgb(img, max_pixels=self.max_pixels)
+        self.decoded[k] = rgb
+        while len(self.decoded) > 6:
+            self.decoded.popitem(last=False)
+        return rgb
+
+    def measure(self, tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
+        est = self.estimator.estimate(self.image(a), self.image(b), tuple(float(v) for v in guess),
+                                      tour.panos[a].camera_height)
+        check_estimate(est)
+        return PairMeasurement(a, b, np.asarray(est.pose, np.float64).reshape(3),
+                               np.asarray(est.covariance, np.float64).reshape(3, 3),
+                               np.asarray(est.layout, np.float64).reshape(-1, 2))
+
+
 class FloorplanNode(LifecycleNode):
     """Lifecycle node: configure loads the model, activate subscribes; cleanup drops the floor plan too."""
 
@@ -193,6 +234,7 @@ class FloorplanNode(LifecycleNode):
         self._pubs: Dict[str, Any] = {}
         self._service: Any = None
         self._diag_timer: Any = None
+        self._wait_timer: Any = None
         self._active = False
         self._pub_lock = threading.Lock()
         self._input_lock = threading.Lock()  # odometry buffer, pending panoramas, keyframe rule
@@ -228,16 +270,10 @@ class FloorplanNode(LifecycleNode):
     def _reset_tour(self) -> None:
         self._odom_stamps: List[int] = []
         self._odom_poses: List[np.ndarray] = []
-        self._pending: List[Tuple[int, Any]] = []  # (stamp ns, panorama message), sorted by stamp
+        self._pending: List[Tuple[int, Any, float]] = []  # (stamp ns, panorama, time.monotonic()), by stamp
         self._selector: Optional[KeyframeSelector] = None
         self._image_shape: Optional[Tuple[int, ...]] = None
-        self._queue: Deque[_Keyframe] = deque()
-        self._keyframes: List[_Keyframe] = []  # by tour index, filled by the worker
-        self._decoded: "OrderedDict[int, np.ndarray]" = OrderedDict()
-        self._floorplan: Optional[IncrementalFloorplan] = None
-        # tour, rooms, poses, stamp of the last keyframe, pair factors down-weighted
-        self._latest: Optional[Tuple[Tour, List[Room], np.ndarray, int, int]] = None
-        self.pairs_failed = 0
+        self._session: Optional[_Session] = None
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -264,12 +300,12 @@ class FloorplanNode(LifecycleNode):
         self._model_name = str(getattr(self._estimator, "checkpoint_path", None) or checkpoint or "shipped default")
         self._reset_tour()
         max_pairs = int(self._p("max_pairs_per_keyframe")) or None
-        self._floorplan = IncrementalFloorplan(
-            self._measure, source=f"{self.get_fully_qualified_name()} (live)",
+        self._session = _Session(self._estimator, int(self._p("max_image_pixels")), lambda m: IncrementalFloorplan(
+            m, source=f"{self.get_fully_qualified_name()} (live)",
             pairing=PairingConfig(float(self._p("max_pair_distance")), False, max_pairs),
             drift=DriftModel(float(self._p("drift_translation")), float(self._p("drift_yaw_deg"))),
             graph_cfg=GraphConfig(robust=self._p("robust"), robust_k=float(self._p("robust_k"))),
-            room_cfg=RoomConfig(iou_threshold=float(self._p("room_iou"))), single_views=bool(self._p("single_views")))
+            room_cfg=RoomConfig(iou_threshold=float(self._p("room_iou"))), single_views=bool(self._p("single_views"))))
         self._selector = KeyframeSelector(KeyframeRule(float(self._p("keyframe_distance")),
                                                        float(self._p("keyframe_turn_deg"))))
         self._worker = EstimatorWorker(self._process, on_error=self._on_worker_error, name="psmnet-floorplan")
@@ -290,8 +326,11 @@ class FloorplanNode(LifecycleNode):
         from std_srvs.srv import Trigger
 
         self._service = self.create_service(Trigger, "~/write_geojson", self._write_geojson)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_timer = self.create_timer(float(self._p("diagnostics_period")), self.publish_diagnostics,
-                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
+                                             clock=steady)
+        self._wait_timer = self.create_timer(min(0.1, float(self._p("odom_wait_s")) / 2), self._flush_pending,
+                                             clock=steady)
         self.get_logger().info(f"configured: model {self._model_name} on {device}")
         return TransitionCallbackReturn.SUCCESS
 
@@ -351,9 +390,10 @@ class FloorplanNode(LifecycleNode):
         if self._worker is not None:
             self._worker.stop()
             self._worker = None
-        if self._diag_timer is not None:
-            self.destroy_timer(self._diag_timer)
-            self._diag_timer = None
+        for timer in (self._diag_timer, self._wait_timer):
+            if timer is not None:
+                self.destroy_timer(timer)
+        self._diag_timer = self._wait_timer = None
         if self._service is not None:
             self.destroy_service(self._service)
             self._service = None
@@ -362,6 +402,7 @@ class FloorplanNode(LifecycleNode):
             for pub in pubs.values():
                 self.destroy_publisher(pub)
         self._estimator = None
+        self._session = None  # the floor plan goes with the model: a new configure starts a new tour
 
     # ------------------------------------------------------------------ inputs (executor thread)
     def _stamp(self, name: str, msg: Any) -> Optional[int]:
@@ -395,7 +436,7 @@ class FloorplanNode(LifecycleNode):
                 del self._odom_stamps[:10000], self._odom_poses[:10000]
             ready = [p for p in self._pending if p[0] <= stamp]
             self._pending = [p for p in self._pending if p[0] > stamp]
-        for s, m in ready:
+        for s, m, _ in ready:
             self._offer(s, m)
 
     def _on_image(self, msg: Any) -> None:
@@ -409,14 +450,26 @@ class FloorplanNode(LifecycleNode):
         with self._input_lock:
             newest = self._odom_stamps[-1] if self._odom_stamps else None
             if newest is not None and newest >= stamp:
-                ready = [(stamp, msg)]
+                ready = [(stamp, msg, 0.0)]
             else:  # its odometry may still be on the way
-                self._pending.append((stamp, msg))
+                self._pending.append((stamp, msg, time.monotonic()))
                 self._pending.sort(key=lambda p: p[0])
                 ready = []
                 while len(self._pending) > int(self._p("max_pending_images")):
                     ready.append(self._pending.pop(0))
-        for s, m in ready:
+        for s, m, _ in ready:
+            self._offer(s, m)
+
+    def _flush_pending(self) -> None:
+        """Timer: the panoramas that waited ``odom_wait_s`` for later odometry (the odometry stopped, or lags) are
+        answered with what has arrived, oldest first."""
+        limit = time.monotonic() - float(self._p("odom_wait_s"))
+        with self._input_lock:
+            n = 0
+            while n < len(self._pending) and self._pending[n][2] <= limit:
+                n += 1
+            ready, self._pending = self._pending[:n], self._pending[n:]
+        for s, m, _ in ready:
             self._offer(s, m)
 
     def _offer(self, stamp: int, msg: Any) -> None:
@@ -459,8 +512,11 @@ class FloorplanNode(LifecycleNode):
         pano = TourPano(f"keyframe_{k:04d}_{stamp}", Path(self.resolve_topic_name("panorama/image")), pose,
                         float(self._p("camera_height")))
         keep = msg if not hasattr(msg, "encoding") else rgb  # compressed: its bytes, far smaller than the pixels
+        session = self._session
+        if session is None:
+            return
         with self._queue_lock:
-            self._queue.append(_Keyframe(pano, stamp, keep, time.monotonic()))
+            session.queue.append(_Keyframe(pano, stamp, keep, time.monotonic()))
         worker = self._worker
         try:
             if worker is not None:
@@ -469,51 +525,28 @@ class FloorplanNode(LifecycleNode):
             pass
 
     # ------------------------------------------------------------------ worker thread
-    def _image(self, k: int) -> np.ndarray:
-        img = self._keyframes[k].image
-        if isinstance(img, np.ndarray):
-            return img
-        if k in self._decoded:
-            self._decoded.move_to_end(k)
-            return self._decoded[k]
-        rgb = compressed_msg_to_rgb(img, max_pixels=int(self._p("max_image_pixels")))
-        self._decoded[k] = rgb
-        while len(self._decoded) > 6:
-            self._decoded.popitem(last=False)
-        return rgb
-
-    def _measure(self, tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
-        estimator = self._estimator
-        if estimator is None:
-            raise RuntimeError("the estimator was released (cleanup)")
-        est = estimator.estimate(self._image(a), self._image(b), tuple(float(v) for v in guess),
-                                 tour.panos[a].camera_height)
-        check_estimate(est)
-        return PairMeasurement(a, b, np.asarray(est.pose, np.float64).reshape(3),
-                               np.asarray(est.covariance, np.float64).reshape(3, 3),
-                               np.asarray(est.layout, np.float64).reshape(-1, 2))
-
     def _process(self, _wake: Any) -> None:
-        fp = self._floorplan
-        if fp is None:
+        session = self._session
+        if session is None:
             return
+        fp = session.floorplan
         last: Optional[_Keyframe] = None
         t_est = 0.0
         while True:
             with self._queue_lock:
-                if not self._queue:
+                if not session.queue:
                     break
-                kf = self._queue.popleft()
-            self._keyframes.append(kf)
+                kf = session.queue.popleft()
+            session.keyframes.append(kf)
             t0 = time.perf_counter()
             try:
                 report = fp.add_keyframe(kf.pano)
             except Exception:
-                self._keyframes.pop()
+                session.keyframes.pop()
                 raise
             t_est += time.perf_counter() - t0
             for text in report.failed:
-                self.pairs_failed += 1
+                session.pairs_failed += 1
                 self._stats.count("estimator_errors")
                 self._warn("pair_failed", f"pair {text}")
             last = kf
@@ -522,7 +555,10 @@ class FloorplanNode(LifecycleNode):
         result, rooms = fp.solve()
         tour = Tour(list(fp.tour.panos), fp.tour.source)
         with self._result_lock:
-            self._latest = (tour, rooms, result.poses, last.stamp_ns, len(result.down_weighted))
+            session.latest = (tour, rooms, result.poses, last.stamp_ns, len(result.down_weighted))
+        if session is not self._session:  # cleaned up meanwhile
+            self._stats.count("discarded_inactive")
+            return
         self._publish(rooms, result.poses, last.stamp_ns)
         self._stats.output((time.monotonic() - last.queued_at) * 1000.0, t_est * 1000.0, not rooms)
 
@@ -551,8 +587,7 @@ class FloorplanNode(LifecycleNode):
 
     # ------------------------------------------------------------------ service
     def _write_geojson(self, request: Any, response: Any) -> Any:
-        with self._result_lock:
-            latest = self._latest
+        latest = self.latest()
         path = Path(str(self._p("geojson_path"))).expanduser()
         if latest is None or not latest[1]:
             response.success, response.message = False, "no floor plan yet: no room has been built"
@@ -574,38 +609,53 @@ class FloorplanNode(LifecycleNode):
 
     @property
     def keyframe_count(self) -> int:
-        return len(self._keyframes)
+        session = self._session
+        return len(session.keyframes) if session is not None else 0
+
+    @property
+    def pairs_failed(self) -> int:
+        session = self._session
+        return session.pairs_failed if session is not None else 0
+
+    @property
+    def floorplan(self) -> Optional[IncrementalFloorplan]:
+        session = self._session
+        return session.floorplan if session is not None else None
 
     def latest(self) -> Optional[Tuple[Tour, List[Room], np.ndarray, int, int]]:
+        """(tour, rooms, poses, stamp of the last keyframe, pair factors down-weighted) of the last update."""
+        session = self._session
         with self._result_lock:
-            return self._latest
+            return session.latest if session is not None else None
 
     def wait_idle(self, timeout: float = 10.0) -> bool:
         """True once no keyframe waits and the worker is idle (tests, shutdown)."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
+            session = self._session
             with self._queue_lock:
-                queued = bool(self._queue)
+                queued = bool(session and session.queue)
             worker = self._worker
             if not queued and (worker is None or worker.wait_idle(max(0.0, end - time.monotonic()))):
                 with self._queue_lock:
-                    if not self._queue:
+                    if not (session and session.queue):
                         return True
             time.sleep(0.005)
         return False
 
     def diagnostic_values(self) -> List[Tuple[str, str]]:
-        fp = self._floorplan
+        fp = self.floorplan
         latest = self.latest()
         with self._input_lock:
             pending = len(self._pending)
             odom = len(self._odom_stamps)
+        session = self._session
         with self._queue_lock:
-            queued = len(self._queue)
+            queued = len(session.queue) if session is not None else 0
         extra = {
             "device": self._device, "model": self._model_name, "image_transport": self._p("image_transport"),
             "odom_type": self._p("odom_type"), "active": self._active,
-            "keyframes": len(self._keyframes), "keyframes_queued": queued, "panoramas_waiting_for_odometry": pending,
+            "keyframes": self.keyframe_count, "keyframes_queued": queued, "panoramas_waiting_for_odometry": pending,
             "odometry_samples": odom,
             "pairs_estimated": len(fp.graph.measurements) if fp is not None else 0, "pairs_failed": self.pairs_failed,
             "pairs_down_weighted": latest[4] if latest else 0, "rooms": len(latest[1]) if latest else 0,

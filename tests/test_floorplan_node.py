@@ -332,7 +332,7 @@ def test_node_maps_a_played_tour(ros_context, tmp_path, compressed, pose_stamped
         trans, rot = pose2d.pose_error(poses, true[keys])
         assert trans.max() < 0.02 and rot.max() < 0.5
         # ... and equal what the batch solver makes of the same keyframes and pairs (iSAM2 refined)
-        fp = node._floorplan
+        fp = node.floorplan
         batch = optimise_tour(odom[keys], fp.graph.measurements, DriftModel(), GraphConfig())
         assert np.abs(poses - batch.poses).max() < 1e-6
         assert len(fp.graph.measurements) == len(select_pairs(fp.tour, PairingConfig()))
@@ -377,6 +377,7 @@ def test_node_maps_a_played_tour(ros_context, tmp_path, compressed, pose_stamped
         assert resp.success, resp.message
         geo = json.loads((tmp_path / "plan.geojson").read_text())
         assert geo["type"] == "FeatureCollection" and len(geo["features"]) == 3
+        rig.diagnostics.clear()  # one made after the last update
         assert wait_for(lambda: rig.diagnostics, 5.0)
         values = {kv.key: kv.value for kv in rig.diagnostics[-1].status[0].values}
         assert values["keyframes"] == str(len(keys)) and values["rooms"] == "3"
@@ -421,5 +422,37 @@ def test_node_counts_bad_messages_and_keeps_running(ros_context):
         assert node.pairs_failed >= 2 and "model exploded" in " ".join(t for _, t in node.recent_warnings)
         assert wait_for(lambda: rig.diagnostics and any(
             kv.key == "bad_input/no_odometry" and kv.value == "1" for kv in rig.diagnostics[-1].status[0].values), 5.0)
+    finally:
+        rig.close()
+
+
+@needs_ros
+def test_node_waits_for_late_odometry_then_uses_what_arrived_and_restarts_on_cleanup(ros_context):
+    true = tour_truth()[:3]
+    odom = odometry(true)
+    rig = Rig(ros_context, TruthEstimator(true), keyframe_distance=0.0, keyframe_turn_deg=0.0, odom_wait_s=0.3)
+    try:
+        node = rig.node
+        rig.send(rig.pub_img, rig.image_msg(T0, pano_rgb(0)), "panorama")  # before any odometry: it waits
+        time.sleep(0.1)
+        assert node.keyframe_count == 0
+        rig.send(rig.pub_odom, rig.odom_msg(T0 - NS // 20, odom[0]), "odometry")  # 50 ms before it; none after
+        assert wait_for(lambda: node.keyframe_count == 1, 5.0)  # answered after odom_wait_s with that sample
+        assert sum(node.stats.bad_input.values()) == 0
+        assert wait_for(lambda: rig.poses and len(rig.poses[-1].poses) == 1, 5.0)
+        np.testing.assert_allclose(_xyyaw(rig.poses[-1].poses[0]), odom[0], atol=1e-9)
+        # a cleanup drops the tour with the model; configure and activate start a new one
+        from rclpy.lifecycle import TransitionCallbackReturn
+
+        assert node.wait_idle(5.0)  # nothing in flight while the transitions run from this thread
+        for step in (node.trigger_deactivate, node.trigger_cleanup, node.trigger_configure, node.trigger_activate):
+            assert step() == TransitionCallbackReturn.SUCCESS, step.__name__
+        assert node.keyframe_count == 0 and node.latest() is None
+        assert wait_for(lambda: rig.pub_img.get_subscription_count() > 0, 5.0)
+        for i in (1, 2):
+            rig.send(rig.pub_odom, rig.odom_msg(T0 + i * STEP_NS, odom[i]), "odometry")
+            rig.send(rig.pub_img, rig.image_msg(T0 + i * STEP_NS, pano_rgb(i)), "panorama")
+        assert wait_for(lambda: node.keyframe_count == 2 and rig.poses and len(rig.poses[-1].poses) == 2, 5.0)
+        np.testing.assert_allclose(_xyyaw(rig.poses[-1].poses[0]), odom[1], atol=1e-9)  # the new tour's first
     finally:
         rig.close()
