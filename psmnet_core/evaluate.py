@@ -67,7 +67,8 @@ from .datasets.common import batch_to_device, polygon_union
 from .datasets.zind_split import PARTS, part_indices
 from .geometry import pose2d
 from .estimator_options import EstimatorOptions
-from .inference import DEFAULT_POSE_REFINEMENT, POSE_REFINEMENTS, run_stages
+from .inference import (DEFAULT_POSE_REFINEMENT, LINE_YAW_MAX_HEIGHT, POSE_REFINEMENTS, line_yaw_from_images,
+                        run_stages)
 from .two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
 from .geometry.topdown import TopDownGrid
 from .postprocess import mask_to_polygon, polygon_to_mostly_manhattan
@@ -128,25 +129,52 @@ class PSMNetPredictor:
     """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference)."""
 
     def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT,
-                 two_way: bool = False, yaw_from_lines: bool = False):
+                 two_way: bool = False, yaw_from_lines: bool = False,
+                 line_source: Optional[Callable[[str], Optional[np.ndarray]]] = None):
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
         self.model, self.device, self.pose_refinement = model, device, pose_refinement
         self.two_way = bool(two_way)
         self.yaw_from_lines = bool(yaw_from_lines)
+        # pair id -> line-yaw candidates from the source images, as the estimator takes them from its input
+        # (None: from the network-size images of the batch)
+        self.line_source = line_source
+        self._lines: Dict[str, Optional[np.ndarray]] = {}
         self.grid = model.cfg.grid
         self.canvas = canvas_grid(self.grid) if self.two_way else None  # the grid two-way maps live on
 
     @torch.no_grad()
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
         b = batch_to_device(batch, self.device)
+        lines = None
+        if self.yaw_from_lines and self.line_source is not None:
+            for k in b["id"]:
+                if k not in self._lines:
+                    self._lines[k] = self.line_source(k)
+            lines = [self._lines[k] for k in b["id"]]
         out, _ = run_stages(self.model, b["anchor"], b["secondary"], b["pose_guess"], self.pose_refinement,
-                            yaw_from_lines=self.yaw_from_lines)
+                            yaw_from_lines=self.yaw_from_lines, line_candidates=lines)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
         if self.two_way:
             prob = two_way_probs(self.model, b["anchor"], b["secondary"], out["pose"], prob, self.grid)
         return [Prediction(pose=pose[i], prob=prob[i], grid=self.canvas) for i in range(len(prob))]
+
+
+def source_lines(dataset) -> Optional[Callable[[str], Optional[np.ndarray]]]:
+    """Pair id -> line-yaw candidates from the dataset's source panoramas (up to the estimator's
+    LINE_YAW_MAX_HEIGHT rows), for datasets that keep larger images than the network's (ZInD); else None."""
+    base = dataset
+    while isinstance(base, Subset):
+        base = base.dataset
+    if not hasattr(base, "panoramas") or not hasattr(base, "pairs"):
+        return None
+    where = {p.id: i for i, p in enumerate(base.pairs)}
+
+    def lines(pair_id: str) -> Optional[np.ndarray]:
+        return line_yaw_from_images(*base.panoramas(where[pair_id], LINE_YAW_MAX_HEIGHT))
+
+    return lines
 
 
 class SingleViewUnionPredictor:
@@ -662,6 +690,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             ds = Subset(ds, part)
         if args.max_pairs:
             ds = Subset(ds, range(min(args.max_pairs, len(ds))))
+        if not args.oracle and psm.yaw_from_lines:
+            psm.line_source = psm_true.line_source = source_lines(ds)
     except (FileNotFoundError, ValueError, TypeError, RuntimeError) as exc:
         print(f"psmnet-eval: {exc}", file=sys.stderr)
         return 2

@@ -43,6 +43,7 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_defau
 LINE_YAW_ALIGN = {"yaw_offsets_deg": (-3.0, 0.0, 3.0), "max_change_yaw_deg": 6.0}
 # the line yaw's error on the real tour: median 0.8 deg, 90th percentile about 2 deg (docs/pose_align.md)
 LINE_YAW_SIGMA_RAD = math.radians(1.5)
+LINE_YAW_MAX_HEIGHT = 512  # rows of the images the line yaw is computed from (at most)
 
 
 def exported_onnx_dir(ckpt: Checkpoint) -> Path:
@@ -73,6 +74,20 @@ def line_yaw_candidates(anchor: torch.Tensor, secondary: torch.Tensor) -> List[O
         return (t.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
 
     return [relative_yaw_candidates(manhattan_yaw(rgb(a)), manhattan_yaw(rgb(b))) for a, b in zip(anchor, secondary)]
+
+
+def line_yaw_from_images(anchor_rgb: np.ndarray, secondary_rgb: np.ndarray,
+                         max_height: int = LINE_YAW_MAX_HEIGHT) -> Optional[np.ndarray]:
+    """The line-yaw candidates of one pair from RGB uint8 panoramas of any size (larger ones are first
+    reduced to ``max_height`` rows: more detail measured no better and costs time)."""
+    from .manhattan import manhattan_yaw, relative_yaw_candidates
+
+    def fit(img: np.ndarray) -> np.ndarray:
+        if img.shape[0] <= max_height:
+            return img
+        return cv2.resize(img, (2 * max_height, max_height), interpolation=cv2.INTER_AREA)
+
+    return relative_yaw_candidates(manhattan_yaw(fit(anchor_rgb)), manhattan_yaw(fit(secondary_rgb)))
 
 
 def _snap_to_lines(pose: torch.Tensor, guess: torch.Tensor, candidates: Sequence[Optional[np.ndarray]]) -> torch.Tensor:
@@ -106,15 +121,17 @@ def _align(refiner_for, pose: torch.Tensor, stage: Any, use_lines: Sequence[bool
 
 
 def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose_guess: torch.Tensor,
-               pose_refinement: str, align_config: Optional[Any] = None,
-               yaw_from_lines: bool = False) -> Tuple[dict, list]:
+               pose_refinement: str, align_config: Optional[Any] = None, yaw_from_lines: bool = False,
+               line_candidates: Optional[Sequence[Optional[np.ndarray]]] = None) -> Tuple[dict, list]:
     """The network as the estimator and the evaluation run it: pose stage -> refinement -> layout stage.
 
     ``pose_refinement``: "none" (the layout through the guess, taken as exact), "sp2" (through SP2's pose)
     or "sp2+align" (SP2's pose registered by the floor boundaries of both views where that is reliable,
     psmnet_core.pose_align). ``yaw_from_lines`` (with "sp2" or "sp2+align"): the yaw is first set from the
     wall lines of both images (psmnet_core.manhattan) where both have a clear direction; the registration
-    then starts there and may move the yaw only a few degrees (``LINE_YAW_ALIGN``). Returns the output dict
+    then starts there and may move the yaw only a few degrees (``LINE_YAW_ALIGN``). ``line_candidates``: per
+    pair, the candidates from larger images than the network's (``line_yaw_from_images``); None: from
+    ``anchor`` and ``secondary`` as given. Returns the output dict
     (``pose`` is the pose the layout used, ``line_yaw`` per pair whether the line yaw was used) and, for
     "sp2+align", the (AlignResult, milliseconds) of each pair."""
     if pose_refinement not in POSE_REFINEMENTS:
@@ -129,7 +146,10 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
         pose = stage.pose
         if yaw_from_lines:
             t0 = time.perf_counter()
-            candidates = line_yaw_candidates(anchor, secondary)
+            candidates = (list(line_candidates) if line_candidates is not None
+                          else line_yaw_candidates(anchor, secondary))
+            if len(candidates) != len(pose_guess):
+                raise ValueError(f"line_candidates holds {len(candidates)} entries for {len(pose_guess)} pairs")
             use_lines = [c is not None for c in candidates]
             pose = _snap_to_lines(pose, pose_guess, candidates)
             line_ms = (time.perf_counter() - t0) * 1e3 / max(len(candidates), 1)
@@ -243,6 +263,7 @@ class PreparedPair:
     pose_units: np.ndarray
     camera_height: float
     preprocess_ms: float
+    line_candidates: Optional[np.ndarray] = None  # yaw_from_lines: from the input images, before resizing
 
 
 class PSMNetEstimator:
@@ -361,7 +382,10 @@ class PSMNetEstimator:
         a = prepare_panorama(anchor_rgb, self.cfg.equi_height, "anchor image")
         b = prepare_panorama(secondary_rgb, self.cfg.equi_height, "secondary image")
         units = np.array([pose[0] / h, pose[1] / h, pose[2]])
-        return PreparedPair(a, b, units, h, (time.perf_counter() - t0) * 1e3)
+        # the wall lines from the images as given: the network's 128-row input loses the thin lines that
+        # fix the yaw (on the real tour a 5 deg error at 128 rows, 0.4 deg at 256)
+        lines = line_yaw_from_images(anchor_rgb, secondary_rgb) if self.yaw_from_lines else None
+        return PreparedPair(a, b, units, h, (time.perf_counter() - t0) * 1e3, lines)
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
@@ -380,7 +404,8 @@ class PSMNetEstimator:
         with torch.inference_mode():
             # the alignment runs between SP2 and the layout branch, so the layout uses the aligned pose
             out, align = run_stages(self.model, a, b, guess, self.pose_refinement, self.align_config,
-                                    yaw_from_lines=self.yaw_from_lines)
+                                    yaw_from_lines=self.yaw_from_lines,
+                                    line_candidates=[p.line_candidates for p in pairs])
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()

@@ -80,7 +80,7 @@ def test_bad_shapes_are_refused():
 
 
 def test_the_estimator_takes_the_line_yaw(tiny_ckpt, pairs):
-    from psmnet_core.inference import PSMNetEstimator, line_yaw_candidates
+    from psmnet_core.inference import PSMNetEstimator, line_yaw_from_images
 
     p = pairs[2]
     h = p.camera_height
@@ -89,9 +89,10 @@ def test_the_estimator_takes_the_line_yaw(tiny_ckpt, pairs):
         est = PSMNetEstimator(tiny_ckpt, pose_refinement=refinement, yaw_from_lines=True)
         res = est.estimate(p.anchor_rgb, p.secondary_rgb, guess, h)
         assert res.refinement["line_yaw"] is True and "line_yaw" in res.timing_ms
-        # the candidates from the images at the network's size, as the estimator sees them
+        # the candidates come from the images as given (256 rows here), not from the network's 64-row input
         prep = est.prepare(p.anchor_rgb, p.secondary_rgb, guess, h)
-        cand = line_yaw_candidates(prep.anchor[None], prep.secondary[None])[0]
+        cand = line_yaw_from_images(p.anchor_rgb, p.secondary_rgb)
+        assert np.array_equal(prep.line_candidates, cand)
         start = snap_yaw(guess[2], cand)
         assert abs(pose2d.wrap_angle(start - p.pose[2])) < math.radians(4.0)
         moved = abs(pose2d.wrap_angle(res.pose[2] - start))
@@ -112,3 +113,19 @@ def test_run_stages_leaves_an_exact_pose_alone(tiny_ckpt, pairs):
     with torch.inference_mode():
         out, _ = run_stages(est.model, prep.anchor[None], prep.secondary[None], guess, "none", yaw_from_lines=True)
     assert torch.equal(out["pose"], guess) and out["line_yaw"] == [False]
+
+
+def test_evaluation_takes_the_lines_from_the_source_panoramas(zind_sample_dir):
+    from psmnet_core.datasets import build_dataset
+    from psmnet_core.evaluate import source_lines
+    from psmnet_core.geometry.topdown import TopDownGrid
+    from psmnet_core.inference import LINE_YAW_MAX_HEIGHT, line_yaw_from_images
+
+    ds = build_dataset({"kind": "zind", "path": str(zind_sample_dir), "root": str(zind_sample_dir)}, 64,
+                       TopDownGrid(64, 160.0), augment=None)
+    lines = source_lines(ds)
+    pair = ds.pairs[5]
+    want = line_yaw_from_images(*ds.panoramas(5, LINE_YAW_MAX_HEIGHT))
+    assert np.array_equal(lines(pair.id), want)
+    true_yaw = ds.record(5).pose[2]
+    assert min(abs(pose2d.wrap_angle(c - true_yaw)) for c in want) < math.radians(2.0)
