@@ -1,6 +1,6 @@
 """``psmnet-export``: PSMNet as ONNX graphs, and the ONNX Runtime model the estimator runs.
 
-    psmnet-export CHECKPOINT --onnx OUT_DIR [--opset 17]
+    psmnet-export CHECKPOINT --onnx OUT_DIR [--opset 17] [--quantize int8 [--calibration-pairs 16]]
 
 A two-view model becomes two graphs, because the geometric pose refinement (numpy) sits between
 them: ``pose.onnx`` (both panoramas and the guess -> SP2's pose, both views' floor logits and the
@@ -10,6 +10,14 @@ the pose to warp through -> the top-down floor logits). A single-view model is o
 configuration, its hash, the input size and the top-down grid; :class:`OnnxPSMNet` refuses files
 whose configuration differs from what it is asked to run. After export the graphs are run by ONNX
 Runtime on a synthetic pair and compared with PyTorch; the largest difference is printed.
+
+``--quantize int8`` writes the same two graphs (same names, inputs and outputs, so the ONNX Runtime
+backend loads them unchanged) with their convolutions and matrix products in int8: ONNX Runtime's
+static quantisation (QDQ format, per-channel int8 weights, uint8 activations), with activation
+ranges calibrated on synthetic pairs of their own seeds (``CALIBRATION_SEED``, never a real tour).
+Their metadata names the quantisation (``psmnet.quantization``); their check against PyTorch is
+looser (``QUANT_TOL``). Dynamic quantisation is not offered: ONNX Runtime runs its integer
+convolutions 3-4x slower than float32 on this network (docs/model.md).
 """
 from __future__ import annotations
 
@@ -34,6 +42,12 @@ OPSET = 17  # grid_sample needs >= 16; 17 is what ONNX Runtime and TensorRT 8.6+
 POSE_FILE, LAYOUT_FILE, SINGLE_FILE = "pose.onnx", "layout.onnx", "single_view.onnx"
 N_EQUI, N_ENC = 6, 5  # equirect decoder feature scales (1/32 .. 1/1), encoder feature strides
 PARITY_TOL = 1e-3  # largest |ORT - torch| accepted after export, logits and pose (float32 graphs)
+QUANT_MODES = ("int8",)
+# int8 graphs: largest |pose difference| (camera heights, radians) and least fraction of floor pixels
+# (equirect and top-down logits) on the same side of 0 as PyTorch's, on the synthetic check pair
+QUANT_TOL = {"pose": 0.05, "floor_agreement": 0.98}
+CALIBRATION_SEED = 3_000_000  # synthetic calibration pairs: seeds away from training, validation and tests
+CALIBRATION_PAIRS = 16
 
 
 class OnnxModelError(RuntimeError):
@@ -120,10 +134,17 @@ def _export(module: torch.nn.Module, args: tuple, path: Path, inputs: List[str],
 
 
 def export_onnx(checkpoint: Union[str, os.PathLike, None], out_dir: Union[str, os.PathLike], opset: int = OPSET,
-                check: bool = True) -> Dict[str, Any]:
+                check: bool = True, quantize: Optional[str] = None,
+                calibration_pairs: int = CALIBRATION_PAIRS) -> Dict[str, Any]:
     """Export a checkpoint (None: the shipped PSMNet) to ``out_dir``; the folder appears whole or not at all.
 
-    Returns {"files": [...], "max_abs_diff": {...}} (the parity check on a synthetic pair)."""
+    ``quantize="int8"``: the graphs in int8 (static quantisation calibrated on ``calibration_pairs``
+    synthetic pairs). Returns {"files": [...], "max_abs_diff": {...}} (the parity check on a synthetic
+    pair; for int8 graphs also the floor agreements, see :func:`parity`)."""
+    if quantize is not None and quantize not in QUANT_MODES:
+        raise ValueError(f"quantize must be one of {QUANT_MODES} or None, got {quantize!r}")
+    if quantize is not None and int(calibration_pairs) < 1:
+        raise ValueError(f"calibration_pairs must be at least 1, got {calibration_pairs}")
     from .checkpoint import build_model_from_checkpoint, load_checkpoint
     from .inference import DEFAULT_CHECKPOINT
 
@@ -140,31 +161,40 @@ def export_onnx(checkpoint: Union[str, os.PathLike, None], out_dir: Union[str, o
         raise OnnxModelError(f"{out_dir} already exists; choose a new folder (exports are never overwritten)")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}."))
+    graphs = staging / "float32" if quantize else staging  # int8 graphs are made from float32 ones
+    graphs.mkdir(exist_ok=True)
     try:
         a, b, g = _example_inputs(cfg)
         with torch.no_grad():
             if cfg.single_view:
                 files = [SINGLE_FILE]
-                _export(_SingleGraph(model), (a,), staging / SINGLE_FILE, ["anchor"],
+                _export(_SingleGraph(model), (a,), graphs / SINGLE_FILE, ["anchor"],
                         ["equi_logits_anchor", "topdown_logits"], _dynamic_axes(["anchor", "equi_logits_anchor",
                                                                                  "topdown_logits"], []),
                         opset, {**meta, "psmnet.stage": "single_view"})
             else:
                 files = [POSE_FILE, LAYOUT_FILE]
                 n_names = [k for k in POSE_OUTPUTS if not k.startswith("equi_feature")]
-                _export(_PoseGraph(model), (a, b, g), staging / POSE_FILE, ["anchor", "secondary", "pose_guess"],
+                _export(_PoseGraph(model), (a, b, g), graphs / POSE_FILE, ["anchor", "secondary", "pose_guess"],
                         POSE_OUTPUTS, _dynamic_axes(["anchor", "secondary", "pose_guess", *n_names],
                                                     [k for k in HANDOVER if k.startswith("equi_feature")]),
                         opset, {**meta, "psmnet.stage": "pose", "psmnet.handover": ",".join(HANDOVER)})
                 handover = _flatten(model.pose_stage(a, b, g))[5:]
                 layout_inputs = ["secondary", "layout_pose", *HANDOVER]
-                _export(_LayoutGraph(model), (b, g, *handover), staging / LAYOUT_FILE, layout_inputs,
+                _export(_LayoutGraph(model), (b, g, *handover), graphs / LAYOUT_FILE, layout_inputs,
                         ["topdown_logits"], _dynamic_axes(["secondary", "layout_pose", "topdown_logits",
                                                            *[k for k in HANDOVER if not k.startswith("equi_feature")]],
                                                           [k for k in HANDOVER if k.startswith("equi_feature")]),
                         opset, {**meta, "psmnet.stage": "layout", "psmnet.handover": ",".join(HANDOVER)})
+        if quantize:
+            quantize_graphs(graphs, staging, files, cfg, int(calibration_pairs))
+            shutil.rmtree(graphs)
         diffs = parity(model, staging) if check else {}
-        if check and max(diffs.values()) > PARITY_TOL:
+        if check and quantize:
+            bad = _quant_failures(diffs)
+            if bad:
+                raise OnnxModelError(f"the int8 graphs differ from PyTorch beyond {QUANT_TOL}: {bad} (all: {diffs})")
+        elif check and max(diffs.values()) > PARITY_TOL:
             raise OnnxModelError(f"ONNX Runtime differs from PyTorch by up to {max(diffs.values()):.3g} "
                                  f"(tolerance {PARITY_TOL}): {diffs}")
         os.chmod(staging, 0o777 & ~current_umask())
@@ -172,6 +202,84 @@ def export_onnx(checkpoint: Union[str, os.PathLike, None], out_dir: Union[str, o
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return {"files": [str(out_dir / f) for f in files], "max_abs_diff": diffs}
+
+
+def _quant_failures(diffs: Dict[str, float]) -> Dict[str, float]:
+    """The parity entries of int8 graphs outside QUANT_TOL."""
+    bad = {k: v for k, v in diffs.items() if k.endswith("_agreement") and v < QUANT_TOL["floor_agreement"]}
+    if diffs.get("pose", 0.0) > QUANT_TOL["pose"]:
+        bad["pose"] = diffs["pose"]
+    return bad
+
+
+class _CalibrationFeeds:
+    """ONNX Runtime's CalibrationDataReader protocol over a list of input dicts (numpy float32)."""
+
+    def __init__(self, feeds: List[Dict[str, np.ndarray]]) -> None:
+        self._it = iter(feeds)
+
+    def get_next(self) -> Optional[Dict[str, np.ndarray]]:
+        return next(self._it, None)
+
+
+def calibration_feeds(cfg: Any, pairs: int, pose_session: Any = None) -> List[Dict[str, np.ndarray]]:
+    """Inputs of the first graph (pose, or single view) for ``pairs`` synthetic pairs of seeds
+    CALIBRATION_SEED.. at the model's input size, each with the paper's noisy pose guess."""
+    from .inference import prepare_panorama
+    from .synth import make_pair
+    from .synth.export import pose_guess
+
+    out = []
+    for k in range(pairs):
+        seed = CALIBRATION_SEED + k
+        pair = make_pair(seed, width=2 * cfg.equi_height)
+        h = pair.camera_height
+        guess = pose_guess(seed, pair.pose)
+        feed = {"anchor": prepare_panorama(pair.anchor_rgb, cfg.equi_height)[None].numpy()}
+        if not cfg.single_view:
+            feed["secondary"] = prepare_panorama(pair.secondary_rgb, cfg.equi_height)[None].numpy()
+            feed["pose_guess"] = np.array([[guess[0] / h, guess[1] / h, guess[2]]], np.float32)
+        out.append(feed)
+    return out
+
+
+def quantize_graphs(src: Path, dst: Path, files: Sequence[str], cfg: Any, pairs: int = CALIBRATION_PAIRS) -> None:
+    """int8 versions of the float32 graphs ``files`` in ``src``, written to ``dst`` under the same names
+    with the same metadata plus ``psmnet.quantization``. The layout graph is calibrated on what the
+    float32 pose graph hands over for the same pairs (its SP2 pose as the pose to warp through)."""
+    import onnx
+    from onnxruntime.quantization import QuantFormat, QuantType, quant_pre_process, quantize_static
+
+    feeds = calibration_feeds(cfg, pairs)
+    if not cfg.single_view:
+        sess, _ = _open_session(src / POSE_FILE, 1)
+        names = [o.name for o in sess.get_outputs()]
+        wanted = {i.name for i in _open_session(src / LAYOUT_FILE, 1)[0].get_inputs()}
+        layout_feeds = []
+        for f in feeds:
+            out = dict(zip(names, sess.run(None, f)))
+            full = {"secondary": f["secondary"], "layout_pose": out["pose"], **{k: out[k] for k in HANDOVER}}
+            layout_feeds.append({k: v for k, v in full.items() if k in wanted})
+    note = (f"int8 static QDQ (per-channel int8 weights, uint8 activations) of Conv, MatMul and Gemm; MinMax "
+            f"calibration on {pairs} synthetic pairs, seeds {CALIBRATION_SEED}..{CALIBRATION_SEED + pairs - 1}")
+    for name in files:
+        meta = {p.key: p.value for p in onnx.load(str(src / name), load_external_data=False).metadata_props}
+        pre = dst / f".{name}.pre"
+        # shape inference and constant folding first, as ONNX Runtime's quantiser asks
+        quant_pre_process(str(src / name), str(pre), skip_symbolic_shape=True)
+        data = layout_feeds if name == LAYOUT_FILE else feeds
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            quantize_static(str(pre), str(dst / name), _CalibrationFeeds(data), quant_format=QuantFormat.QDQ,
+                            per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            op_types_to_quantize=["Conv", "MatMul", "Gemm"])
+        pre.unlink()
+        proto = onnx.load(str(dst / name))
+        del proto.metadata_props[:]
+        for k, v in {**meta, "psmnet.quantization": note}.items():
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = k, v
+        onnx.save(proto, str(dst / name))
 
 
 def _example_inputs(cfg: Any, batch: int = 2) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -189,20 +297,28 @@ def _example_inputs(cfg: Any, batch: int = 2) -> Tuple[torch.Tensor, torch.Tenso
 
 
 def parity(model: torch.nn.Module, folder: Union[str, os.PathLike]) -> Dict[str, float]:
-    """Largest |ONNX Runtime - PyTorch| per output on a synthetic pair (batch 2)."""
+    """Largest |ONNX Runtime - PyTorch| per output on a synthetic pair (batch 2); for int8 graphs also
+    ``*_agreement``: the fraction of logits on the same side of 0 (the floor masks the estimator uses)."""
     onnx_model = OnnxPSMNet(folder, expect_config=model.cfg.to_dict(), num_threads=1)
     a, b, g = _example_inputs(model.cfg)
     with torch.no_grad():
         if model.cfg.single_view:
             ref, got = model(a), onnx_model(a)
-            return {k: float((ref[k] - got[k]).abs().max()) for k in ("equi_logits_anchor", "topdown_logits")}
-        st_ref, st_got = model.pose_stage(a, b, g), onnx_model.pose_stage(a, b, g)
-        lay_ref, lay_got = model.layout_stage(st_ref, b, st_ref.pose), onnx_model.layout_stage(st_got, b, st_ref.pose)
-    return {"equi_logits_anchor": float((st_ref.equi_logits_anchor - st_got.equi_logits_anchor).abs().max()),
-            "equi_logits_secondary": float((st_ref.equi_logits_secondary - st_got.equi_logits_secondary).abs().max()),
-            "pose": float((st_ref.pose - st_got.pose).abs().max()),
-            "pose_log_scale": float((st_ref.pose_log_scale - st_got.pose_log_scale).abs().max()),
-            "topdown_logits": float((lay_ref - lay_got).abs().max())}
+            pairs = {k: (ref[k], got[k]) for k in ("equi_logits_anchor", "topdown_logits")}
+        else:
+            st_ref, st_got = model.pose_stage(a, b, g), onnx_model.pose_stage(a, b, g)
+            lay_ref = model.layout_stage(st_ref, b, st_ref.pose)
+            lay_got = onnx_model.layout_stage(st_got, b, st_ref.pose)
+            pairs = {"equi_logits_anchor": (st_ref.equi_logits_anchor, st_got.equi_logits_anchor),
+                     "equi_logits_secondary": (st_ref.equi_logits_secondary, st_got.equi_logits_secondary),
+                     "pose": (st_ref.pose, st_got.pose), "pose_log_scale": (st_ref.pose_log_scale, st_got.pose_log_scale),
+                     "topdown_logits": (lay_ref, lay_got)}
+    out = {k: float((r - o).abs().max()) for k, (r, o) in pairs.items()}
+    if onnx_model.quantization:
+        for k, (r, o) in pairs.items():
+            if k.endswith("logits") or k.startswith("equi_logits"):
+                out[f"{k}_agreement"] = float(((r > 0) == (o > 0)).float().mean())
+    return out
 
 
 # -------------------------------------------------------------------------------------------------
@@ -253,6 +369,8 @@ class OnnxPSMNet:
                 f"{self.folder}: the ONNX graphs hold another model configuration than expected; differing fields: "
                 + ", ".join(f"{k} (ONNX {cfg_dict.get(k)!r}, expected {expect_config.get(k)!r})" for k in differ))
         self.grid = self.cfg.grid
+        # None for float32 graphs; the quantisation note of int8 ones (psmnet-export --quantize)
+        self.quantization: Optional[str] = meta.get("psmnet.quantization")
 
     # the estimator moves and switches its model; an ONNX model has nothing to move
     def to(self, device: Any) -> "OnnxPSMNet":
@@ -322,18 +440,28 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--onnx", type=Path, required=True, help="output folder (must not exist)")
     ap.add_argument("--opset", type=int_in(16, 21), default=OPSET, help=f"ONNX opset (default {OPSET})")
     ap.add_argument("--no-check", action="store_true", help="skip the ONNX Runtime vs PyTorch check")
+    ap.add_argument("--quantize", choices=QUANT_MODES, default=None,
+                    help="write int8 graphs (static quantisation calibrated on synthetic pairs)")
+    ap.add_argument("--calibration-pairs", type=int_in(1, 1000), default=CALIBRATION_PAIRS,
+                    help=f"synthetic pairs that calibrate --quantize (default {CALIBRATION_PAIRS})")
     args = ap.parse_args(argv)
     try:
         refuse_inputs([("--onnx", args.onnx)], [args.checkpoint] if args.checkpoint else [])
         check_writable_dir("--onnx", args.onnx.parent)
-        res = export_onnx(args.checkpoint, args.onnx, args.opset, check=not args.no_check)
+        res = export_onnx(args.checkpoint, args.onnx, args.opset, check=not args.no_check, quantize=args.quantize,
+                          calibration_pairs=args.calibration_pairs)
     except (OnnxModelError, OutputPathError, CheckpointError, FileNotFoundError, ValueError) as exc:
         print(f"psmnet-export: error: {exc}", file=sys.stderr)
         return 2
-    print(f"psmnet-export: wrote {', '.join(res['files'])} (opset {args.opset})")
+    kind = f", {args.quantize}" if args.quantize else ""
+    print(f"psmnet-export: wrote {', '.join(res['files'])} (opset {args.opset}{kind})")
     if res["max_abs_diff"]:
         print("psmnet-export: ONNX Runtime vs PyTorch on a synthetic pair, max |diff|: "
-              + ", ".join(f"{k} {v:.2e}" for k, v in res["max_abs_diff"].items()))
+              + ", ".join(f"{k} {v:.2e}" for k, v in res["max_abs_diff"].items() if not k.endswith("_agreement")))
+        agree = {k: v for k, v in res["max_abs_diff"].items() if k.endswith("_agreement")}
+        if agree:
+            print("psmnet-export: floor pixels on the same side as PyTorch's: "
+                  + ", ".join(f"{k[:-len('_agreement')]} {v:.4f}" for k, v in agree.items()))
     return 0
 
 
