@@ -243,3 +243,20 @@ def test_a_bag_without_an_odometry_topic_is_refused_clearly(tmp_path, capsys):
     assert "--odom-topic" in capsys.readouterr().err
     with pytest.raises(BagTourError, match="image topic /nope not found"):
         read_bag_tour(bag, tmp_path / "kf", BagTourOptions(image_topic="/nope"))
+
+
+def test_floorplan_cli_on_a_bag_with_the_tiny_model(tmp_path, tiny_ckpt):
+    """The real estimator reads the keyframe panoramas written from the bag (a random tiny model: the wiring only)."""
+    pytest.importorskip("rosbags")
+    odom = odometry(tour_truth())[:10]
+    folder = write_tour_bag(tmp_path / "bag", odom, compressed=True)
+    bag = folder / "bag.mcap"  # the single .mcap file, without its folder's metadata.yaml
+    assert bag.is_file()
+    out = tmp_path / "out"
+    assert cli.main([str(bag), "--out", str(out), "--checkpoint", str(tiny_ckpt), "--num-threads", "1",
+                     "--no-progress", "--keyframe-distance", "1.5"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    n = len(expected_keyframes(odom, KeyframeRule(1.5, 30.0)))
+    assert summary["panoramas"] == n >= 3
+    assert summary["pairs"]["selected"] == summary["pairs"]["estimated"] == n * (n - 1) // 2
+    assert len(list((out / "keyframes").glob("keyframe_*.png"))) == n

@@ -456,3 +456,26 @@ def test_node_waits_for_late_odometry_then_uses_what_arrived_and_restarts_on_cle
         np.testing.assert_allclose(_xyyaw(rig.poses[-1].poses[0]), odom[1], atol=1e-9)  # the new tour's first
     finally:
         rig.close()
+
+
+@needs_ros
+def test_node_with_the_tiny_model(ros_context, tiny_ckpt):
+    """The real estimator behind the node (a random tiny model: the data path, not the accuracy)."""
+    from psmnet_ros.estimator_factory import default_estimator_factory
+
+    odom = odometry(tour_truth())[:8]
+    est = default_estimator_factory(str(tiny_ckpt), "cpu", {"num_threads": 1})
+    rig = Rig(ros_context, est, compressed=True, keyframe_distance=1.0)
+    try:
+        keys = expected_keyframes(odom, KeyframeRule(1.0, RULE.turn_deg))
+        for i, pose in enumerate(odom):
+            rig.send(rig.pub_odom, rig.odom_msg(T0 + i * STEP_NS, pose), "odometry")
+            rig.send(rig.pub_img, rig.image_msg(T0 + i * STEP_NS, pano_rgb(i)), "panorama")
+        assert wait_for(lambda: rig.poses and len(rig.poses[-1].poses) == len(keys), 30.0)
+        assert rig.node.wait_idle(10.0)
+        assert rig.node.pairs_failed == 0 and rig.node.stats.estimator_errors == 0
+        fp = rig.node.floorplan
+        assert len(fp.graph.measurements) == len(select_pairs(fp.tour, PairingConfig())) > 0
+        assert np.isfinite(np.array([_xyyaw(p) for p in rig.poses[-1].poses])).all()
+    finally:
+        rig.close()
