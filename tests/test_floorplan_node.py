@@ -479,3 +479,22 @@ def test_node_with_the_tiny_model(ros_context, tiny_ckpt):
         assert np.isfinite(np.array([_xyyaw(p) for p in rig.poses[-1].poses])).all()
     finally:
         rig.close()
+
+
+@needs_ros
+def test_an_invalid_lifecycle_request_is_refused_not_fatal(ros_context):
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    rig = Rig(ros_context, TruthEstimator(tour_truth()))
+    try:
+        client = rig.peer.create_client(ChangeState, f"{rig.ns}/psmnet_floorplan/change_state")
+        assert wait_for(client.service_is_ready, 5.0)
+        future = client.call_async(ChangeState.Request(transition=Transition(id=Transition.TRANSITION_ACTIVATE)))
+        assert wait_for(future.done, 10.0), "change_state did not answer (the node died?)"
+        assert future.result().success is False  # activate while active
+        assert rig.node.stats.lifecycle_refused == 1
+        assert any("not valid from state 'active'" in t for _, t in rig.node.recent_warnings)
+        assert rig.call().success is False  # still serving: no room yet
+    finally:
+        rig.close()
