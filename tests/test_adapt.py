@@ -70,10 +70,9 @@ def test_torch_warp_matches_the_numpy_owner(pair):
 def test_cross_view_loss_is_least_for_the_true_pose_and_masks(pair):
     pose, la, lb = pair["pose"], _logits(pair["td_a"]), _logits(pair["td_b"])
     at_truth = float(losses.cross_view_loss(la, lb, pose, pose2d.invert(pose), GRID))
-    assert at_truth < 0.01  # only resampled mask edges disagree
     wrong = [float(losses.cross_view_loss(la, lb, p, pose2d.invert(p), GRID))
              for p in (_perturbed(pose, k) for k in (1, 2, 4, 8))]
-    assert at_truth < wrong[0] and wrong == sorted(wrong)
+    assert at_truth < 0.25 * wrong[0] and wrong == sorted(wrong)  # at the truth only resampled mask edges disagree
     assert wrong[-1] > 5 * at_truth
     bad = pair["td_b"].clone()
     bad[..., 20:44, 20:44] = 1.0 - bad[..., 20:44, 20:44]  # a wrong patch in B's map

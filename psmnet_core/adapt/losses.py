@@ -6,7 +6,8 @@ top-down floor map in the anchor's grid (CONVENTIONS 5). The losses compare what
 and the two views must agree on; all lengths are camera heights, as inside the model.
 
 - ``cross_view_loss``: B-anchored top-down floor map warped into A's grid through A->B's refined pose
-  agrees with A-anchored's map, where both are confident (and the other way round).
+  agrees with A-anchored's map, where both are confident (and the other way round): each map learns the
+  other's warped decision, the pose learns to line the two up.
 - ``cycle_loss``: A->B composed with B->A is the identity (``pose2d.compose``).
 - ``photometric_loss``: A's E2P view and B's CP2 view through the refined pose show the same floor where
   both views' floor probability (their equirect floor maps projected the same way) says floor.
@@ -52,24 +53,37 @@ def confidence(prob: torch.Tensor) -> torch.Tensor:
     return (2.0 * prob - 1.0).abs()
 
 
-def _one_way(prob_a: torch.Tensor, prob_b: torch.Tensor, pose_ab: torch.Tensor, grid: TopDownGrid,
+def _one_way(logits_a: torch.Tensor, prob_b: torch.Tensor, pose_ab: torch.Tensor, grid: TopDownGrid,
              min_confidence: float) -> torch.Tensor:
-    warped, inside = warp_topdown(prob_b, pose_ab, grid)
+    prob_a = torch.sigmoid(logits_a)
     # where both are confident, weighted by how confident (detached: the weight must not be the way to
     # lower the loss, or both maps would flee to 0.5)
-    w = (confidence(prob_a) * confidence(warped)).detach()
+    warped_fixed, inside = warp_topdown(prob_b.detach(), pose_ab.detach(), grid)
+    w = (confidence(prob_a) * confidence(warped_fixed)).detach()
     w = w * (w >= min_confidence) * (inside.detach() > 0.999)
-    return (w * (prob_a - warped) ** 2).flatten(1).sum(1) / w.flatten(1).sum(1).clamp_min(1.0)
+    norm = w.flatten(1).sum(1).clamp_min(1.0)
+    # the layout: A's map learns the other view's decision (a squared difference of probabilities would pull
+    # two disagreeing maps towards 0.5 instead, which blurs the layout)
+    target = (warped_fixed > 0.5).to(logits_a.dtype)
+    layout = F.binary_cross_entropy_with_logits(logits_a, target, weight=w, reduction="none").flatten(1).sum(1) / norm
+    # the pose: the two fixed maps line up through it
+    warped, _ = warp_topdown(prob_b.detach(), pose_ab, grid)
+    pose = (w * (prob_a.detach() - warped) ** 2).flatten(1).sum(1) / norm
+    return layout + pose
 
 
 def cross_view_loss(logits_a: torch.Tensor, logits_b: torch.Tensor, pose_ab: torch.Tensor, pose_ba: torch.Tensor,
                     grid: TopDownGrid, min_confidence: float = 0.0) -> torch.Tensor:
-    """Mean squared disagreement of the A-anchored top-down floor map (``logits_a``, A's grid) and the
-    B-anchored one (``logits_b``, B's grid) warped into A's grid through ``pose_ab`` (B in A), and the same
-    the other way round through ``pose_ba`` (A in B); weighted by both maps' confidence, cells with less
-    than ``min_confidence`` (product) left out. Per pair mean over both ways, then over the batch."""
+    """Disagreement of the A-anchored top-down floor map (``logits_a``, A's grid) with the B-anchored one
+    (``logits_b``, B's grid) warped into A's grid through ``pose_ab`` (B in A), and the same the other way
+    round through ``pose_ba`` (A in B), weighted by both maps' confidence (cells whose confidence product is
+    below ``min_confidence`` left out, and cells outside the other grid). Two parts: each map's binary cross
+    entropy against the other's warped decision (the layout learns; the other map and the pose fixed), and
+    the squared difference of the two fixed maps through the pose (the pose learns). Mean over both ways,
+    then over the batch."""
     pa, pb = torch.sigmoid(logits_a), torch.sigmoid(logits_b)
-    return 0.5 * (_one_way(pa, pb, pose_ab, grid, min_confidence) + _one_way(pb, pa, pose_ba, grid, min_confidence)).mean()
+    return 0.5 * (_one_way(logits_a, pb, pose_ab, grid, min_confidence)
+                  + _one_way(logits_b, pa, pose_ba, grid, min_confidence)).mean()
 
 
 def cycle_loss(pose_ab: torch.Tensor, pose_ba: torch.Tensor, mu: float = 0.5) -> torch.Tensor:
