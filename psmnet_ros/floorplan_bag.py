@@ -3,8 +3,9 @@
 ``psmnet-floorplan BAG --out DIR`` reads its tour through :func:`read_bag_tour` (docs/floorplan.md, "Bag
 input"). The bag is read with rosbags, through psmnet-replay's reader helpers; images are converted with the
 node's functions. Each panorama gets its odometry pose at its stamp (``incremental.pose_at``), the keyframe rule
-(``incremental.KeyframeSelector``) picks the keyframes, and each keyframe's decoded panorama is written as a PNG
-into a folder (the tour's image paths point there, so the output can be run again as a tour JSONL).
+(``incremental.KeyframeSelector``) picks the keyframes, and each keyframe's panorama is written into a folder
+(a compressed message's own bytes, a raw image as PNG; the tour's image paths point there, so the output can be
+run again as a tour JSONL).
 
 A panorama without odometry near its stamp, an undecodable message or an unusable image is skipped with a
 message naming the message and the reason (in ``Tour.skipped``); the others make the tour.
@@ -17,6 +18,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from psmnet_core.atomic_io import atomic_write_bytes
 from psmnet_core.floorplan.incremental import KeyframeRule, KeyframeSelector, pose_at
 from psmnet_core.floorplan.tour import MAX_CAMERA_HEIGHT_M, Tour, TourPano
 from psmnet_core.image_decode import DEFAULT_MAX_PIXELS
@@ -114,7 +116,7 @@ def _messages(reader: Any, conns: List[Any], topic: str, skipped: List[str]) -> 
 
 
 def read_bag_tour(bag: Path, image_dir: Path, options: BagTourOptions = BagTourOptions()) -> Tour:
-    """The keyframes of a bag as a Tour (guesses = odometry, no truth). Keyframe panoramas are written as PNG into
+    """The keyframes of a bag as a Tour (guesses = odometry, no truth). Keyframe panoramas are written into
     ``image_dir`` (made when missing), atomically. BagTourError when the bag cannot make a tour."""
     from psmnet_ros.replay import ReplayError, _open_reader, _typestore
 
@@ -140,6 +142,24 @@ def read_bag_tour(bag: Path, image_dir: Path, options: BagTourOptions = BagTourO
                            + (f" ({len(tour.skipped)} message(s) skipped, the first: {tour.skipped[0]})"
                               if tour.skipped else ""))
     return tour
+
+
+_MAGIC = ((b"\xff\xd8\xff", ".jpg"), (b"\x89PNG\r\n\x1a\n", ".png"), (b"BM", ".bmp"))
+
+
+def _write_keyframe(stem: Path, msg: Any, rgb: np.ndarray) -> Path:
+    """A keyframe's panorama as a file, atomically: a compressed message's own bytes (they decoded to ``rgb``; no
+    second compression, and far faster than a PNG of the pixels), a raw image as PNG."""
+    if not hasattr(msg, "encoding"):
+        data = bytes(memoryview(np.ascontiguousarray(np.asarray(msg.data, np.uint8))))
+        for magic, suffix in _MAGIC:
+            if data.startswith(magic):
+                path = stem.with_suffix(suffix)
+                atomic_write_bytes(path, data)
+                return path
+    path = stem.with_suffix(".png")
+    write_png(path, rgb)
+    return path
 
 
 def _keyframes(reader: Any, conns: List[Any], topic: str, odom_topic: str, stamps: List[int],
@@ -185,9 +205,8 @@ def _keyframes(reader: Any, conns: List[Any], topic: str, odom_topic: str, stamp
         shape = rgb.shape
         k = selector.keyframes
         pano_id = f"keyframe_{k:04d}_{stamp}"
-        path = image_dir / f"{pano_id}.png"
         image_dir.mkdir(parents=True, exist_ok=True)
-        write_png(path, rgb)
+        path = _write_keyframe(image_dir / pano_id, msg, rgb)
         selector.accept()
         tour.panos.append(TourPano(pano_id, path, pose, float(options.camera_height)))
 

@@ -259,4 +259,4 @@ def test_floorplan_cli_on_a_bag_with_the_tiny_model(tmp_path, tiny_ckpt):
     n = len(expected_keyframes(odom, KeyframeRule(1.5, 30.0)))
     assert summary["panoramas"] == n >= 3
     assert summary["pairs"]["selected"] == summary["pairs"]["estimated"] == n * (n - 1) // 2
-    assert len(list((out / "keyframes").glob("keyframe_*.png"))) == n
+    assert len(list((out / "keyframes").glob("keyframe_*.jpg"))) == n  # the messages' own JPEG bytes
