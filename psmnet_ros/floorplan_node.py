@@ -18,6 +18,7 @@ pairs are estimated on a worker thread, which updates the pose graph (iSAM2) and
 from __future__ import annotations
 
 import array
+import bisect
 import sys
 import threading
 import time
@@ -426,7 +427,7 @@ class FloorplanNode(LifecycleNode):
             self._bad(exc.kind, f"odometry at {stamp} ns: {exc}")
             return
         with self._input_lock:
-            i = int(np.searchsorted(self._odom_stamps, stamp))
+            i = bisect.bisect_left(self._odom_stamps, stamp)
             if i < len(self._odom_stamps) and self._odom_stamps[i] == stamp:
                 self._odom_poses[i] = pose
             else:
