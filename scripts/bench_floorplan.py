@@ -14,8 +14,10 @@ as psmnet-floorplan scores it (cli.solve, cli.score):
   guessed pose, grouped and merged as rooms.py does;
 - odometry + PSMNet pair layouts: the pair layouts placed through the guessed poses (cli.solve's baseline);
 - pose graph + PSMNet pair layouts: psmnet-floorplan (pair factors, Huber, rooms without the rejected pairs);
-- two controls: the same pair layouts through the true poses (the layouts' own limit) and the graph with
-  exact pair poses on the same pairs (what a perfect estimator would give).
+- pose graph variants from the same estimates: the Cauchy kernel; same-room pairs only;
+- three controls: the same pair layouts through the true poses (the layouts' own limit), the graph without
+  the truly wrong pairs (a rejection that knew the truth) and the graph with exact pair poses on the same
+  pairs (what a perfect estimator would give).
 
 A pair factor is "truly wrong" when its measurement is off the truth by more than --wrong-m metres or
 --wrong-deg degrees. Prints Markdown tables and writes --out/bench_synthetic.json.
@@ -65,8 +67,10 @@ SV, ODO, GRAPH, TRUE_POSES, EXACT = ("odometry + single-view layouts", "odometry
                                      "control: pose graph, exact pair poses")
 # variants of the graph scored from the same estimates (no network time): another kernel, fewer pairs
 CAUCHY, SAME_ROOM = "pose graph (Cauchy) + PSMNet pair layouts", "pose graph, same-room pairs only + PSMNet layouts"
-METHODS = (SV, ODO, GRAPH, CAUCHY, SAME_ROOM, TRUE_POSES, EXACT)
-GRAPHS = (GRAPH, CAUCHY, SAME_ROOM)
+# what a rejection that knew the truth would give: the graph on the pairs that are not truly wrong
+RIGHT_ONLY = "control: pose graph, truly wrong pairs left out"
+METHODS = (SV, ODO, GRAPH, CAUCHY, SAME_ROOM, TRUE_POSES, RIGHT_ONLY, EXACT)
+GRAPHS = (GRAPH, CAUCHY, SAME_ROOM, RIGHT_ONLY)
 
 
 def _to_json(ms):
@@ -167,6 +171,8 @@ def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], singles: List[P
         CAUCHY: _graph_row(tour, ms, singles, GraphConfig(robust="cauchy"), wrong),
         SAME_ROOM: _graph_row(tour, [m for m, k in zip(ms, same) if k], singles, GraphConfig(),
                               [w for w, k in zip(wrong, same) if k]),
+        RIGHT_ONLY: _graph_row(tour, [m for m, w in zip(ms, wrong) if not w], singles, GraphConfig(),
+                               [False] * (len(ms) - sum(wrong))),
         TRUE_POSES: {"ate_m": 0.0, "ate_deg": 0.0,
                      **_plan(tour, [r.polygon for r in build_rooms(list(ms) + list(singles), true, h, room_cfg)], true)},
         EXACT: _ate(optimise_tour(tour.guesses, exact, DriftModel(), GraphConfig()).poses, tour),
