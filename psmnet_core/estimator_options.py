@@ -38,7 +38,7 @@ class EstimatorOptions:
     backend: str = "torch"
     onnx_dir: str = ""  # empty: the checkpoint exported once into a cache folder
     pose_refinement: str = DEFAULT_POSE_REFINEMENT
-    yaw_from_lines: bool = False
+    yaw_from_lines: bool = True
     two_way: bool = False
     mask_threshold: float = 0.5
     polygon_method: str = "mostly_manhattan"

@@ -129,7 +129,7 @@ class PSMNetPredictor:
     """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference)."""
 
     def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT,
-                 two_way: bool = False, yaw_from_lines: bool = False,
+                 two_way: bool = False, yaw_from_lines: bool = True,
                  line_source: Optional[Callable[[str], Optional[np.ndarray]]] = None):
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")

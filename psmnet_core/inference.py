@@ -278,6 +278,10 @@ class PSMNetEstimator:
                   predicted floor boundaries, psmnet_core.pose_align; its covariance is reported when it is
                   reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
                   "none" keeps the given pose (for a pose known exactly; the covariance is the network's).
+    yaw_from_lines: with "sp2" or "sp2+align", the yaw is set first from the wall lines of both input
+                  images (psmnet_core.manhattan: the yaw modulo 90 deg, the multiple of 90 deg nearest the
+                  guess), and the registration keeps within a few degrees of it; where an image has no
+                  clear wall direction the network's yaw stands. On by default (docs/pose_align.md).
     backend:      "torch" (eager PyTorch) or "onnxruntime" (the exported graphs, psmnet_core.onnx_export, on
                   the CPU with ``num_threads`` intra-op threads); ``onnx_dir`` is the export's folder, by
                   default the checkpoint exported once into a cache folder (exported_onnx_dir).
@@ -301,7 +305,7 @@ class PSMNetEstimator:
         pose_refinement: str = DEFAULT_POSE_REFINEMENT,
         align_config: Optional[Any] = None,
         two_way: bool = False,
-        yaw_from_lines: bool = False,
+        yaw_from_lines: bool = True,
         max_pose_translation_m: float = MAX_POSE_TRANSLATION_M,
         backend: str = "torch",
         onnx_dir: Union[str, os.PathLike, None] = None,

@@ -99,8 +99,10 @@ def test_the_estimator_takes_the_line_yaw(tiny_ckpt, pairs):
         assert moved <= (1e-6 if refinement == "sp2" else math.radians(6.0) + 1e-6)
         if refinement == "sp2" or not res.refinement["reliable"]:
             assert res.covariance[2, 2] == pytest.approx(math.radians(1.5) ** 2)
-    off = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").estimate(p.anchor_rgb, p.secondary_rgb, guess, h)
-    assert off.refinement is None
+    off = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2", yaw_from_lines=False)
+    res = off.estimate(p.anchor_rgb, p.secondary_rgb, guess, h)
+    assert res.refinement is None and "line_yaw" not in res.timing_ms
+    assert PSMNetEstimator(tiny_ckpt).yaw_from_lines  # on by default
 
 
 def test_run_stages_leaves_an_exact_pose_alone(tiny_ckpt, pairs):

@@ -131,7 +131,7 @@ def test_estimator_sp2_align_end_to_end(tiny_ckpt):
     assert "align" in res.timing_ms and res.timing_ms["align"] >= 0
     assert res.refinement is not None and res.refinement["method"] in ("align", "sp2")
     assert "pose_refinement" in res.to_json("p")
-    sp2 = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").estimate(
+    sp2 = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2", yaw_from_lines=False).estimate(
         pair.anchor_rgb, pair.secondary_rgb, (0.4, -0.3, 0.3), pair.camera_height)
     assert sp2.refinement is None and "align" not in sp2.timing_ms
     # "none": the guess is taken as exact, the layout is drawn through it
