@@ -43,7 +43,7 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_defau
 LINE_YAW_ALIGN = {"yaw_offsets_deg": (-3.0, 0.0, 3.0), "max_change_yaw_deg": 6.0}
 # the line yaw's error on the real tour: median 0.8 deg, 90th percentile about 2 deg (docs/pose_align.md)
 LINE_YAW_SIGMA_RAD = math.radians(1.5)
-LINE_YAW_MAX_HEIGHT = 512  # rows of the images the line yaw is computed from (at most)
+LINE_YAW_MAX_HEIGHT = 256  # rows of the images the line yaw is computed from (manhattan works at 256 x 512)
 
 
 def exported_onnx_dir(ckpt: Checkpoint) -> Path:
@@ -79,7 +79,7 @@ def line_yaw_candidates(anchor: torch.Tensor, secondary: torch.Tensor) -> List[O
 def line_yaw_from_images(anchor_rgb: np.ndarray, secondary_rgb: np.ndarray,
                          max_height: int = LINE_YAW_MAX_HEIGHT) -> Optional[np.ndarray]:
     """The line-yaw candidates of one pair from RGB uint8 panoramas of any size (larger ones are first
-    reduced to ``max_height`` rows: more detail measured no better and costs time)."""
+    reduced to ``max_height`` rows, the line detector's working size)."""
     from .manhattan import manhattan_yaw, relative_yaw_candidates
 
     def fit(img: np.ndarray) -> np.ndarray:
@@ -387,7 +387,7 @@ class PSMNetEstimator:
         b = prepare_panorama(secondary_rgb, self.cfg.equi_height, "secondary image")
         units = np.array([pose[0] / h, pose[1] / h, pose[2]])
         # the wall lines from the images as given: the network's 128-row input loses the thin lines that
-        # fix the yaw (on the real tour a 5 deg error at 128 rows, 0.4 deg at 256)
+        # fix the yaw (on the real tour up to 5 deg of error from 128 rows, under 2 deg from 256)
         lines = line_yaw_from_images(anchor_rgb, secondary_rgb) if self.yaw_from_lines else None
         return PreparedPair(a, b, units, h, (time.perf_counter() - t0) * 1e3, lines)
 

@@ -28,9 +28,9 @@ from .geometry import equirect, pose2d
 class ManhattanConfig:
     """Options of :func:`manhattan_yaw` (angles in degrees)."""
 
-    # the image is resized to this width first (2:1) so that results do not depend on the input size; None:
-    # 1024 for images wider than 512 pixels, else 512 (upsampling a small image further measured worse)
-    width: Optional[int] = None
+    # the image is resized to this width first (2:1) so that results do not depend on the input size; 1024
+    # measured 0.3 deg better on the real tour (median) but the line detector takes 5 times as long
+    width: int = 512
     min_length_px: float = 12.0  # shorter segments are mostly texture
     min_normal_z: float = 0.35  # |n_z| below this: a vertical line or one too close to the horizon's circle
     max_abs_elevation_deg: float = 80.0  # segments nearer the poles than this are left out (stitching, tripod)
@@ -51,17 +51,12 @@ class ManhattanYaw:
     reason: Optional[str] = None
 
 
-def _working_width(width: int, cfg: ManhattanConfig) -> int:
-    return cfg.width if cfg.width is not None else (1024 if width > 512 else 512)
-
-
 def _segments(rgb: np.ndarray, cfg: ManhattanConfig) -> np.ndarray:
     """Line segments (N, 4) as x1, y1, x2, y2 in pixels of the image resized to cfg.width x cfg.width/2."""
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
     if gray.dtype != np.uint8:
         gray = np.clip(gray * (255.0 if gray.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
-    w = _working_width(gray.shape[1], cfg)
-    h = w // 2
+    h, w = cfg.width // 2, cfg.width
     if gray.shape != (h, w):
         gray = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA if gray.shape[1] > w else cv2.INTER_LINEAR)
     lines = cv2.createLineSegmentDetector().detect(gray)[0]
@@ -71,8 +66,7 @@ def _segments(rgb: np.ndarray, cfg: ManhattanConfig) -> np.ndarray:
 def horizontal_directions(rgb: np.ndarray, cfg: ManhattanConfig = ManhattanConfig()):
     """The horizontal direction (radians, modulo pi) and weight of every usable segment of ``rgb``."""
     seg = _segments(rgb, cfg)
-    w = _working_width(rgb.shape[1], cfg)
-    h = w // 2
+    w, h = cfg.width, cfg.width // 2
     length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
     # OpenCV puts pixel centres at integer coordinates, as the equirect owner's pixel indices do
     r1 = equirect.pixel_to_ray(seg[:, 0], seg[:, 1], w, h)
