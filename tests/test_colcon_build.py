@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -28,8 +29,10 @@ PACKAGE = "psmnet_ros"
 SHIPPED = ("package.xml", "setup.py", "setup.cfg", "resource", "psmnet_core", "psmnet_ros", "launch", "config")
 # the contract of the project: every console script setup.py declares
 CONSOLE_SCRIPTS = ("psmnet-demo", "psmnet-synth", "psmnet-infer", "psmnet-train", "psmnet-eval",
-                   "psmnet-replay", "psmnet-export", "psmnet-floorplan", "psmnet_node")
-ARGPARSE_SCRIPTS = tuple(s for s in CONSOLE_SCRIPTS if s != "psmnet_node")  # psmnet_node takes ROS arguments only
+                   "psmnet-replay", "psmnet-export", "psmnet-floorplan", "psmnet-adapt", "psmnet_node",
+                   "psmnet_floorplan_node")
+NODES = ("psmnet_node", "psmnet_floorplan_node")
+ARGPARSE_SCRIPTS = tuple(s for s in CONSOLE_SCRIPTS if s not in NODES)  # the nodes take ROS arguments only
 ROS_DEPENDS = {"rclpy", "sensor_msgs", "geometry_msgs", "visualization_msgs", "diagnostic_msgs", "std_msgs"}
 # third-party Python modules -> their rosdep key in package.xml, or None: pip only (no standard rosdep key)
 PYTHON_DEPS = {"numpy": "python3-numpy", "cv2": "python3-opencv", "shapely": "python3-shapely",
@@ -45,6 +48,11 @@ def _manifest() -> ET.Element:
 
 def _declared(root: ET.Element, *tags: str) -> Set[str]:
     return {(e.text or "").strip() for tag in tags for e in root.findall(tag)}
+
+
+def test_the_script_list_is_setup_pys():
+    declared = set(re.findall(r'"([\w-]+) = [\w.]+:\w+"', (REPO / "setup.py").read_text()))
+    assert declared == set(CONSOLE_SCRIPTS), f"setup.py declares {sorted(declared)}"
 
 
 def test_package_xml_is_format3_ament_python():
