@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -29,11 +30,17 @@ BIN = Path(sys.executable).parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
+class Collapsed(RuntimeError):
+    """psmnet-adapt's floor-area check stopped the run (exit status 3)."""
+
+
 def run(cmd: List[str], log: Path) -> float:
-    """Run a command (its output to ``log``); seconds it took; exits on failure."""
+    """Run a command (its output to ``log``); seconds it took; exits on failure (Collapsed for status 3)."""
     t0 = time.perf_counter()
     with open(log, "w") as f:
         rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, env=ENV, cwd=REPO)
+    if rc == 3:
+        raise Collapsed(log.read_text().strip().splitlines()[-1])
     if rc != 0:
         sys.exit(f"{' '.join(cmd)} failed with {rc}; see {log}")
     return time.perf_counter() - t0
@@ -63,7 +70,7 @@ def evaluate(name: str, data: str, out: Path, checkpoint: str | None, extra: Lis
 def adapt(name: str, inp: str, out: Path, args: argparse.Namespace, extra: List[str], commands: List[str]) -> Dict:
     ck = out / f"{name}.pt"
     cmd = [str(BIN / "psmnet-adapt"), inp, "--out", str(ck), "--steps", str(args.steps), "--num-threads", "1",
-           "--no-progress", "--synthetic", args.synthetic, "--resume"] + extra
+           "--no-progress", "--synthetic", args.synthetic, "--resume"] + extra + shlex.split(args.adapt_args)
     commands.append(" ".join(cmd))
     seconds = run(cmd, out / f"{name}.log")
     summary = json.loads((out / f"{name}.log").read_text().strip().splitlines()[-1])
@@ -97,7 +104,11 @@ def zind(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
     res["synthetic_before"] = evaluate("synthetic_before", args.test_set, out, None, synth_held, commands)
     for half, other in (("select", "report"), ("report", "select")):
         before = evaluate(f"zind_{other}_before", args.tour, out, None, ["--zind-half", other], commands)
-        ad = adapt(f"zind_adapted_on_{half}", args.tour, out, args, ["--zind-half", half, "--same-room"], commands)
+        try:
+            ad = adapt(f"zind_adapted_on_{half}", args.tour, out, args, ["--zind-half", half, "--same-room"], commands)
+        except Collapsed as exc:
+            res[f"adapt_on_{half}"] = {"collapsed": str(exc), "eval_on": other, "before": before}
+            continue
         after = evaluate(f"zind_{other}_after_{half}", args.tour, out, ad["checkpoint"], ["--zind-half", other], commands)
         synth = evaluate(f"synthetic_after_{half}", args.test_set, out, ad["checkpoint"], synth_held, commands)
         res[f"adapt_on_{half}"] = {"adapt": ad, "eval_on": other, "before": before, "after": after,
@@ -120,8 +131,12 @@ def table(res: Dict) -> str:
     for k, v in res.items():
         if not k.startswith("adapt_on_"):
             continue
-        half, sps = k[len("adapt_on_"):], f"{v['adapt']['seconds_per_step']:.2f}"
+        half = k[len("adapt_on_"):]
         row(half, v["eval_on"], "shipped", v["before"])
+        if "collapsed" in v:
+            rows.append(f"| {half} | {v['eval_on']} | adapted | stopped by the floor-area check: {v['collapsed']} |")
+            continue
+        sps = f"{v['adapt']['seconds_per_step']:.2f}"
         row(half, v["eval_on"], "adapted", v["after"], sps)
         row(half, "synthetic test", "shipped", res["synthetic_before"])
         row(half, "synthetic test", "adapted", v["synthetic_after"], sps)
@@ -137,6 +152,7 @@ def main() -> int:
     ap.add_argument("--test-set", default=str(REPO / "runs" / "test_synth_v6"))
     ap.add_argument("--synthetic", default=str(REPO / "runs" / "cache_128_v6"),
                     help="labelled synthetic pairs mixed in (a training pair cache, or 'render')")
+    ap.add_argument("--adapt-args", default="", help="more psmnet-adapt options, e.g. \"--gate-yaw-deg 3\"")
     ap.add_argument("--tour", default=str(REPO.parent / "shared" / "data" / "zind_sample_000"))
     args = ap.parse_args()
     out = args.out / args.mode

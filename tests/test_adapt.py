@@ -81,6 +81,17 @@ def test_cross_view_loss_is_least_for_the_true_pose_and_masks(pair):
     assert float(losses.cross_view_loss(la * 0, lb * 0, pose, pose2d.invert(pose), GRID)) == 0.0
 
 
+def test_cycle_gate_keeps_the_layout_part_for_consistent_poses_only(pair):
+    pose, la, lb = pair["pose"], _logits(pair["td_a"]), _logits(pair["td_b"])
+    good, bad = pose2d.invert(pose), pose2d.add_delta(pose2d.invert(pose), torch.tensor([[0.0, 0.0, 0.2]]))
+    assert losses.cycle_gate(torch.cat([pose, pose]), torch.cat([good, bad]), 0.1, 3.0).tolist() == [1.0, 0.0]
+    assert losses.cycle_gate(pose, bad, 0.1, 0.0).tolist() == [1.0]  # yaw unchecked
+    shifted = _perturbed(pose, 2)
+    full = float(losses.cross_view_loss(la, lb, shifted, pose2d.invert(shifted), GRID))
+    gated = float(losses.cross_view_loss(la, lb, shifted, pose2d.invert(shifted), GRID, layout_gate=torch.zeros(1)))
+    assert 0 < gated < full  # the pose part stays
+
+
 def test_cycle_loss_is_zero_for_inverse_poses_and_grows(pair):
     pose = pair["pose"]
     assert float(losses.cycle_loss(pose, pose2d.invert(pose))) < 1e-6
@@ -187,7 +198,7 @@ def test_losses_switch_off(tmp_path, tiny_ckpt):
 
 def test_floor_area_drift_stops_the_run(tmp_path, tiny_ckpt):
     p = AdaptPaths.beside(tmp_path / "m.pt", pictures=False)
-    with pytest.raises(AreaDriftError, match="floor area .* drifted"):
+    with pytest.raises(AreaDriftError, match="floor area .* drifted.*no checkpoint was written"):
         adapt(_toy_set(2), tiny_ckpt, p, _options(4, lr=0.05, check_every=1, max_area_change=1e-4,
                                                    synthetic_ratio=0.0), progress=False)
     assert not p.out.exists()  # nothing was written before the check fired at step 1

@@ -47,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"weight of the photometric agreement of the floor (default {D.photometric:g})")
     g.add_argument("--min-confidence", type=float_in(0, 1), default=D.min_confidence,
                    help="cross-view: leave out cells where the two maps' confidence product is below this (default 0)")
+    g.add_argument("--gate-translation", type=float_in(0), default=D.gate_translation,
+                   help="cross-view: the layout learns only from pairs whose two refined poses compose to within this "
+                        "many camera heights of the identity (default 0: unchecked)")
+    g.add_argument("--gate-yaw-deg", type=float_in(0, 180), default=D.gate_yaw_deg,
+                   help="... and within this many degrees (default 0: unchecked)")
     g.add_argument("--photometric-max-distance", type=float_in(0, lo_open=True), default=D.photometric_max_distance,
                    help=f"photometric: compare floor within this many camera heights of the anchor (default "
                         f"{D.photometric_max_distance:g})")
@@ -92,6 +97,7 @@ def options_from_args(args: argparse.Namespace) -> AdaptOptions:
         steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, cross_view=args.cross_view,
         cycle=args.cycle, photometric=args.photometric, synthetic_ratio=args.synthetic_ratio,
         synthetic_weight=args.synthetic_weight, weight_pull=args.weight_pull, min_confidence=args.min_confidence,
+        gate_translation=args.gate_translation, gate_yaw_deg=args.gate_yaw_deg,
         photometric_max_distance=args.photometric_max_distance, max_area_change=args.max_area_change,
         check_every=args.check_every, probe_pairs=args.probe_pairs, bn=args.bn,
         checkpoint_every=args.checkpoint_every, grad_clip=args.grad_clip)

@@ -57,6 +57,10 @@ class AdaptOptions:
     weight_pull: float = 1e-2  # L2 pull towards the starting weights
     # loss settings
     min_confidence: float = 0.0  # cross-view: cells where the two maps' confidence product is lower are left out
+    # cross-view: the layout learns only from pairs whose refined poses compose to the identity within these
+    # (camera heights, degrees; 0: unchecked)
+    gate_translation: float = 0.0
+    gate_yaw_deg: float = 0.0
     photometric_max_distance: float = 3.0  # camera heights from the anchor
     # collapse check: stop when the probe pairs' mean floor area leaves [start / (1 + f), start * (1 + f)]
     max_area_change: float = 0.5
@@ -72,7 +76,8 @@ class AdaptOptions:
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"adapt option {k} must be an integer >= 1, got {v!r}")
         for k in ("lr", "cross_view", "cycle", "photometric", "synthetic_ratio", "synthetic_weight", "weight_pull",
-                  "min_confidence", "photometric_max_distance", "max_area_change", "grad_clip"):
+                  "min_confidence", "photometric_max_distance", "max_area_change", "grad_clip", "gate_translation",
+                  "gate_yaw_deg"):
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"adapt option {k} must be a finite number >= 0, got {v!r}")
@@ -242,6 +247,12 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
     elif not step0 and paths.log.is_file():
         paths.log.unlink()
 
+    saved_at = [step0 if paths.out.is_file() else None]
+
+    def kept() -> str:
+        return (f"{paths.out} keeps the weights of step {saved_at[0]}" if saved_at[0] is not None
+                else f"no checkpoint was written ({paths.out} does not exist)")
+
     def save(done: int) -> None:
         meta = {
             "step": done, "steps_planned": opt_.steps, "finished": done >= opt_.steps,
@@ -255,6 +266,7 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
                             "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                             "start_model": start_state, "reference_area": reference_area,
                             "options": json.dumps(opt_.resume_key()), "input": describe}, paths.state)
+        saved_at[0] = done
 
     bar = None
     if progress:
@@ -272,7 +284,8 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
             b = data.batch(idx)
             both = both_ways(model, b["anchor"], b["secondary"], b["pose_guess"])
             parts = unlabeled_losses(both, b["anchor"], b["secondary"], cfg.grid, weights, opt_.min_confidence,
-                                     opt_.photometric_max_distance, cfg.loss_mu)
+                                     opt_.photometric_max_distance, cfg.loss_mu, opt_.gate_translation,
+                                     opt_.gate_yaw_deg)
             if synth_ds is not None:
                 keys = [sample_key(step * n_synth + i, len(synth_ds), opt_.seed + 1) for i in range(n_synth)]
                 sb = collate_pairs([synth_ds[k] for k in keys])
@@ -282,8 +295,8 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
                 parts["weight_pull"] = weight_pull_loss(model, pull_target)
             total = weighted_total(parts, weights, both["ab"]["pose"])
             if not torch.isfinite(total):
-                raise AreaDriftError(f"step {step + 1}: the loss is not finite ({float(total)}); the run stops, the "
-                                     f"checkpoint last written is kept")
+                raise AreaDriftError(f"step {step + 1}: the loss is not finite ({float(total)}); the run stops; "
+                                     f"{kept()}")
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             if opt_.grad_clip:
@@ -304,8 +317,8 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
                         f"step {done}: the predicted floor area of the {len(probes)} probe pair(s) drifted to "
                         f"{area:.2f} square camera heights from {reference_area:.2f} at the start (allowed "
                         f"{lo:.2f}..{hi:.2f}, --max-area-change {opt_.max_area_change:g}): the model is collapsing; "
-                        f"the run stops and {paths.out} keeps the weights last written. Try a lower --lr, more "
-                        "--synthetic-ratio or a stronger --weight-pull")
+                        f"the run stops; {kept()}. Try a lower --lr, more --synthetic-ratio, a stronger "
+                        "--weight-pull or the --gate-yaw-deg / --gate-translation pose gate")
             with open(paths.log, "a") as f:
                 f.write(json.dumps(rec) + "\n")
             result.history.append(rec)

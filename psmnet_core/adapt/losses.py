@@ -19,6 +19,7 @@ and grows with a wrong pose or a wrong mask (tests/test_adapt.py).
 """
 from __future__ import annotations
 
+import math
 from typing import Dict, Mapping, Optional
 
 import torch
@@ -54,7 +55,7 @@ def confidence(prob: torch.Tensor) -> torch.Tensor:
 
 
 def _one_way(logits_a: torch.Tensor, prob_b: torch.Tensor, pose_ab: torch.Tensor, grid: TopDownGrid,
-             min_confidence: float) -> torch.Tensor:
+             min_confidence: float, layout_gate: Optional[torch.Tensor]) -> torch.Tensor:
     prob_a = torch.sigmoid(logits_a)
     # where both are confident, weighted by how confident (detached: the weight must not be the way to
     # lower the loss, or both maps would flee to 0.5)
@@ -69,21 +70,38 @@ def _one_way(logits_a: torch.Tensor, prob_b: torch.Tensor, pose_ab: torch.Tensor
     # the pose: the two fixed maps line up through it
     warped, _ = warp_topdown(prob_b.detach(), pose_ab, grid)
     pose = (w * (prob_a.detach() - warped) ** 2).flatten(1).sum(1) / norm
+    if layout_gate is not None:
+        layout = layout * layout_gate
     return layout + pose
 
 
 def cross_view_loss(logits_a: torch.Tensor, logits_b: torch.Tensor, pose_ab: torch.Tensor, pose_ba: torch.Tensor,
-                    grid: TopDownGrid, min_confidence: float = 0.0) -> torch.Tensor:
+                    grid: TopDownGrid, min_confidence: float = 0.0, layout_gate: Optional[torch.Tensor] = None
+                    ) -> torch.Tensor:
     """Disagreement of the A-anchored top-down floor map (``logits_a``, A's grid) with the B-anchored one
     (``logits_b``, B's grid) warped into A's grid through ``pose_ab`` (B in A), and the same the other way
     round through ``pose_ba`` (A in B), weighted by both maps' confidence (cells whose confidence product is
     below ``min_confidence`` left out, and cells outside the other grid). Two parts: each map's binary cross
     entropy against the other's warped decision (the layout learns; the other map and the pose fixed), and
-    the squared difference of the two fixed maps through the pose (the pose learns). Mean over both ways,
-    then over the batch."""
+    the squared difference of the two fixed maps through the pose (the pose learns). ``layout_gate`` (N,)
+    scales the first part per pair (``cycle_gate``: maps warped through a pose that is likely wrong teach
+    the layout wrong floor). Mean over both ways, then over the batch."""
     pa, pb = torch.sigmoid(logits_a), torch.sigmoid(logits_b)
-    return 0.5 * (_one_way(logits_a, pb, pose_ab, grid, min_confidence)
-                  + _one_way(logits_b, pa, pose_ba, grid, min_confidence)).mean()
+    return 0.5 * (_one_way(logits_a, pb, pose_ab, grid, min_confidence, layout_gate)
+                  + _one_way(logits_b, pa, pose_ba, grid, min_confidence, layout_gate)).mean()
+
+
+def cycle_gate(pose_ab: torch.Tensor, pose_ba: torch.Tensor, max_translation: float, max_yaw_deg: float) -> torch.Tensor:
+    """1 for the pairs whose two refined poses compose to within ``max_translation`` camera heights and
+    ``max_yaw_deg`` of the identity, else 0 (N,), detached: a pose that disagrees with its own inverse is
+    likely wrong. A limit of 0 leaves that axis unchecked."""
+    c = pose2d.compose(pose_ab, pose_ba).detach()
+    ok = torch.ones(c.shape[0], dtype=torch.bool, device=c.device)
+    if max_translation > 0:
+        ok &= c[:, :2].norm(dim=1) <= max_translation
+    if max_yaw_deg > 0:
+        ok &= c[:, 2].abs() <= math.radians(max_yaw_deg)
+    return ok.to(pose_ab.dtype)
 
 
 def cycle_loss(pose_ab: torch.Tensor, pose_ba: torch.Tensor, mu: float = 0.5) -> torch.Tensor:
@@ -135,14 +153,18 @@ LOSS_NAMES = ("cross_view", "cycle", "photometric", "synthetic", "weight_pull")
 
 def unlabeled_losses(both: Mapping[str, Dict[str, torch.Tensor]], anchor: torch.Tensor, secondary: torch.Tensor,
                      grid: TopDownGrid, weights: Mapping[str, float], min_confidence: float = 0.0,
-                     photometric_max_distance: float = 3.0, mu: float = 0.5) -> Dict[str, torch.Tensor]:
+                     photometric_max_distance: float = 3.0, mu: float = 0.5, gate_translation: float = 0.0,
+                     gate_yaw_deg: float = 0.0) -> Dict[str, torch.Tensor]:
     """The label-free terms with a non-zero weight, from the outputs of both directions (``both["ab"]``,
     ``both["ba"]``: the keys of ``PSMNet.forward``'s output)."""
     ab, ba = both["ab"], both["ba"]
     out: Dict[str, torch.Tensor] = {}
     if weights.get("cross_view", 0.0):
+        gate = None
+        if gate_translation > 0 or gate_yaw_deg > 0:
+            gate = cycle_gate(ab["pose"], ba["pose"], gate_translation, gate_yaw_deg)
         out["cross_view"] = cross_view_loss(ab["topdown_logits"], ba["topdown_logits"], ab["pose"], ba["pose"], grid,
-                                            min_confidence)
+                                            min_confidence, gate)
     if weights.get("cycle", 0.0):
         out["cycle"] = cycle_loss(ab["pose"], ba["pose"], mu)
     if weights.get("photometric", 0.0):
