@@ -297,8 +297,7 @@ def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestG
 
 def _free_at(q: np.ndarray, other: Boundary):
     """Range of points q (other view's frame) and the other view's lowest / highest boundary range there."""
-    phi = pose2d.heading(q)
-    col, _ = equirect.angles_to_pixel(phi, np.zeros_like(phi), other.width, other.height)
+    col, _ = equirect.angles_to_pixel(pose2d.heading(q), 0.0, other.width, other.height)  # the row is not needed
     c = np.round(col).astype(np.int64) % other.width
     return np.hypot(q[..., 0], q[..., 1]), other.free_lo[c], other.free_hi[c]
 
