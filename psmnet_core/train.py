@@ -24,8 +24,9 @@ import os
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Tuple
 
 import numpy as np
 import torch
@@ -37,7 +38,7 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .curves import curves_from_log, line_chart
 from .atomic_io import atomic_open, atomic_write_text
 from .viz import write_png
-from .datasets import AugmentConfig, build_dataset, collate_pairs
+from .datasets import AugmentConfig, PairDataset, build_dataset, collate_pairs
 from .datasets.augment import sample_pose_noise, units_per_metre_at
 from .datasets.common import batch_to_device
 from .datasets.sampling import StepBatchSampler
@@ -352,146 +353,266 @@ def run(cfg: Mapping[str, Any], resume: bool = False) -> Dict[str, Any]:
         dd.close()
 
 
-def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
+@dataclass(frozen=True)
+class _Setup:
+    """What every phase of one run reads: the resolved config, its parsed parts and this process's place."""
+
+    cfg: Mapping[str, Any]
+    dd: Dist
+    mcfg: PSMNetConfig
+    aug: AugmentConfig
+    out_dir: Path
+    seed: int
+    steps: int
+    micro: int
+    use_amp: bool
+
+    @property
+    def t(self) -> Mapping[str, Any]:
+        return self.cfg["train"]
+
+    @property
+    def device(self) -> torch.device:
+        return self.dd.device
+
+    @property
+    def log_path(self) -> Path:
+        return self.out_dir / "log.jsonl"
+
+    @property
+    def resume_path(self) -> Path:
+        return self.out_dir / "resume.pt"
+
+
+@dataclass
+class _TrainState:
+    """The model and what steps it: ``net`` is ``model`` itself or its DDP wrapper."""
+
+    model: PSMNet
+    opt: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler
+    net: torch.nn.Module
+    start: int = 0  # the step this run begins at (> 0 after a resume)
+
+
+def _setup(cfg: Mapping[str, Any], dd: Dist) -> _Setup:
     t = cfg["train"]
-    out_dir = Path(t["out_dir"])
-    mcfg = PSMNetConfig.from_dict(dict(cfg["model"]))
-    aug = AugmentConfig.from_dict(cfg["augment"])
-    seed = int(t["seed"])
-    steps = int(t["steps"])
-    device = dd.device
-    use_amp = bool(t["amp"]) and device.type == "cuda"
+    return _Setup(cfg=cfg, dd=dd, mcfg=PSMNetConfig.from_dict(dict(cfg["model"])),
+                  aug=AugmentConfig.from_dict(cfg["augment"]), out_dir=Path(t["out_dir"]), seed=int(t["seed"]),
+                  steps=int(t["steps"]), micro=int(t["micro_batches"]),
+                  use_amp=bool(t["amp"]) and dd.device.type == "cuda")
 
-    train_ds = build_dataset(cfg["data"]["train"], mcfg.equi_height, mcfg.grid, augment=aug, seed=seed)
+
+def _build_datasets(s: _Setup) -> Tuple[PairDataset, Optional[PairDataset]]:
+    """The training set and, on the main process only, the validation set (or None)."""
+    train_ds = build_dataset(s.cfg["data"]["train"], s.mcfg.equi_height, s.mcfg.grid, augment=s.aug, seed=s.seed)
     val_ds = None
-    if cfg["data"].get("val") and dd.main:
-        val_spec = dict(cfg["data"]["val"])
-        val_spec.setdefault("limit", t["val_pairs"])
-        val_ds = build_dataset(val_spec, mcfg.equi_height, mcfg.grid, augment=None, seed=seed)
+    if s.cfg["data"].get("val") and s.dd.main:
+        val_spec = dict(s.cfg["data"]["val"])
+        val_spec.setdefault("limit", s.t["val_pairs"])
+        val_ds = build_dataset(val_spec, s.mcfg.equi_height, s.mcfg.grid, augment=None, seed=s.seed)
+    return train_ds, val_ds
 
-    torch.manual_seed(seed)  # same initial weights on every rank
-    model = PSMNet(mcfg).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=float(t["lr"]), weight_decay=float(t["weight_decay"]))
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
-    start = 0
-    resume_path = out_dir / "resume.pt"
-    if resume and resume_path.is_file():
-        state = torch.load(resume_path, map_location="cpu", weights_only=True)
-        if state.get("format") != RESUME_FORMAT:
-            raise ValueError(f"{resume_path}: not a training state file ({RESUME_FORMAT})")
-        # through from_dict, so a state saved before a config field existed compares with its default
-        if PSMNetConfig.from_dict(state["model_config"]).to_dict() != mcfg.to_dict():
-            raise ValueError(f"{resume_path}: saved with another model config; resume with the config it was started with")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        scaler.load_state_dict(state["scaler"])
-        start = int(state["step"])
-        if dd.main:
-            log.info("resuming from %s at step %d", resume_path, start)
-    else:
-        if resume and dd.main:
-            log.info("--resume: no %s yet, starting from step 0", resume_path)
-        if t["init_from"]:
-            init = load_checkpoint(t["init_from"])
-            model.load_state_dict(warm_start_state(PSMNetConfig.from_dict(init.config), mcfg, init.state_dict,
-                                                   model.state_dict(), f"train.init_from {t['init_from']}"))
-            if dd.main:
-                log.info("initial weights from %s (%s)", t["init_from"], init.metadata.get("note", "no note"))
 
-    net = model
-    if dd.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None
+def _build_train_state(s: _Setup) -> _TrainState:
+    """Fresh model, Adam and AMP scaler; the seed makes the initial weights the same on every rank."""
+    torch.manual_seed(s.seed)
+    model = PSMNet(s.mcfg).to(s.device)
+    opt = torch.optim.Adam(model.parameters(), lr=float(s.t["lr"]), weight_decay=float(s.t["weight_decay"]))
+    scaler = torch.amp.GradScaler("cuda", enabled=s.use_amp)
+    return _TrainState(model=model, opt=opt, scaler=scaler, net=model)
+
+
+def _load_resume_state(s: _Setup, tr: _TrainState) -> None:
+    """``--resume``: model, optimiser, scaler and step from ``OUT/resume.pt`` (exact continuation)."""
+    state = torch.load(s.resume_path, map_location="cpu", weights_only=True)
+    if state.get("format") != RESUME_FORMAT:
+        raise ValueError(f"{s.resume_path}: not a training state file ({RESUME_FORMAT})")
+    # through from_dict, so a state saved before a config field existed compares with its default
+    if PSMNetConfig.from_dict(state["model_config"]).to_dict() != s.mcfg.to_dict():
+        raise ValueError(f"{s.resume_path}: saved with another model config; "
+                         "resume with the config it was started with")
+    tr.model.load_state_dict(state["model"])
+    tr.opt.load_state_dict(state["optimizer"])
+    tr.scaler.load_state_dict(state["scaler"])
+    tr.start = int(state["step"])
+    if s.dd.main:
+        log.info("resuming from %s at step %d", s.resume_path, tr.start)
+
+
+def _warm_start(s: _Setup, tr: _TrainState) -> None:
+    """``train.init_from``: the checkpoint's weights only; optimiser and data order start afresh."""
+    src = s.t["init_from"]
+    init = load_checkpoint(src)
+    tr.model.load_state_dict(warm_start_state(PSMNetConfig.from_dict(init.config), s.mcfg, init.state_dict,
+                                              tr.model.state_dict(), f"train.init_from {src}"))
+    if s.dd.main:
+        log.info("initial weights from %s (%s)", src, init.metadata.get("note", "no note"))
+
+
+def _initialise(s: _Setup, tr: _TrainState, resume: bool) -> None:
+    """The saved state when resuming and there is one, else ``init_from`` if set, else the fresh weights."""
+    if resume and s.resume_path.is_file():
+        _load_resume_state(s, tr)
+        return
+    if resume and s.dd.main:
+        log.info("--resume: no %s yet, starting from step 0", s.resume_path)
+    if s.t["init_from"]:
+        _warm_start(s, tr)
+
+
+def _wrap_distributed(s: _Setup, tr: _TrainState) -> None:
+    if s.dd.world > 1:
+        tr.net = torch.nn.parallel.DistributedDataParallel(
+            tr.model, device_ids=[s.device.index] if s.device.type == "cuda" else None
         )
 
-    micro = int(t["micro_batches"])
-    sampler = StepBatchSampler(len(train_ds), int(t["batch_size"]), start, steps, seed, dd.world, dd.rank, micro,
-                               shuffle=len(train_ds) < 10**8)
+
+def _build_loaders(s: _Setup, train_ds: PairDataset, val_ds: Optional[PairDataset],
+                   start: int) -> Tuple[DataLoader, Optional[DataLoader]]:
+    """The training loader draws the batches of steps ``start`` .. ``steps`` (order fixed by the step index)."""
+    t = s.t
+    sampler = StepBatchSampler(len(train_ds), int(t["batch_size"]), start, s.steps, s.seed, s.dd.world, s.dd.rank,
+                               s.micro, shuffle=len(train_ds) < 10**8)
     workers = int(t["workers"])
     loader = DataLoader(train_ds, batch_sampler=sampler, num_workers=workers, collate_fn=collate_pairs,
-                        persistent_workers=workers > 0, pin_memory=device.type == "cuda",
+                        persistent_workers=workers > 0, pin_memory=s.device.type == "cuda",
                         prefetch_factor=4 if workers > 0 else None)
     val_loader = None
     if val_ds is not None:
         val_loader = DataLoader(val_ds, batch_size=int(t["val_batch_size"]), shuffle=False, num_workers=0,
                                 collate_fn=collate_pairs)
+    return loader, val_loader
 
-    log_path, png_path = out_dir / "log.jsonl", out_dir / "curves.png"
-    if dd.main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "config.yaml").write_text(yaml.safe_dump(json.loads(json.dumps(cfg)), sort_keys=False))
-        if start and log_path.is_file():  # drop lines logged after the state we resume from
-            kept = [r for r in read_log(log_path) if int(r.get("step", 0)) <= start]
-            atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in kept))
-        elif not start and log_path.is_file():
-            log_path.unlink()
 
-    def checkpoint(step: int, final: bool) -> None:
-        if not dd.main:
-            return
-        meta = {
-            "step": step,
-            "steps_planned": steps,
-            "finished": step >= steps,
-            "data": describe_data(cfg),
-            "batch_size": int(t["batch_size"]),
-            "processes": dd.world,
-            "augment": aug.to_dict(),
-            "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "trainer": "psmnet_core.train",
-        }
-        ck = out_dir / "checkpoints" / f"step_{step:07d}.pt"
-        save_checkpoint(ck, mcfg.to_dict(), model.state_dict(), meta)
-        save_checkpoint(out_dir / "last.pt", mcfg.to_dict(), model.state_dict(), meta)
-        _atomic_torch_save(
-            {"format": RESUME_FORMAT, "step": step, "model_config": mcfg.to_dict(), "model": model.state_dict(),
-             "optimizer": opt.state_dict(), "scaler": scaler.state_dict()},
-            out_dir / "resume.pt",
-        )
-        keep = int(t["keep_checkpoints"])
-        if keep > 0:
-            for old in sorted((out_dir / "checkpoints").glob("step_*.pt"))[:-keep]:
-                old.unlink()
+def _prepare_out_dir(s: _Setup, start: int) -> None:
+    """Main process: write ``config.yaml``; keep the log up to ``start`` when resuming, else start it afresh."""
+    if not s.dd.main:
+        return
+    s.out_dir.mkdir(parents=True, exist_ok=True)
+    (s.out_dir / "config.yaml").write_text(yaml.safe_dump(json.loads(json.dumps(s.cfg)), sort_keys=False))
+    if start and s.log_path.is_file():  # drop lines logged after the state we resume from
+        kept = [r for r in read_log(s.log_path) if int(r.get("step", 0)) <= start]
+        atomic_write_text(s.log_path, "".join(json.dumps(r) + "\n" for r in kept))
+    elif not start and s.log_path.is_file():
+        s.log_path.unlink()
 
-    bar = None
-    if dd.main and t["progress"]:
-        from tqdm import tqdm
 
-        bar = tqdm(total=steps, initial=start, desc="train", dynamic_ncols=True, file=sys.stderr)
+def _write_checkpoint(s: _Setup, tr: _TrainState, step: int) -> None:
+    """Main process: the model checkpoint of ``step``, ``last.pt``, ``resume.pt``; drop the oldest checkpoints."""
+    if not s.dd.main:
+        return
+    t, out_dir = s.t, s.out_dir
+    meta = {
+        "step": step,
+        "steps_planned": s.steps,
+        "finished": step >= s.steps,
+        "data": describe_data(s.cfg),
+        "batch_size": int(t["batch_size"]),
+        "processes": s.dd.world,
+        "augment": s.aug.to_dict(),
+        "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "trainer": "psmnet_core.train",
+    }
+    ck = out_dir / "checkpoints" / f"step_{step:07d}.pt"
+    save_checkpoint(ck, s.mcfg.to_dict(), tr.model.state_dict(), meta)
+    save_checkpoint(out_dir / "last.pt", s.mcfg.to_dict(), tr.model.state_dict(), meta)
+    _atomic_torch_save(
+        {"format": RESUME_FORMAT, "step": step, "model_config": s.mcfg.to_dict(), "model": tr.model.state_dict(),
+         "optimizer": tr.opt.state_dict(), "scaler": tr.scaler.state_dict()},
+        s.resume_path,
+    )
+    keep = int(t["keep_checkpoints"])
+    if keep > 0:
+        for old in sorted((out_dir / "checkpoints").glob("step_*.pt"))[:-keep]:
+            old.unlink()
 
-    net.train()
+
+def _train_step(s: _Setup, tr: _TrainState, batches: Iterator[Dict[str, Any]],
+                step: int) -> Tuple[float, Dict[str, float]]:
+    """One optimiser step over ``micro`` accumulation chunks; returns (lr, loss parts averaged over the ranks)."""
+    t, device, mcfg, micro = s.t, s.device, s.mcfg, s.micro
+    torch.manual_seed(step_seed(s.seed, step, s.dd.rank))  # what a resumed run draws at this step too
+    lr = lr_at(step, t)
+    for g in tr.opt.param_groups:
+        g["lr"] = lr
+    tr.opt.zero_grad(set_to_none=True)
+    parts: Dict[str, float] = {}
+    for m in range(micro):
+        batch = batch_to_device(next(batches), device)
+        # DDP: reduce the gradients once, on the last chunk
+        sync_ctx = tr.net.no_sync() if (s.dd.world > 1 and m < micro - 1) else contextlib.nullcontext()
+        with sync_ctx:
+            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=s.use_amp):
+                lp = nudged_true_pose(batch, t) if t["layout_pose"] == "ground_truth" and not mcfg.single_view else None
+                out = forward(tr.net, batch, mcfg.single_view, lp)
+                losses = psmnet_loss({k: v.float() for k, v in out.items()}, loss_batch(batch, mcfg.single_view), mcfg)
+            tr.scaler.scale(losses["total"] / micro).backward()
+        for k, v in losses.items():
+            parts[k] = parts.get(k, 0.0) + float(v.detach()) / micro
+    if float(t["grad_clip"]) > 0:
+        tr.scaler.unscale_(tr.opt)
+        torch.nn.utils.clip_grad_norm_(tr.model.parameters(), float(t["grad_clip"]))
+    tr.scaler.step(tr.opt)
+    tr.scaler.update()
+    return lr, s.dd.mean(parts)
+
+
+def _due(done: int, every: int, steps: int) -> bool:
+    """Every ``every`` steps and at the last one."""
+    return done % every == 0 or done == steps
+
+
+def _append_log(path: Path, rec: Mapping[str, Any]) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+
+
+def _validate_and_log(s: _Setup, tr: _TrainState, val_loader: DataLoader, done: int, bar: Any) -> Dict[str, float]:
+    res = validate(tr.model, val_loader, s.mcfg, s.aug, s.seed + 1, s.device, s.t["layout_pose"])
+    _append_log(s.log_path, {"kind": "val", "step": done, **res})
+    if bar is not None:
+        bar.write(f"step {done}: " + ", ".join(f"{k} {v:.4g}" for k, v in res.items()))
+    return res
+
+
+def _plot(s: _Setup) -> None:
+    png_path = s.out_dir / "curves.png"
+    try:
+        plot_log(s.log_path, png_path)
+    except Exception as exc:  # noqa: BLE001 - a plot must never stop training
+        log.warning("could not draw %s: %s", png_path, exc)
+
+
+def _progress_bar(s: _Setup, start: int) -> Any:
+    if not (s.dd.main and s.t["progress"]):
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=s.steps, initial=start, desc="train", dynamic_ncols=True, file=sys.stderr)
+
+
+def _stop_requested(s: _Setup, stopper: "_StopOnSignal") -> bool:
+    """A signal on any rank stops all of them after the same step."""
+    if s.dd.world == 1:
+        return stopper.requested
+    return s.dd.mean({"stop": float(stopper.requested)})["stop"] > 0
+
+
+def _loop(s: _Setup, tr: _TrainState, loader: DataLoader, val_loader: Optional[DataLoader]) -> Dict[str, Any]:
+    """Steps ``start`` .. ``steps``: train, log, validate, plot, checkpoint; a signal saves the state and stops."""
+    t, dd, start, steps = s.t, s.dd, tr.start, s.steps
+    bar = _progress_bar(s, start)
+    tr.net.train()
     history: List[Dict[str, float]] = []
-    acc: Dict[str, List[float]] = {}
-    it = iter(loader)
+    acc: Dict[str, List[float]] = {}  # loss parts since the last logged step
+    batches = iter(loader)
     stopper = _StopOnSignal()
     done = start
     t0 = time.time()
-    step = start
     last_val: Dict[str, float] = {}
     for step in range(start, steps):
-        torch.manual_seed(step_seed(seed, step, dd.rank))
-        lr = lr_at(step, t)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        opt.zero_grad(set_to_none=True)
-        parts: Dict[str, float] = {}
-        for m in range(micro):
-            batch = batch_to_device(next(it), device)
-            sync_ctx = net.no_sync() if (dd.world > 1 and m < micro - 1) else contextlib.nullcontext()
-            with sync_ctx:
-                with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
-                    lp = nudged_true_pose(batch, t) if t["layout_pose"] == "ground_truth" and not mcfg.single_view else None
-                    out = forward(net, batch, mcfg.single_view, lp)
-                    losses = psmnet_loss({k: v.float() for k, v in out.items()}, loss_batch(batch, mcfg.single_view), mcfg)
-                scaler.scale(losses["total"] / micro).backward()
-            for k, v in losses.items():
-                parts[k] = parts.get(k, 0.0) + float(v.detach()) / micro
-        if float(t["grad_clip"]) > 0:
-            scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), float(t["grad_clip"]))
-        scaler.step(opt)
-        scaler.update()
-        parts = dd.mean(parts)
+        lr, parts = _train_step(s, tr, batches, step)
         history.append(parts)
         for k, v in parts.items():
             acc.setdefault(k, []).append(v)
@@ -499,26 +620,18 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
         if bar is not None:
             bar.update(1)
             bar.set_postfix({k: f"{parts[k]:.3f}" for k in ("total", "layout", "pose") if k in parts})
-        if dd.main and (done % int(t["log_every"]) == 0 or done == steps):
-            rec = {"kind": "train", "step": done, "lr": lr, "time_s": round(time.time() - t0, 2),
-                   **{k: float(np.mean(v)) for k, v in acc.items()}}
+        log_due = dd.main and _due(done, int(t["log_every"]), steps)
+        if log_due:
+            _append_log(s.log_path, {"kind": "train", "step": done, "lr": lr, "time_s": round(time.time() - t0, 2),
+                                     **{k: float(np.mean(v)) for k, v in acc.items()}})
             acc = {}
-            with open(log_path, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-        if val_loader is not None and (done % int(t["val_every"]) == 0 or done == steps):
-            last_val = validate(model, val_loader, mcfg, aug, seed + 1, device, t["layout_pose"])
-            with open(log_path, "a") as f:
-                f.write(json.dumps({"kind": "val", "step": done, **last_val}) + "\n")
-            if bar is not None:
-                bar.write(f"step {done}: " + ", ".join(f"{k} {v:.4g}" for k, v in last_val.items()))
-        if dd.main and (done % int(t["log_every"]) == 0 or done == steps):
-            try:
-                plot_log(log_path, png_path)
-            except Exception as exc:  # noqa: BLE001 - a plot must never stop training
-                log.warning("could not draw %s: %s", png_path, exc)
-        stop = stopper.requested if dd.world == 1 else dd.mean({"stop": float(stopper.requested)})["stop"] > 0
-        if done % int(t["checkpoint_every"]) == 0 or done == steps or stop:
-            checkpoint(done, done == steps)
+        if val_loader is not None and _due(done, int(t["val_every"]), steps):
+            last_val = _validate_and_log(s, tr, val_loader, done, bar)
+        if log_due:
+            _plot(s)
+        stop = _stop_requested(s, stopper)
+        if _due(done, int(t["checkpoint_every"]), steps) or stop:
+            _write_checkpoint(s, tr, done)
         dd.barrier()
         if stop:
             if dd.main:
@@ -528,7 +641,18 @@ def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
     if bar is not None:
         bar.close()
     return {"steps": steps, "start": start, "done": done if steps > start else start, "history": history,
-            "val": last_val, "out_dir": str(out_dir)}
+            "val": last_val, "out_dir": str(s.out_dir)}
+
+
+def _run(cfg: Mapping[str, Any], resume: bool, dd: Dist) -> Dict[str, Any]:
+    s = _setup(cfg, dd)
+    train_ds, val_ds = _build_datasets(s)
+    tr = _build_train_state(s)
+    _initialise(s, tr, resume)
+    _wrap_distributed(s, tr)
+    loader, val_loader = _build_loaders(s, train_ds, val_ds, tr.start)
+    _prepare_out_dir(s, tr.start)
+    return _loop(s, tr, loader, val_loader)
 
 
 class _StopOnSignal:
