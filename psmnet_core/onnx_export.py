@@ -162,8 +162,8 @@ def export_onnx(checkpoint: Union[str, os.PathLike, None], out_dir: Union[str, o
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}."))
     graphs = staging / "float32" if quantize else staging  # int8 graphs are made from float32 ones
-    graphs.mkdir(exist_ok=True)
     try:
+        graphs.mkdir(exist_ok=True)
         a, b, g = _example_inputs(cfg)
         with torch.no_grad():
             if cfg.single_view:
