@@ -8,6 +8,8 @@ synth-gt:    ground-truth floor masks (made from the scene geometry, no renderin
 synth-model: the model's sigmoid(equi_logits_*) on rendered pairs; SP2's pose is the start.
 zind:        the shared real ZInD tour: masks from layout_visible (an upper bound) and, with a
              checkpoint, the model's predictions. Evaluation only.
+--probs-cache FILE.npz (synth-model) keeps the model's outputs, so that registration variants
+(--set, or a changed pose_align) are compared on the same inputs without running the model again.
 Seeds start at --seed-offset (default 900000, away from training seeds). Pose noise: uniform rotation
 up to 40 deg, translation up to 1 m (psmnet_core.synth.export.pose_guess).
 """
@@ -145,6 +147,11 @@ def run_synth_model(args, cfg: AlignConfig) -> None:
     if cache is not None and int(cache["seed_offset"]) != args.seed_offset:
         raise SystemExit(f"--probs-cache {args.probs_cache} was made with --seed-offset {int(cache['seed_offset'])}, "
                          f"not {args.seed_offset}")
+    if cache is not None and str(cache["checkpoint"]) != str(args.checkpoint):
+        raise SystemExit(f"--probs-cache {args.probs_cache} holds the outputs of {cache['checkpoint']}, "
+                         f"not of {args.checkpoint}")
+    if cache is not None and len(cache["sp2"]) < args.pairs:
+        raise SystemExit(f"--probs-cache {args.probs_cache} holds {len(cache['sp2'])} pairs, asked for {args.pairs}")
     model = _load_model(args.checkpoint) if cache is None else None
     width = 2 * model.cfg.equi_height if model is not None else int(cache["width"])
     saved: Dict[str, list] = {k: [] for k in ("pa", "pb", "sp2")}
@@ -159,8 +166,6 @@ def run_synth_model(args, cfg: AlignConfig) -> None:
         true_u = np.array([pair.pose[0] / h, pair.pose[1] / h, pair.pose[2]])
         init_u = np.array([guess[0] / h, guess[1] / h, guess[2]])
         if cache is not None:
-            if k >= len(cache["sp2"]):
-                raise SystemExit(f"--probs-cache {args.probs_cache} holds {len(cache['sp2'])} pairs, asked for {args.pairs}")
             pa, pb, sp2 = cache["pa"][k].astype(np.float32), cache["pb"][k].astype(np.float32), cache["sp2"][k]
         else:
             pa, pb, sp2 = _run_model(model, pair.anchor_rgb, pair.secondary_rgb, init_u)
