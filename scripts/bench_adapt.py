@@ -103,6 +103,8 @@ def zind(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
     synth_held = ["--max-pairs", str(args.pairs)]
     res["synthetic_before"] = evaluate("synthetic_before", args.test_set, out, None, synth_held, commands)
     for half, other in (("select", "report"), ("report", "select")):
+        if half not in args.halves.split(","):
+            continue
         before = evaluate(f"zind_{other}_before", args.tour, out, None, ["--zind-half", other], commands)
         try:
             ad = adapt(f"zind_adapted_on_{half}", args.tour, out, args, ["--zind-half", half, "--same-room"], commands)
@@ -153,6 +155,7 @@ def main() -> int:
     ap.add_argument("--synthetic", default=str(REPO / "runs" / "cache_128_v6"),
                     help="labelled synthetic pairs mixed in (a training pair cache, or 'render')")
     ap.add_argument("--adapt-args", default="", help="more psmnet-adapt options, e.g. \"--gate-yaw-deg 3\"")
+    ap.add_argument("--halves", default="select,report", help="zind: the halves to adapt on")
     ap.add_argument("--tour", default=str(REPO.parent / "shared" / "data" / "zind_sample_000"))
     args = ap.parse_args()
     out = args.out / args.mode

@@ -49,9 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cross-view: leave out cells where the two maps' confidence product is below this (default 0)")
     g.add_argument("--gate-translation", type=float_in(0), default=D.gate_translation,
                    help="cross-view: the layout learns only from pairs whose two refined poses compose to within this "
-                        "many camera heights of the identity (default 0: unchecked)")
+                        f"many camera heights of the identity (default {D.gate_translation:g}; 0: unchecked)")
     g.add_argument("--gate-yaw-deg", type=float_in(0, 180), default=D.gate_yaw_deg,
-                   help="... and within this many degrees (default 0: unchecked)")
+                   help=f"... and within this many degrees (default {D.gate_yaw_deg:g}; 0: unchecked)")
     g.add_argument("--photometric-max-distance", type=float_in(0, lo_open=True), default=D.photometric_max_distance,
                    help=f"photometric: compare floor within this many camera heights of the anchor (default "
                         f"{D.photometric_max_distance:g})")

@@ -59,8 +59,8 @@ class AdaptOptions:
     min_confidence: float = 0.0  # cross-view: cells where the two maps' confidence product is lower are left out
     # cross-view: the layout learns only from pairs whose refined poses compose to the identity within these
     # (camera heights, degrees; 0: unchecked)
-    gate_translation: float = 0.0
-    gate_yaw_deg: float = 0.0
+    gate_translation: float = 0.15
+    gate_yaw_deg: float = 3.0
     photometric_max_distance: float = 3.0  # camera heights from the anchor
     # collapse check: stop when the probe pairs' mean floor area leaves [start / (1 + f), start * (1 + f)]
     max_area_change: float = 0.5
