@@ -158,3 +158,26 @@ def test_estimator_uses_alignment_when_reliable(tiny_ckpt):
     # the alignment's covariance (metres), not the network's diagonal one
     assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
     assert not np.allclose(res.covariance, np.diag(np.diag(res.covariance)))
+
+
+def test_the_windowed_nearest_grid_matches_the_whole_square_within_reach():
+    """The nearest-point grid spans only the points' box plus ``reach``: inside that reach it names
+    the same nearest point as a grid over the whole square, beyond it no point (-1)."""
+    from psmnet_core.pose_align import _NearestGrid
+
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform(-3.0, 2.0, (150, 2)), [[0.5, 0.5], [0.5, 0.5]]])  # one cell twice
+    full = _NearestGrid(pts, 0.04, 9.0)
+    small = _NearestGrid(pts, 0.04, 9.0, reach=1.0)
+    assert small.index.size < 0.3 * full.index.size
+    q = rng.uniform(-9.5, 9.5, (20000, 2))
+    a, b = full.query(q), small.query(q)
+    near = np.hypot(*(q[:, None, :] - pts[None]).transpose(2, 0, 1)).min(1)
+    assert (a[near <= 1.0] == b[near <= 1.0]).all() and (a[near <= 1.0] >= 0).all()
+    far = np.array([[8.5, 8.5], [-8.0, 0.0], [0.0, 6.0]])  # well beyond the box [-3, 2]^2 plus reach
+    assert (small.query(far) == -1).all() and (full.query(far) >= 0).all()
+    assert (b[(b >= 0)] == a[(b >= 0)]).all()  # where the window answers, it answers as the whole square
+    outside = np.abs(q).max(1) > 9.0
+    assert (a[outside] == -1).all() and (b[outside] == -1).all()
+    # the last point of a shared cell is the one named, as before
+    assert full.query(np.array([[0.5, 0.5]]))[0] == small.query(np.array([[0.5, 0.5]]))[0] == len(pts) - 1
