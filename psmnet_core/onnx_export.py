@@ -222,7 +222,7 @@ class _CalibrationFeeds:
         return next(self._it, None)
 
 
-def calibration_feeds(cfg: Any, pairs: int, pose_session: Any = None) -> List[Dict[str, np.ndarray]]:
+def calibration_feeds(cfg: Any, pairs: int) -> List[Dict[str, np.ndarray]]:
     """Inputs of the first graph (pose, or single view) for ``pairs`` synthetic pairs of seeds
     CALIBRATION_SEED.. at the model's input size, each with the paper's noisy pose guess."""
     from .inference import prepare_panorama
