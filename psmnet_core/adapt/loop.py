@@ -15,9 +15,8 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional
+from typing import Any, Callable, Dict, List, Optional
 
-import numpy as np
 import torch
 
 from ..atomic_io import atomic_write_text
@@ -355,11 +354,5 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
     return result
 
 
-def model_of(cfg: PSMNetConfig, state: Mapping[str, torch.Tensor]) -> PSMNet:
-    m = PSMNet(cfg)
-    m.load_state_dict(state)
-    return m.eval()
-
-
 __all__ = ["AdaptOptions", "AdaptPaths", "AdaptResult", "AreaDriftError", "adapt", "both_ways", "probe_area",
-           "probe_indices", "model_of"]
+           "probe_indices"]
