@@ -57,9 +57,20 @@ def figures(results: Path) -> Dict[str, float]:
     }
 
 
+def _current(results: Path) -> bool:
+    """An earlier evaluation is reused only when it ran the estimator as it runs now (an evaluation from
+    before the yaw from wall lines was the default would compare a different refinement)."""
+    if not results.is_file():
+        return False
+    from psmnet_core.estimator_options import EstimatorOptions
+
+    meta = json.loads(results.read_text()).get("meta", {})
+    return meta.get("yaw_from_lines") == EstimatorOptions().yaw_from_lines
+
+
 def evaluate(name: str, data: str, out: Path, checkpoint: str | None, extra: List[str], commands: List[str]) -> Dict[str, float]:
     dst = out / f"eval_{name}"
-    if not (dst / "results.json").is_file():
+    if not _current(dst / "results.json"):
         cmd = [str(BIN / "psmnet-eval"), "--data", data, "--out", str(dst), "--sweep-levels", "0", "--no-delta",
                "--threads", "1"] + (["--checkpoint", checkpoint] if checkpoint else []) + extra
         commands.append(" ".join(cmd))
