@@ -264,6 +264,7 @@ class PreparedPair:
     camera_height: float
     preprocess_ms: float
     line_candidates: Optional[np.ndarray] = None  # yaw_from_lines: from the input images, before resizing
+    line_ms: float = 0.0  # the time those took
 
 
 class PSMNetEstimator:
@@ -386,10 +387,12 @@ class PSMNetEstimator:
         a = prepare_panorama(anchor_rgb, self.cfg.equi_height, "anchor image")
         b = prepare_panorama(secondary_rgb, self.cfg.equi_height, "secondary image")
         units = np.array([pose[0] / h, pose[1] / h, pose[2]])
+        t1 = time.perf_counter()
         # the wall lines from the images as given: the network's 128-row input loses the thin lines that
         # fix the yaw (on the real tour up to 5 deg of error from 128 rows, under 2 deg from 256)
         lines = line_yaw_from_images(anchor_rgb, secondary_rgb) if self.yaw_from_lines else None
-        return PreparedPair(a, b, units, h, (time.perf_counter() - t0) * 1e3, lines)
+        t2 = time.perf_counter()
+        return PreparedPair(a, b, units, h, (t1 - t0) * 1e3, lines, (t2 - t1) * 1e3)
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
@@ -444,7 +447,7 @@ class PSMNetEstimator:
             if self.yaw_from_lines and self.pose_refinement != "none":
                 refinement = dict(refinement or {"method": "sp2"})
                 refinement["line_yaw"] = bool(out["line_yaw"][k])
-                timing["line_yaw"] = line_ms
+                timing["line_yaw"] = p.line_ms + line_ms
                 if out["line_yaw"][k] and not (align and align[k][0].reliable):
                     cov = cov.copy()  # the yaw came from the lines, not from the network's yaw head
                     cov[2, :] = cov[:, 2] = 0.0

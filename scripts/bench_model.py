@@ -117,7 +117,7 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
         return cv2.cvtColor(cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
     rss_after_import = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    times = {"decode_ms": [], "preprocess_ms": [], "model_ms": [], "postprocess_ms": [], "total_ms": []}
+    times = {"decode_ms": [], "preprocess_ms": [], "line_yaw_ms": [], "model_ms": [], "postprocess_ms": [], "total_ms": []}
     for i in range(runs + 3):  # 3 warm-up runs
         t0 = time.perf_counter()
         ra, rb = decode(jpg_a), decode(jpg_b)
@@ -127,6 +127,7 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
             times["decode_ms"].append(dec)
             for k in ("preprocess_ms", "model_ms", "postprocess_ms"):
                 times[k].append(res.timing_ms[k])
+            times["line_yaw_ms"].append(res.timing_ms.get("line_yaw", 0.0))  # the yaw from wall lines
             times["total_ms"].append(dec + res.timing_ms["total_ms"])
     out = {
         "setting": setting, "device": str(est.device), "threads": threads, "runs": runs,
@@ -191,7 +192,8 @@ def main(argv=None) -> int:
             results.append(r)
             print(
                 f"{setting:8s} {r['device']:6s} in {r['equi_input']:>9s} td {r['topdown']:4d}  params {r['params'] / 1e6:6.2f}M  "
-                f"decode {r['decode_ms']:7.1f}  resize {r['preprocess_ms']:6.1f}  model {r['model_ms']:8.1f}  "
+                f"decode {r['decode_ms']:7.1f}  resize {r['preprocess_ms']:6.1f}  lines {r.get('line_yaw_ms', 0.0):5.1f}  "
+                f"model {r['model_ms']:8.1f}  "
                 f"post {r['postprocess_ms']:6.1f} (gt mask {r.get('postprocess_gt_mask_ms', float('nan')):5.1f})  "
                 f"total {r['total_ms']:8.1f} ms (min {r['total_ms_min']:.1f})  peak RSS {r['peak_rss_mb']:.0f} MB"
                 + (f"  CUDA peak {r['cuda_peak_mb']:.0f} MB" if "cuda_peak_mb" in r else "")
