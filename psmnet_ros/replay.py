@@ -330,6 +330,60 @@ def _decode(reader: Any, conn: Any, raw: bytes, n: int, skipped: Dict[str, int])
         return msg, None
 
 
+@dataclass
+class PairFromBag:
+    """One synchronised triple of a bag as plain arrays: RGB uint8 panoramas, B's guessed pose in A (metres,
+    radians, CONVENTIONS 3) and the camera height the replay would use."""
+
+    pair_id: str
+    stamp_ns: int
+    anchor_rgb: np.ndarray
+    secondary_rgb: np.ndarray
+    guess: np.ndarray
+    camera_height: float
+
+
+def iter_bag_pairs(input_bag: Path, options: ReplayOptions = ReplayOptions(),
+                   skipped: Optional[Dict[str, int]] = None) -> Iterator[PairFromBag]:
+    """The bag's pairs as the replay pairs them (same topics, synchroniser and checks), without estimating.
+
+    A message or triple that fails its checks is skipped with a line on stderr and counted in ``skipped``
+    (kind -> count) when given; a reader error ends the pairs (the ones before it are yielded)."""
+    input_bag = Path(input_bag)
+    if not input_bag.exists():
+        raise ReplayError(f"input bag {input_bag} does not exist")
+    _, camera_height, _, _ = _replay_settings(input_bag, options)
+    counts = skipped if skipped is not None else {}
+    matched: List[tuple] = []
+    sync = ApproximateTimeSynchronizer(3, lambda *m: matched.append(m), queue_size=options.queue_size,
+                                       slop=options.slop)
+    index = 0
+    with _open_reader(input_bag, _typestore()) as reader:
+        chosen = _choose_topics(input_bag, reader, options)
+        index_of = {chosen["anchor"]: 0, chosen["secondary"]: 1, chosen["pose"]: 2}
+        messages = _Messages(reader)
+        for conn, timestamp, raw in messages:
+            role = index_of.get(conn.topic)
+            decoded = None if role is None else _decode(reader, conn, raw, messages.count, counts)
+            if decoded is None or decoded[1] is None:
+                continue
+            sync.note_time(timestamp)
+            sync.add(role, decoded[1], decoded[0])
+            while matched:
+                triple = matched.pop(0)
+                stamp = stamp_to_ns(triple[0].header.stamp)
+                pair_id = f"pair_{index:04d}_{stamp}"
+                index += 1
+                try:
+                    pair: PairInput = prepare_pair(*triple, max_tilt_deg=options.max_tilt_deg)
+                except BadInput as exc:
+                    counts[exc.kind] = counts.get(exc.kind, 0) + 1
+                    tqdm.write(f"pair {pair_id} skipped: {exc}", file=sys.stderr)
+                    continue
+                yield PairFromBag(pair_id, stamp, pair.anchor_rgb, pair.secondary_rgb, np.asarray(pair.guess, float),
+                              camera_height)
+
+
 def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: ReplayOptions = ReplayOptions()
                ) -> ReplayResult:
     """Replay ``input_bag`` through ``estimator`` (anything with the PSMNetEstimator ``estimate`` method)."""

@@ -243,7 +243,7 @@ def test_cli_pairs_jsonl_writes_a_checkpoint_the_estimator_loads(tmp_path, tiny_
     assert all(torch.equal(before[k], after[k]) for k in before)
 
 
-def test_tour_input_and_bag_refusal(tmp_path):
+def test_tour_input_and_a_broken_bag(tmp_path):
     lines = []
     for (na, nb), rec in _write_images(tmp_path, 1):
         h = rec.camera_height
@@ -260,7 +260,30 @@ def test_tour_input_and_bag_refusal(tmp_path):
     bag = tmp_path / "bag"
     bag.mkdir()
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
-    with pytest.raises(AdaptInputError, match="not supported yet; convert it with psmnet-replay"):
+    with pytest.raises(AdaptInputError, match="cannot read bag"):
         read_input(bag, H)
     with pytest.raises(AdaptInputError, match="does not exist"):
         read_input(tmp_path / "nothing.jsonl", H)
+
+
+def test_bag_input_gives_the_replays_pairs():
+    pytest.importorskip("rosbags")
+    from pathlib import Path
+
+    from psmnet_ros.replay import ReplayOptions, iter_bag_pairs
+
+    bag = Path(__file__).resolve().parents[1] / "msg_examples" / "example_bag"
+    if not bag.is_dir():
+        pytest.skip("msg_examples/example_bag not built (python msg_examples/make_example_bag.py)")
+    truth = json.loads((bag / "ground_truth.json").read_text())
+    data = read_input(bag, H)
+    assert data.kind == "bag" and len(data) == len(truth["pairs"]) == 5
+    replayed = list(iter_bag_pairs(bag, ReplayOptions(progress=False)))
+    h = truth["camera_height"]
+    for p, r, t in zip(data.pairs, replayed, truth["pairs"]):
+        assert p.id == r.pair_id and p.camera_height == h
+        assert p.anchor.shape == (3, H, 2 * H) and p.anchor.dtype == torch.uint8
+        assert np.allclose(p.pose_guess, [r.guess[0] / h, r.guess[1] / h, r.guess[2]])
+        assert r.stamp_ns == int(t["stamp_ns"])
+        g = t["pose_guess"]  # the guess the bag's PoseStamped carries, as the bag's writer recorded it
+        assert np.allclose(r.guess, [g["x"], g["y"], g["yaw"]], atol=1e-6)

@@ -2,8 +2,8 @@
 
     psmnet-adapt INPUT --out CHECKPOINT [--checkpoint START] [--steps N] [--resume] ...
 
-INPUT is a pairs JSONL (CONVENTIONS 7, as psmnet-infer reads), a tour JSONL (CONVENTIONS 8) or a ZInD tour
-folder. The output is a checkpoint in psmnet_core.checkpoint's format, loaded like any other by
+INPUT is a pairs JSONL (CONVENTIONS 7, as psmnet-infer reads), a tour JSONL (CONVENTIONS 8), a ZInD tour
+folder or a rosbag2 with psmnet-replay's topics. The output is a checkpoint in psmnet_core.checkpoint's format, loaded like any other by
 PSMNetEstimator, the node and psmnet-infer. Beside it: CHECKPOINT's stem + ``.state.pt`` (resume state),
 ``.log.jsonl`` (the losses of each step) and ``.before_after.png``. docs/adapt.md describes the losses.
 """
@@ -28,7 +28,7 @@ D = AdaptOptions()
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="psmnet-adapt", description=__doc__.split("\n\n")[0])
-    ap.add_argument("input", type=Path, help="pairs JSONL, tour JSONL or ZInD tour folder")
+    ap.add_argument("input", type=Path, help="pairs JSONL, tour JSONL, ZInD tour folder or rosbag2 (psmnet-replay's topics)")
     ap.add_argument("--out", type=Path, required=True, help="the adapted checkpoint (.pt); must not exist unless --resume")
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="the checkpoint to start from (default: the shipped psmnet_core/weights/psmnet_default.pt)")

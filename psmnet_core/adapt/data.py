@@ -4,8 +4,8 @@ or a ZInD tour folder), through the project's own readers.
 - pairs JSONL: the lines ``psmnet-infer`` reads, parsed by ``infer_cli.parse_line``;
 - tour: ``floorplan.tour.read_tour``, pairs chosen by ``floorplan.pairs.select_pairs``, each pair's guess
   the relative pose of the two panoramas' guesses (``tour.relative_guess``);
-- a rosbag2 folder or file is refused: the replay module has no function that yields its pairs; convert it
-  with ``psmnet-replay`` first (see docs/adapt.md).
+- a rosbag2 folder or file (the topics ``psmnet-replay`` reads): its pairs as ``psmnet_ros.replay.iter_bag_pairs``
+  synchronises and checks them (needs ``rosbags``, imported only for a bag).
 
 Images are decoded once (``image_decode``), resized to the model's input (``inference.prepare_panorama``)
 and kept as uint8. A bad line or image costs only itself: it is skipped with a message naming it.
@@ -26,9 +26,8 @@ from ..image_decode import DEFAULT_MAX_PIXELS, ImageDecodeError, read_image_file
 from ..inference import MAX_POSE_TRANSLATION_M, prepare_panorama, validate_pose
 from ..infer_cli import LineError, parse_line
 
-BAG_MESSAGE = ("{path}: rosbag2 input is not supported yet; convert it with psmnet-replay IN_BAG --out OUT_BAG "
-               "--jsonl OUT.jsonl --pictures DIR, or write the pairs as a pairs JSONL (docs/conventions.md, "
-               "section 7) and adapt on that")
+BAG_MESSAGE = ("{path}: reading a rosbag2 needs the ROS side of the package (psmnet_ros and rosbags: "
+               "pip install rosbags); or write the pairs as a pairs JSONL (docs/conventions.md, section 7)")
 
 
 class AdaptInputError(ValueError):
@@ -53,7 +52,7 @@ class UnlabeledPair:
 class UnlabeledSet:
     pairs: List[UnlabeledPair]
     source: str
-    kind: str  # "pairs" or "tour"
+    kind: str  # "pairs", "tour" or "bag"
     skipped: List[str] = field(default_factory=list)
 
     def __len__(self) -> int:
@@ -98,6 +97,35 @@ def read_pairs_jsonl(path: Path, height: int, max_pixels: int = DEFAULT_MAX_PIXE
             out.skipped.append(f"{where} skipped: {exc}")
             continue
         out.pairs.append(UnlabeledPair(str(pid), a, b, np.array([pose[0] / h, pose[1] / h, pose[2]]), h))
+    return out
+
+
+def read_bag_pairs(path: Path, height: int, max_pixels: int = DEFAULT_MAX_PIXELS,
+                   max_translation_m: float = MAX_POSE_TRANSLATION_M) -> UnlabeledSet:
+    """The pairs of a rosbag2 with the topics psmnet-replay reads (its default topics, its camera-height rule:
+    the bag's ground-truth sidecar, else 1.6 m)."""
+    try:
+        from psmnet_ros.replay import ReplayError, ReplayOptions, iter_bag_pairs
+    except ImportError as exc:
+        raise AdaptInputError(BAG_MESSAGE.format(path=path) + f" ({exc})") from None
+    out = UnlabeledSet([], str(path), "bag")
+    counts: Dict[str, int] = {}
+    try:
+        for bp in iter_bag_pairs(path, ReplayOptions(progress=False), counts):
+            try:
+                pose, h = validate_pose(bp.guess, bp.camera_height, max_translation_m)
+                big = max(bp.anchor_rgb.shape[0] * bp.anchor_rgb.shape[1], bp.secondary_rgb.shape[0] * bp.secondary_rgb.shape[1])
+                if big > max_pixels:
+                    raise ValueError(f"image of {big} pixels exceeds the limit of {max_pixels}")
+                a = prepare_panorama(bp.anchor_rgb, height, "anchor image").mul(255.0).round_().to(torch.uint8)
+                b = prepare_panorama(bp.secondary_rgb, height, "secondary image").mul(255.0).round_().to(torch.uint8)
+            except ValueError as exc:
+                out.skipped.append(f"{path.name} {bp.pair_id} skipped: {exc}")
+                continue
+            out.pairs.append(UnlabeledPair(bp.pair_id, a, b, np.array([pose[0] / h, pose[1] / h, pose[2]]), h))
+    except ReplayError as exc:
+        raise AdaptInputError(str(exc)) from None
+    out.skipped.extend(f"{path.name}: {n} message(s) or triple(s) skipped ({kind})" for kind, n in counts.items())
     return out
 
 
@@ -173,13 +201,18 @@ def _jsonl_kind(path: Path) -> str:
 
 def read_input(path: Path | str, height: int, pairing: PairingConfig = PairingConfig(), seed: int = 0,
                zind_half: Optional[str] = None, max_pixels: int = DEFAULT_MAX_PIXELS) -> UnlabeledSet:
-    """Whatever INPUT is: a pairs JSONL, a tour JSONL or a ZInD tour folder (AdaptInputError for a bag, a
-    missing path, or a file that holds no usable pair)."""
+    """Whatever INPUT is: a pairs JSONL, a tour JSONL, a ZInD tour folder or a rosbag2 (AdaptInputError for a
+    missing path, or an input that holds no usable pair)."""
     path = Path(path)
     if not path.exists():
         raise AdaptInputError(f"input {path} does not exist")
     if is_bag(path):
-        raise AdaptInputError(BAG_MESSAGE.format(path=path))
+        if zind_half is not None:
+            raise AdaptInputError(f"{path}: --zind-half needs a ZInD tour folder, not a bag")
+        data = read_bag_pairs(path, height, max_pixels)
+        if not data.pairs:
+            raise AdaptInputError(f"{path}: no usable pair ({'; '.join(data.skipped[:3]) or 'no synchronised triple'})")
+        return data
     if path.is_dir():
         if not (path / "zind_data.json").is_file():
             raise AdaptInputError(f"{path} is a folder without zind_data.json (nor a rosbag2 metadata.yaml): give a "
@@ -205,4 +238,4 @@ def read_input(path: Path | str, height: int, pairing: PairingConfig = PairingCo
 
 
 __all__: Tuple[str, ...] = ("AdaptInputError", "UnlabeledPair", "UnlabeledSet", "read_input", "read_pairs_jsonl",
-                            "read_tour_pairs", "is_bag", "BAG_MESSAGE")
+                            "read_tour_pairs", "read_bag_pairs", "is_bag", "BAG_MESSAGE")
