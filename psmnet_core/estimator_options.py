@@ -79,7 +79,7 @@ SPECS: Dict[str, OptionSpec] = {
     "pose_refinement": OptionSpec("sp2: the network's pose; sp2+align: then register the predicted floor boundaries "
                                   "(docs/pose_align.md); none: the pose guess is exact", choices=POSE_REFINEMENTS),
     "yaw_from_lines": OptionSpec("fix the yaw's remainder modulo 90 deg from both images' wall lines and keep the "
-                                 "multiple of 90 deg nearest the guess (psmnet_core.manhattan; docs/pose_align.md)"),
+                                 "multiple of 90 deg nearest the guess (psmnet_core.pose.manhattan; docs/pose_align.md)"),
     "two_way": OptionSpec("a second network pass with B as the anchor; the layout comes from a top-down view twice "
                           "as wide, so big rooms are not cut at its edge (twice the network time)"),
     "mask_threshold": OptionSpec("probability above which a top-down pixel is floor", range=(0.0, 1.0), lo_open=True,

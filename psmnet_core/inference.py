@@ -29,13 +29,13 @@ from .estimator_options import (BACKENDS, DEFAULT_POSE_REFINEMENT, MAX_POSE_TRAN
                                 POLYGON_METHODS, POSE_REFINEMENTS, EstimatorOptions)
 from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
-from .pose_align import AlignConfig, BoundaryPoseRefiner
-from .two_way import canvas_grid, two_way_probs
+from .pose.pose_align import AlignConfig, BoundaryPoseRefiner
+from .layout.two_way import canvas_grid, two_way_probs
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
 # pose refinements: "none": the pose is known exactly and the layout uses it as given (the paper's
 # ground-truth-pose setting); "sp2": the network's pose; "sp2+align": then register the two predicted floor
-# boundaries (psmnet_core.pose_align), starting from the network's pose, keeping it when the registration is
+# boundaries (psmnet_core.pose.pose_align), starting from the network's pose, keeping it when the registration is
 # unreliable. The option names, defaults and ranges live in estimator_options.
 
 # with the yaw set from the wall lines (median error under 1 deg on the real tour), the registration keeps
@@ -66,9 +66,9 @@ def exported_onnx_dir(ckpt: Checkpoint) -> Path:
 
 
 def line_yaw_candidates(anchor: torch.Tensor, secondary: torch.Tensor) -> List[Optional[np.ndarray]]:
-    """Per pair, the four yaws of B in A that line up the wall lines of both images (psmnet_core.manhattan),
+    """Per pair, the four yaws of B in A that line up the wall lines of both images (psmnet_core.pose.manhattan),
     or None where either image has no clear wall direction. Images are (N, 3, H, W) in [0, 1]."""
-    from .manhattan import manhattan_yaw, relative_yaw_candidates
+    from .pose.manhattan import manhattan_yaw, relative_yaw_candidates
 
     def rgb(t: torch.Tensor) -> np.ndarray:
         return (t.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
@@ -80,7 +80,7 @@ def line_yaw_from_images(anchor_rgb: np.ndarray, secondary_rgb: np.ndarray,
                          max_height: int = LINE_YAW_MAX_HEIGHT) -> Optional[np.ndarray]:
     """The line-yaw candidates of one pair from RGB uint8 panoramas of any size (larger ones are first
     reduced to ``max_height`` rows, the line detector's working size)."""
-    from .manhattan import manhattan_yaw, relative_yaw_candidates
+    from .pose.manhattan import manhattan_yaw, relative_yaw_candidates
 
     def fit(img: np.ndarray) -> np.ndarray:
         if img.shape[0] <= max_height:
@@ -94,7 +94,7 @@ def _snap_to_lines(pose: torch.Tensor, guess: torch.Tensor, candidates: Sequence
     """``pose`` with its yaw replaced by the line candidate nearest the guess's yaw (the paper's guesses are
     within 40 deg, so the nearest multiple of 90 deg is the right one; SP2's yaw measured worse as the
     reference on real pairs, docs/pose_align.md)."""
-    from .manhattan import snap_yaw
+    from .pose.manhattan import snap_yaw
 
     out = pose.detach().clone()
     g = guess.detach().double().cpu().numpy()
@@ -127,8 +127,8 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
 
     ``pose_refinement``: "none" (the layout through the guess, taken as exact), "sp2" (through SP2's pose)
     or "sp2+align" (SP2's pose registered by the floor boundaries of both views where that is reliable,
-    psmnet_core.pose_align). ``yaw_from_lines`` (with "sp2" or "sp2+align"): the yaw is first set from the
-    wall lines of both images (psmnet_core.manhattan) where both have a clear direction; the registration
+    psmnet_core.pose.pose_align). ``yaw_from_lines`` (with "sp2" or "sp2+align"): the yaw is first set from the
+    wall lines of both images (psmnet_core.pose.manhattan) where both have a clear direction; the registration
     then starts there and may move the yaw only a few degrees (``LINE_YAW_ALIGN``). ``line_candidates``: per
     pair, the candidates from larger images than the network's (``line_yaw_from_images``); None: from
     ``anchor`` and ``secondary`` as given. Returns the output dict
@@ -192,10 +192,10 @@ def resolve_device(device: Union[str, torch.device]) -> torch.device:
 def _mask_to_polygon():
     """The post-processing function, imported lazily so the model side does not need it to load."""
     try:
-        from .postprocess import mask_to_polygon
+        from .layout.postprocess import mask_to_polygon
     except ImportError as exc:  # pragma: no cover - only while the module is absent
         raise RuntimeError(
-            "layout extraction needs psmnet_core.postprocess.mask_to_polygon, which could not be imported: " f"{exc}"
+            "layout extraction needs psmnet_core.layout.postprocess.mask_to_polygon, which could not be imported: " f"{exc}"
         ) from exc
     return mask_to_polygon
 
@@ -276,11 +276,11 @@ class PSMNetEstimator:
     manhattan_threshold_deg, mask_threshold, polygon_method: post-processing options.
     num_threads:  calls ``torch.set_num_threads`` when given (otherwise the caller's setting stands).
     pose_refinement: "sp2" (the network's pose) or "sp2+align" (then the geometric registration of the
-                  predicted floor boundaries, psmnet_core.pose_align; its covariance is reported when it is
+                  predicted floor boundaries, psmnet_core.pose.pose_align; its covariance is reported when it is
                   reliable, the network's pose and covariance otherwise). ``align_config`` tunes it.
                   "none" keeps the given pose (for a pose known exactly; the covariance is the network's).
     yaw_from_lines: with "sp2" or "sp2+align", the yaw is set first from the wall lines of both input
-                  images (psmnet_core.manhattan: the yaw modulo 90 deg, the multiple of 90 deg nearest the
+                  images (psmnet_core.pose.manhattan: the yaw modulo 90 deg, the multiple of 90 deg nearest the
                   guess), and the registration keeps within a few degrees of it; where an image has no
                   clear wall direction the network's yaw stands. On by default (docs/pose_align.md).
     backend:      "torch" (eager PyTorch) or "onnxruntime" (the exported graphs, psmnet_core.onnx_export, on
@@ -290,7 +290,7 @@ class PSMNetEstimator:
                   a corrupt message, not a pair of one room).
     two_way:      also run the network with the secondary view as the anchor and take the layout from a
                   top-down canvas twice as wide as A's view, B's pass filling it beyond A's grid
-                  (psmnet_core.two_way), so that big rooms are not cut at the view's edge; twice the
+                  (psmnet_core.layout.two_way), so that big rooms are not cut at the view's edge; twice the
                   network time, off by default. ``topdown_prob`` stays A's own (S, S) map.
     """
 

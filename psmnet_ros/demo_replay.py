@@ -35,7 +35,7 @@ def _xyyaw(d: Dict[str, float]) -> np.ndarray:
 
 def summarise(rec: ReplayedPair, truth: Optional[Dict[str, Any]]) -> Dict[str, Any]:
     """Errors, areas and IoU of one replayed pair (truth may be None: no errors / IoU then)."""
-    from psmnet_core.metrics import iou_2d, pose_errors, to_shape
+    from psmnet_core.layout.metrics import iou_2d, pose_errors, to_shape
 
     row: Dict[str, Any] = {"id": rec.pair_id, "stamp_ns": rec.stamp_ns}
     if truth is not None:

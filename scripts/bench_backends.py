@@ -113,7 +113,7 @@ def accuracy(checkpoint: str, onnx_dirs: Dict[str, str], n: int) -> None:
     """Pose error and layout IoU of each backend on n synthetic pairs, and int8 against float32."""
     import torch
 
-    from psmnet_core import metrics
+    from psmnet_core.layout import metrics
     from psmnet_core.geometry import pose2d
     from psmnet_core.inference import PSMNetEstimator
     from psmnet_core.synth import make_pair

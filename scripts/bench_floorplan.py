@@ -90,7 +90,7 @@ class SingleViewLayouts:
     def __init__(self, checkpoint: Path, num_threads: int):
         import torch
 
-        from psmnet_core.evaluate import load_model
+        from psmnet_core.experiments.evaluate import load_model
 
         torch.set_num_threads(num_threads)
         self.torch = torch
@@ -100,7 +100,7 @@ class SingleViewLayouts:
     def __call__(self, tour: Tour, i: int) -> PairMeasurement:
         from psmnet_core.image_decode import read_image_file
         from psmnet_core.inference import prepare_panorama
-        from psmnet_core.postprocess import mask_to_polygon
+        from psmnet_core.layout.postprocess import mask_to_polygon
 
         p = tour.panos[i]
         x = prepare_panorama(read_image_file(p.image, what="panorama"), self.model.cfg.equi_height)[None]

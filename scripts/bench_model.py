@@ -65,7 +65,7 @@ def _train_step_ms(model, cfg, steps: int, batch_size: int, device) -> float:
     """Median time of one optimiser step on a fixed batch of augmented synthetic pairs."""
     import torch
 
-    from psmnet_core import train
+    from psmnet_core.experiments import train
     from psmnet_core.datasets import AugmentConfig, build_dataset, collate_pairs
     from psmnet_core.datasets.common import batch_to_device
     from psmnet_core.model import psmnet_loss
@@ -99,7 +99,7 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
     from psmnet_core.checkpoint import build_model_from_checkpoint
     from psmnet_core.inference import PSMNetEstimator
     from psmnet_core.model import PSMNet, PSMNetConfig, count_parameters
-    from psmnet_core.postprocess import mask_to_polygon
+    from psmnet_core.layout.postprocess import mask_to_polygon
 
     if checkpoint and setting == "default":
         model = build_model_from_checkpoint(checkpoint)

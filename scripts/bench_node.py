@@ -337,6 +337,7 @@ def client(args) -> dict:
                   "latency_ms_p95": float(np.percentile(lat, 95)) if lat else None,
                   "diagnostics": dict(diag), "samples": samples}
     executor.shutdown(timeout_sec=2)
+    thread.join(timeout=5.0)  # the spin thread ends with the executor; a live one aborts the exit
     peer.destroy_node()
     rclpy.shutdown(context=ctx)
     return result
@@ -422,8 +423,11 @@ def _sub_main(argv) -> int:
     if args.cmd == "serve":
         return serve(args)
     if args.cmd == "client":
-        print(json.dumps(client(args)))
-        return 0
+        print(json.dumps(client(args)), flush=True)
+        # the summary is out; leave without the interpreter's teardown, where the DDS library's own threads
+        # have been seen to abort the process ("terminate called without an active exception", exit 134)
+        sys.stderr.flush()
+        os._exit(0)
     return matrix(args)
 
 

@@ -44,7 +44,7 @@ import numpy as np
 from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.ops import unary_union
 
-from psmnet_core import metrics
+from psmnet_core.layout import metrics
 from psmnet_core.datasets.zind import complete_layout, index_tours, pair_geometry, pair_wall_items, tour_dirs
 from psmnet_core.datasets.zind_split import split_pairs
 from psmnet_core.viz import write_png

@@ -16,7 +16,8 @@ import re
 import numpy as np
 import torch
 
-from psmnet_core import metrics, viz
+from psmnet_core.layout import metrics
+from psmnet_core import viz
 from psmnet_core.datasets.zind import ZindPairDataset
 from psmnet_core.inference import PSMNetEstimator
 

@@ -1,4 +1,4 @@
-"""Accuracy of the yaw from wall lines (psmnet_core.manhattan) on a ZInD tour, against the true relative pose.
+"""Accuracy of the yaw from wall lines (psmnet_core.pose.manhattan) on a ZInD tour, against the true relative pose.
 
     python scripts/eval_line_yaw.py                       # the shared sample tour, lines from 256 x 512
     python scripts/eval_line_yaw.py --height 128          # from the network's input size
@@ -19,7 +19,7 @@ import numpy as np
 
 from psmnet_core.datasets.zind import index_tours, load_pano_image, pair_geometry
 from psmnet_core.geometry import pose2d
-from psmnet_core.manhattan import ManhattanConfig, manhattan_yaw, relative_yaw_candidates
+from psmnet_core.pose.manhattan import ManhattanConfig, manhattan_yaw, relative_yaw_candidates
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,4 @@
-"""Measure the geometric pose refinement (psmnet_core.pose_align) before / after, per overlap stratum.
+"""Measure the geometric pose refinement (psmnet_core.pose.pose_align) before / after, per overlap stratum.
 
     python scripts/eval_pose_align.py --mode synth-gt --pairs 150 --width 256 --width 512
     python scripts/eval_pose_align.py --mode synth-model --pairs 100 --checkpoint runs/psmnet_default/last.pt
@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from psmnet_core.geometry import pose2d  # noqa: E402
-from psmnet_core.pose_align import AlignConfig, align_pose  # noqa: E402
+from psmnet_core.pose.pose_align import AlignConfig, align_pose  # noqa: E402
 from psmnet_core.synth.export import pose_guess  # noqa: E402
 from psmnet_core.synth.visibility import floor_mask_among_walls  # noqa: E402
 

@@ -29,8 +29,8 @@ from tqdm import tqdm
 
 import psmnet_core
 from psmnet_core.datasets import build_dataset, collate_pairs, detect_kind
-from psmnet_core.evaluate import PSMNetPredictor, SingleViewUnionPredictor, check_same_grid, load_model
-from psmnet_core.postprocess import mask_to_polygon
+from psmnet_core.experiments.evaluate import PSMNetPredictor, SingleViewUnionPredictor, check_same_grid, load_model
+from psmnet_core.layout.postprocess import mask_to_polygon
 
 WEIGHTS = Path(psmnet_core.__file__).resolve().parent / "weights"  # the shipped models, from any folder
 

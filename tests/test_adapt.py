@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from psmnet_core import two_way
+from psmnet_core.layout import two_way
 from psmnet_core.adapt import cli, losses
 from psmnet_core.adapt.data import AdaptInputError, UnlabeledPair, UnlabeledSet, read_input
 from psmnet_core.adapt.loop import AdaptOptions, AdaptPaths, AreaDriftError, adapt

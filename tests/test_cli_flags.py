@@ -1,7 +1,7 @@
 """The batch tools spell their shared options alike: --num-threads, and --two-way as a flag."""
 from __future__ import annotations
 
-from psmnet_core.evaluate import build_parser as eval_parser
+from psmnet_core.experiments.evaluate import build_parser as eval_parser
 from psmnet_core.infer_cli import build_parser as infer_parser
 from psmnet_ros.replay import build_parser as replay_parser
 

@@ -10,7 +10,7 @@ import pytest
 from shapely.geometry import Point, Polygon
 
 from psmnet_core.synth import cli as synth_cli
-from psmnet_core import metrics
+from psmnet_core.layout import metrics
 from psmnet_core.datasets import build_dataset, detect_kind
 from psmnet_core.datasets.common import equirect_floor_mask
 from psmnet_core.datasets.pair_files import PairFileDataset, parse_pair_name, write_pair_files_for_tour

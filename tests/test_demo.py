@@ -1,10 +1,10 @@
-"""The geometry check (python -m psmnet_core.demo) runs end to end and writes pictures that show what they should."""
+"""The geometry check (python -m psmnet_core.experiments.demo) runs end to end and writes pictures that show what they should."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from psmnet_core import demo
+from psmnet_core.experiments import demo
 from psmnet_core.geometry import TopDownGrid
 
 

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from psmnet_core import train
+from psmnet_core.experiments import train
 from psmnet_core.checkpoint import CheckpointError, build_model_from_checkpoint, load_checkpoint, save_checkpoint
 from psmnet_core.model import PSMNet, PSMNetConfig
 from psmnet_core.model.edges import ENCODER_FIRST_CONV, EdgeOrientation, widen_first_conv

@@ -8,9 +8,9 @@ import pytest
 
 from psmnet_core.datasets.common import collate_pairs, record_to_item
 from psmnet_core.datasets.synthetic import synth_pair_to_record
-from psmnet_core.evaluate import PSMNetPredictor
+from psmnet_core.experiments.evaluate import PSMNetPredictor
 from psmnet_core.inference import PSMNetEstimator
-from psmnet_core.postprocess import mask_to_polygon
+from psmnet_core.layout.postprocess import mask_to_polygon
 from psmnet_core.synth import make_pair
 
 

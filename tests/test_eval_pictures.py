@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from psmnet_core import eval_pictures, evaluate
+from psmnet_core.experiments import eval_pictures
+from psmnet_core.experiments import evaluate
 from psmnet_core.geometry import equirect, pose2d
 from psmnet_core.geometry.topdown import TopDownGrid
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from psmnet_core import evaluate
+from psmnet_core.experiments import evaluate
 from psmnet_core.checkpoint import save_checkpoint
 from psmnet_core.model import PSMNet, PSMNetConfig
 

@@ -8,13 +8,14 @@ import pytest
 import torch
 
 from psmnet_core.synth import cli as synth_cli
-from psmnet_core import evaluate, metrics
+from psmnet_core.experiments import evaluate
+from psmnet_core.layout import metrics
 from psmnet_core.checkpoint import save_checkpoint
 from psmnet_core.datasets.toy import toy_pair
 from psmnet_core.geometry import pose2d
 from psmnet_core.geometry.topdown import TopDownGrid
 from psmnet_core.model import PSMNet, PSMNetConfig
-from psmnet_core.postprocess import PolygonResult
+from psmnet_core.layout.postprocess import PolygonResult
 
 
 def test_oracle_scores_one_with_the_true_pose(toy_set, tmp_path):
@@ -227,7 +228,7 @@ class _MapsAsLogits(torch.nn.Module):
 def test_union_on_the_canvas_reaches_past_a_s_view():
     """A room longer than A's view: the union merged in A's grid is cut at its edge, on the canvas it is whole,
     and every table reads the map on the grid it lives on."""
-    from psmnet_core.two_way import canvas_grid
+    from psmnet_core.layout.two_way import canvas_grid
 
     grid = TopDownGrid(128, 160.0)
     room = np.array([[-2.0, -1.5], [8.0, -1.5], [8.0, 1.5], [-2.0, 1.5]])  # A's view ends at x = 5.67

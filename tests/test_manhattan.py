@@ -1,4 +1,4 @@
-"""The Manhattan yaw from image lines (psmnet_core.manhattan) and its use in the estimator."""
+"""The Manhattan yaw from image lines (psmnet_core.pose.manhattan) and its use in the estimator."""
 from __future__ import annotations
 
 import math
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from psmnet_core.geometry import equirect, pose2d
-from psmnet_core.manhattan import (ManhattanConfig, ManhattanYaw, horizontal_directions, manhattan_yaw,
+from psmnet_core.pose.manhattan import (ManhattanConfig, ManhattanYaw, horizontal_directions, manhattan_yaw,
                                    relative_yaw_candidates, snap_yaw)
 from psmnet_core.synth import make_pair
 
@@ -119,7 +119,7 @@ def test_run_stages_leaves_an_exact_pose_alone(tiny_ckpt, pairs):
 
 def test_evaluation_takes_the_lines_from_the_source_panoramas(zind_sample_dir):
     from psmnet_core.datasets import build_dataset
-    from psmnet_core.evaluate import source_lines
+    from psmnet_core.experiments.evaluate import source_lines
     from psmnet_core.geometry.topdown import TopDownGrid
     from psmnet_core.inference import LINE_YAW_MAX_HEIGHT, line_yaw_from_images
 

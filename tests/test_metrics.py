@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from psmnet_core.geometry import equirect
-from psmnet_core.metrics import delta_i, iou_2d, layout_depth, pose_errors, spatial_overlap, wall_distance
+from psmnet_core.layout.metrics import delta_i, iou_2d, layout_depth, pose_errors, spatial_overlap, wall_distance
 
 UNIT = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 

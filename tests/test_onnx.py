@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from psmnet_core import metrics
+from psmnet_core.layout import metrics
 from psmnet_core.checkpoint import build_model_from_checkpoint, save_checkpoint
 from psmnet_core.inference import PSMNetEstimator
 from psmnet_core.model import PSMNet, PSMNetConfig

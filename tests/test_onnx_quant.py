@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from psmnet_core import metrics, onnx_export
+from psmnet_core.layout import metrics
+from psmnet_core import onnx_export
 from psmnet_core.checkpoint import build_model_from_checkpoint, load_checkpoint
 from psmnet_core.inference import DEFAULT_CHECKPOINT, PSMNetEstimator
 from psmnet_core.onnx_export import LAYOUT_FILE, POSE_FILE, QUANT_TOL, OnnxPSMNet, export_onnx

@@ -1,4 +1,4 @@
-"""Geometric pose refinement (psmnet_core.pose_align) and the estimator's "sp2+align" option."""
+"""Geometric pose refinement (psmnet_core.pose.pose_align) and the estimator's "sp2+align" option."""
 from __future__ import annotations
 
 import dataclasses
@@ -11,7 +11,7 @@ import torch
 from psmnet_core.geometry import pose2d
 from psmnet_core.inference import PSMNetEstimator
 from psmnet_core.model import PSMNet
-from psmnet_core.pose_align import AlignConfig, align_pose, extract_boundary
+from psmnet_core.pose.pose_align import AlignConfig, align_pose, extract_boundary
 from psmnet_core.synth import make_pair
 from psmnet_core.synth.visibility import floor_mask_among_walls
 
@@ -163,7 +163,7 @@ def test_estimator_uses_alignment_when_reliable(tiny_ckpt):
 def test_the_windowed_nearest_grid_matches_the_whole_square_within_reach():
     """The nearest-point grid spans only the points' box plus ``reach``: inside that reach it names
     the same nearest point as a grid over the whole square, beyond it no point (-1)."""
-    from psmnet_core.pose_align import _NearestGrid
+    from psmnet_core.pose.pose_align import _NearestGrid
 
     rng = np.random.default_rng(3)
     pts = np.concatenate([rng.uniform(-3.0, 2.0, (150, 2)), [[0.5, 0.5], [0.5, 0.5]]])  # one cell twice

@@ -10,7 +10,7 @@ from shapely.geometry import Polygon
 
 from psmnet_core.geometry import TopDownGrid
 from psmnet_core.geometry.pose2d import rot2
-from psmnet_core.postprocess import (
+from psmnet_core.layout.postprocess import (
     MaskPolygonConfig,
     MostlyManhattanConfig,
     PolygonResult,
@@ -275,8 +275,8 @@ def test_random_blobs_never_raise() -> None:
 
 
 def test_polygon_to_mostly_manhattan_keeps_a_clean_shape_and_squares_a_ragged_one():
-    from psmnet_core import metrics
-    from psmnet_core.postprocess import polygon_to_mostly_manhattan
+    from psmnet_core.layout import metrics
+    from psmnet_core.layout.postprocess import polygon_to_mostly_manhattan
 
     grid = TopDownGrid(128, 160.0)
     ell = np.array([[-2.0, -1.5], [2.0, -1.5], [2.0, 0.5], [0.3, 0.5], [0.3, 1.6], [-2.0, 1.6]])

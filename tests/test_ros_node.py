@@ -553,7 +553,7 @@ def test_real_estimator_with_a_random_tiny_checkpoint(ros_context, tiny_checkpoi
 @pytest.mark.parametrize("compressed", [False, True], ids=["raw", "compressed"])
 def test_shipped_model_on_the_example_pairs(ros_context, compressed):
     from psmnet_core.inference import DEFAULT_CHECKPOINT
-    from psmnet_core.metrics import iou_2d, pose_errors
+    from psmnet_core.layout.metrics import iou_2d, pose_errors
 
     if not DEFAULT_CHECKPOINT.is_file():
         pytest.skip(f"shipped model {DEFAULT_CHECKPOINT} not trained yet")
@@ -591,7 +591,7 @@ def test_onnx_backend_parameter_gives_the_torch_results_on_the_example_pairs(ros
     import cv2
 
     from psmnet_core.inference import PSMNetEstimator
-    from psmnet_core.metrics import iou_2d
+    from psmnet_core.layout.metrics import iou_2d
     from psmnet_ros.estimator_factory import default_estimator_factory
 
     if not EXAMPLE_BAG.is_dir():

@@ -11,7 +11,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from psmnet_core import train
+from psmnet_core.experiments import train
 from psmnet_core.checkpoint import load_checkpoint
 
 TINY_MODEL = dict(
@@ -144,7 +144,7 @@ def test_sigterm_saves_the_state_and_resume_continues(tmp_path):
     cfg["data"]["val"] = None
     path = tmp_path / "c.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    proc = subprocess.Popen([sys.executable, "-m", "psmnet_core.train", "--config", str(path)],
+    proc = subprocess.Popen([sys.executable, "-m", "psmnet_core.experiments.train", "--config", str(path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     log = out / "log.jsonl"
     deadline = time.time() + 60

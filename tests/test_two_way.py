@@ -11,8 +11,8 @@ from psmnet_core.geometry import pose2d
 from psmnet_core.geometry.topdown import TopDownGrid
 from psmnet_core.inference import PSMNetEstimator
 from psmnet_core.synth import make_pair
-from psmnet_core.postprocess import mask_to_polygon
-from psmnet_core.two_way import canvas_grid, embed_in_canvas, fuse_two_way, reverse_pass_probs, warp_topdown
+from psmnet_core.layout.postprocess import mask_to_polygon
+from psmnet_core.layout.two_way import canvas_grid, embed_in_canvas, fuse_two_way, reverse_pass_probs, warp_topdown
 
 GRID = TopDownGrid(64, 160.0)
 
@@ -58,8 +58,8 @@ def test_fusion_keeps_a_s_map_in_a_s_grid_and_extends_it_with_b_s_beyond():
 
 def test_a_room_longer_than_a_s_view_is_recovered_from_b_s_pass():
     """A room reaching past A's view (cut there in A's map) but inside B's: the fused layout has all of it."""
-    from psmnet_core import metrics
-    from psmnet_core.postprocess import mask_to_polygon
+    from psmnet_core.layout import metrics
+    from psmnet_core.layout.postprocess import mask_to_polygon
 
     room = np.array([[-2.0, -1.5], [8.0, -1.5], [8.0, 1.5], [-2.0, 1.5]])  # e = 5.67: cut at x = 5.67 in A's view
     pose = np.array([4.0, 0.5, 0.4])

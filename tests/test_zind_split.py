@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from torch.utils.data import Subset
 
-from psmnet_core import evaluate
+from psmnet_core.experiments import evaluate
 from psmnet_core.datasets import zind_split
 from psmnet_core.datasets.zind import index_tours, tour_dirs
 from psmnet_core.geometry.topdown import TopDownGrid

@@ -1,6 +1,6 @@
 """The adaptation loop: fine-tune a PSMNet checkpoint on unlabeled pairs with the label-free losses.
 
-Exact resume as ``psmnet_core.train`` does it: the pairs of step k and every random draw of that step
+Exact resume as ``psmnet_core.experiments.train`` does it: the pairs of step k and every random draw of that step
 follow from (seed, k) alone (``datasets.sampling.sample_key``, ``train.step_seed``), and the state file
 keeps the weights, the optimiser's state, the starting weights (for the pull) and the start's floor area
 (for the drift check), so a run stopped at step k and resumed ends with the same weights, bit for bit,
@@ -25,7 +25,7 @@ from ..datasets import AugmentConfig, PairDataset, build_dataset, collate_pairs
 from ..datasets.sampling import sample_key
 from ..geometry import pose2d
 from ..model import PSMNet, PSMNetConfig, psmnet_loss
-from ..train import _atomic_torch_save, _StopOnSignal, step_seed
+from ..experiments.train import _atomic_torch_save, _StopOnSignal, step_seed
 from .data import UnlabeledSet
 from .losses import floor_area, unlabeled_losses, weight_pull_loss, weighted_total
 
@@ -239,7 +239,7 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
 
     paths.out.parent.mkdir(parents=True, exist_ok=True)
     if step0 and paths.log.is_file():  # drop lines logged after the state resumed from
-        from ..train import read_log
+        from ..experiments.train import read_log
 
         kept = [r for r in read_log(paths.log) if int(r.get("step", 0)) <= step0]
         atomic_write_text(paths.log, "".join(json.dumps(r) + "\n" for r in kept))

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..eval_pictures import BLUE, MAGENTA, _legend
+from ..experiments.eval_pictures import BLUE, MAGENTA, _legend
 from ..geometry import pose2d
 from ..geometry.polygons import signed_area
 from ..inference import PSMNetEstimator

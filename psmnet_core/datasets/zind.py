@@ -236,8 +236,8 @@ def estimate_covisibility(layout_a: np.ndarray, layout_b_in_a: np.ndarray) -> fl
 
 
 def spatial_overlap(layout_a: np.ndarray, layout_b_in_a: np.ndarray) -> float:
-    """IoU of the two visible layouts in A's frame (psmnet_core.metrics owns the formula when present)."""
-    from .. import metrics
+    """IoU of the two visible layouts in A's frame (psmnet_core.layout.metrics owns the formula when present)."""
+    from ..layout import metrics
 
     return float(metrics.spatial_overlap(layout_a, layout_b_in_a))
 

@@ -22,7 +22,7 @@ from shapely.geometry import Polygon
 from ..geometry import pose2d
 from ..geometry.polygons import ccw, polygon_union
 from ..geometry.topdown import TopDownGrid
-from ..postprocess import polygon_to_mostly_manhattan
+from ..layout.postprocess import polygon_to_mostly_manhattan
 from .graph import PairMeasurement
 
 

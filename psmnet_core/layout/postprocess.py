@@ -35,8 +35,8 @@ from shapely.geometry import Polygon, box
 from shapely.geometry.polygon import orient
 from shapely.validation import make_valid
 
-from .geometry.polygons import largest_polygon, signed_area  # noqa: F401 - signed_area: part of this interface
-from .geometry.topdown import TopDownGrid
+from ..geometry.polygons import largest_polygon, signed_area  # noqa: F401 - signed_area: part of this interface
+from ..geometry.topdown import TopDownGrid
 
 METHODS = ("mostly_manhattan", "douglas_peucker")
 

@@ -15,10 +15,10 @@ pose refinement when the pose is known (``--true-pose-refinement`` changes this)
 the pose table's true-pose row still reports what refinement does to a true pose,
 and the sweep refines at every level, its first included. ``--two-way on`` also runs
 PSMNet with B as the anchor, through the pose its layout uses, and takes its layouts from a
-top-down canvas twice as wide as A's view (psmnet_core.two_way; off by default, as in the
+top-down canvas twice as wide as A's view (psmnet_core.layout.two_way; off by default, as in the
 estimator); the union is then merged on the same canvas, so that both rows see as far.
 Columns: Overall, Overlap-High (> 0.9), Medium (0.5-0.9), Low (< 0.5); figures:
-2D IoU (%) and delta_1 (psmnet_core.metrics). The noisy pose draws per pair a
+2D IoU (%) and delta_1 (psmnet_core.layout.metrics). The noisy pose draws per pair a
 translation of uniform length in [0, 1 m] in a uniform direction and a rotation
 uniform in [-40, 40] degrees (seeded by the pair's position, so every row and run
 sees the same noise). The sweep (paper Fig. 5) uses fixed sizes k x (0.1 m, 4 deg),
@@ -35,7 +35,7 @@ at one threshold can be checked against each method at its best.
 pose; the union of the true single-view layouts through the given pose) to check
 the pipeline: its 2D IoU with the true pose is 1. ``--pictures N`` draws the N pairs PSMNet
 scores worst with the noisy pose into ``worst_pairs.png`` and one file each in ``worst_pairs/``, and
-writes every pair's layouts and poses to ``layouts.json`` (psmnet_core.eval_pictures).
+writes every pair's layouts and poses to ``layouts.json`` (psmnet_core.experiments.eval_pictures).
 ``--zind-half select|report|across`` evaluates one fixed part of a ZInD tour's pairs, split by room
 (psmnet_core.datasets.zind_split: choose on ``select``, report on ``report``); each pair keeps the
 noisy guess it gets in the whole tour.
@@ -56,22 +56,22 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from . import metrics
+from ..layout import metrics
 from .curves import line_chart
-from .atomic_io import atomic_write_text
-from .cli_io import OutputPathError, check_writable_dir, int_in, refuse_inputs
-from .viz import write_png
-from .datasets import build_dataset, collate_pairs, detect_kind, overlap_group
-from .datasets.augment import fixed_pose_noise, sample_pose_noise, units_per_metre_at
-from .datasets.common import batch_to_device, polygon_union
-from .datasets.zind_split import PARTS, part_indices
-from .geometry import pose2d
-from .estimator_options import EstimatorOptions
-from .inference import (DEFAULT_POSE_REFINEMENT, LINE_YAW_MAX_HEIGHT, POSE_REFINEMENTS, line_yaw_from_images,
+from ..atomic_io import atomic_write_text
+from ..cli_io import OutputPathError, check_writable_dir, int_in, refuse_inputs
+from ..viz import write_png
+from ..datasets import build_dataset, collate_pairs, detect_kind, overlap_group
+from ..datasets.augment import fixed_pose_noise, sample_pose_noise, units_per_metre_at
+from ..datasets.common import batch_to_device, polygon_union
+from ..datasets.zind_split import PARTS, part_indices
+from ..geometry import pose2d
+from ..estimator_options import EstimatorOptions
+from ..inference import (DEFAULT_POSE_REFINEMENT, LINE_YAW_MAX_HEIGHT, POSE_REFINEMENTS, line_yaw_from_images,
                         run_stages)
-from .two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
-from .geometry.topdown import TopDownGrid
-from .postprocess import mask_to_polygon, polygon_to_mostly_manhattan
+from ..layout.two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
+from ..geometry.topdown import TopDownGrid
+from ..layout.postprocess import mask_to_polygon, polygon_to_mostly_manhattan
 
 log = logging.getLogger("psmnet.eval")
 
@@ -110,7 +110,7 @@ Predictor = Callable[[Dict[str, Any]], List[Prediction]]
 
 
 def load_model(path: str, device: str, single_view: Optional[bool] = None) -> torch.nn.Module:
-    from .checkpoint import build_model_from_checkpoint
+    from ..checkpoint import build_model_from_checkpoint
 
     model = build_model_from_checkpoint(path, map_location=device)
     if single_view is not None and bool(model.cfg.single_view) != single_view:
@@ -605,11 +605,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--two-way", nargs="?", const="on", choices=("on", "off"), default="off",
                    help="a flag, as on psmnet-infer and psmnet-replay (on/off also accepted): PSMNet also run with B "
                         "as the anchor, layouts from a canvas twice as wide as A's view, the union merged on it too "
-                        "(psmnet_core.two_way; default off, as in the estimator)")
+                        "(psmnet_core.layout.two_way; default off, as in the estimator)")
     p.add_argument("--yaw-from-lines", nargs="?", const="on", choices=("on", "off"),
                    default="on" if EstimatorOptions().yaw_from_lines else "off",
                    help="the yaw from both images' wall lines before the refinement, as the estimator's option "
-                        "(psmnet_core.manhattan; default as in the estimator)")
+                        "(psmnet_core.pose.manhattan; default as in the estimator)")
     p.add_argument("--mask-threshold", type=float, default=0.5,  # range checked below, naming only this option
                    help="probability above which a top-down pixel is floor, both rows (default 0.5, as the estimator)")
     p.add_argument("--threshold-table", default=",".join(f"{t:g}" for t in THRESHOLDS),
@@ -650,9 +650,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             raise ValueError(f"--mask-threshold: expected a number in (0, 1), got {args.mask_threshold}")
         if not 0 <= args.pictures <= MAX_PICTURES:
             raise ValueError(f"--pictures: expected a number of pairs from 0 to {MAX_PICTURES}, got {args.pictures}")
-        weights = Path(__file__).resolve().parent / "weights"
+        weights = Path(__file__).resolve().parents[1] / "weights"
         if args.oracle:
-            from .model import PSMNetConfig
+            from ..model import PSMNetConfig
 
             cfg = PSMNetConfig()
             psm: Predictor = oracle_psmnet

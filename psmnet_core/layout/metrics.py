@@ -13,7 +13,7 @@ import numpy as np
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.validation import make_valid
 
-from .geometry import equirect, pose2d
+from ..geometry import equirect, pose2d
 
 DELTA_THRESHOLDS = (1.25, 1.25 ** 2, 1.25 ** 3)
 

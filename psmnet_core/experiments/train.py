@@ -4,7 +4,7 @@
 - Data order is a function of the step index (datasets/sampling.py) and every
   step reseeds torch from (seed, step, rank), so ``--resume`` continues exactly
   as an uninterrupted run would (model, optimiser and scaler state are saved).
-- Multi-process: launch with ``torchrun --nproc_per_node N -m psmnet_core.train ...``
+- Multi-process: launch with ``torchrun --nproc_per_node N -m psmnet_core.experiments.train ...``
   (gloo on CPU, nccl on CUDA); each process takes its share of every global
   batch. ``train.micro_batches`` splits a process's share into gradient-
   accumulation chunks, so one process can reproduce an N-process run exactly.
@@ -34,17 +34,17 @@ import torch.distributed as dist
 import yaml
 from torch.utils.data import DataLoader
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from ..checkpoint import load_checkpoint, save_checkpoint
 from .curves import curves_from_log, line_chart
-from .atomic_io import atomic_open, atomic_write_text
-from .viz import write_png
-from .datasets import AugmentConfig, PairDataset, build_dataset, collate_pairs
-from .datasets.augment import sample_pose_noise, units_per_metre_at
-from .datasets.common import batch_to_device
-from .datasets.sampling import StepBatchSampler
-from .geometry import pose2d
-from .model import PSMNet, PSMNetConfig, psmnet_loss
-from .model.edges import widen_first_conv
+from ..atomic_io import atomic_open, atomic_write_text
+from ..viz import write_png
+from ..datasets import AugmentConfig, PairDataset, build_dataset, collate_pairs
+from ..datasets.augment import sample_pose_noise, units_per_metre_at
+from ..datasets.common import batch_to_device
+from ..datasets.sampling import StepBatchSampler
+from ..geometry import pose2d
+from ..model import PSMNet, PSMNetConfig, psmnet_loss
+from ..model.edges import widen_first_conv
 
 log = logging.getLogger("psmnet.train")
 
@@ -512,7 +512,7 @@ def _write_checkpoint(s: _Setup, tr: _TrainState, step: int) -> None:
         "processes": s.dd.world,
         "augment": s.aug.to_dict(),
         "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "trainer": "psmnet_core.train",
+        "trainer": "psmnet_core.experiments.train",
     }
     ck = out_dir / "checkpoints" / f"step_{step:07d}.pt"
     save_checkpoint(ck, s.mcfg.to_dict(), tr.model.state_dict(), meta)
@@ -682,7 +682,7 @@ MAX_SHIPPED_BYTES = 25_000_000
 
 def export_checkpoint(src: Path | str, dst: Path | str, note: str = "", max_bytes: int = MAX_SHIPPED_BYTES) -> dict:
     """Copy a training checkpoint to a shipped-model path with a note in its metadata (atomic, size-checked)."""
-    from .checkpoint import build_model_from_checkpoint, load_checkpoint
+    from ..checkpoint import build_model_from_checkpoint, load_checkpoint
 
     ck = load_checkpoint(src)
     build_model_from_checkpoint(ck)  # refuses weights this code cannot load

@@ -1,6 +1,6 @@
 """Geometry demo: a panorama pair, its true relative pose, layouts drawn on the panoramas, E2P and CP2 views.
 
-    python -m psmnet_core.demo [--zind TOUR_DIR] [--pair A B] [--out out/demo] [--width 1024] [--size 512] [--fov 160]
+    python -m psmnet_core.experiments.demo [--zind TOUR_DIR] [--pair A B] [--out out/demo] [--width 1024] [--size 512] [--fov 160]
 
 With a ZInD tour folder (default: the shared sample tour next to the repository) it takes two panoramas
 of one complete room; without one it renders a pair of a textured box room analytically. It writes
@@ -31,7 +31,7 @@ from psmnet_core.geometry import projections as PR
 from psmnet_core.geometry import zind_frames as Z
 from psmnet_core.viz import draw_layout_on_pano, label, write_png
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_ZIND = (REPO_ROOT / ".." / "shared" / "data" / "zind_sample_000").resolve()
 
 COLOUR_A = (40, 220, 60)  # RGB
@@ -271,7 +271,7 @@ def run(pair: DemoPair, out_dir: Path, grid: TopDownGrid) -> List[Path]:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m psmnet_core.demo", description="Geometry demo on a panorama pair: layouts "
+    ap = argparse.ArgumentParser(prog="python -m psmnet_core.experiments.demo", description="Geometry demo on a panorama pair: layouts "
                                  "drawn on the panoramas, E2P of A and CP2 of B through the true pose.")
     ap.add_argument("--zind", type=Path, default=DEFAULT_ZIND,
                     help="ZInD tour folder (with zind_data.json); default: the shared sample tour")

@@ -22,7 +22,7 @@ from typing import Optional, Tuple
 import cv2
 import numpy as np
 
-from .geometry import equirect, pose2d
+from ..geometry import equirect, pose2d
 
 
 @dataclass

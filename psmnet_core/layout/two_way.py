@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 import torch
 
-from .geometry import pose2d
-from .geometry.topdown import TopDownGrid
+from ..geometry import pose2d
+from ..geometry.topdown import TopDownGrid
 
 
 CANVAS_FACTOR = 2  # the two-way canvas is this many times as wide as A's grid

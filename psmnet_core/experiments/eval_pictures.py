@@ -25,10 +25,10 @@ from typing import Any, List, Mapping, Optional, Sequence
 import cv2
 import numpy as np
 
-from .atomic_io import atomic_write_text
-from .datasets.augment import units_per_metre_at
-from .geometry import pose2d
-from .viz import draw_layout_on_pano, label, plot_topdown, write_png
+from ..atomic_io import atomic_write_text
+from ..datasets.augment import units_per_metre_at
+from ..geometry import pose2d
+from ..viz import draw_layout_on_pano, label, plot_topdown, write_png
 
 GREEN, BLUE, MAGENTA, ORANGE, GREY = (30, 170, 30), (40, 90, 230), (220, 30, 200), (240, 140, 0), (150, 150, 150)
 WORST_BY = "psmnet/noisy/mostly_manhattan/iou"  # the product's case: a rough pose guess

@@ -21,7 +21,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from .geometry import equirect, pose2d
+from ..geometry import equirect, pose2d
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,1 @@
+"""Geometric pose refinement: the floor-boundary registration and the yaw from wall lines."""
