@@ -41,7 +41,7 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_defau
 # with the yaw set from the wall lines (median error under 1 deg on the real tour), the registration keeps
 # to a few degrees around it instead of searching +-40 deg, where low-overlap pairs find wrong fits
 LINE_YAW_ALIGN = {"yaw_offsets_deg": (-3.0, 0.0, 3.0), "max_change_yaw_deg": 6.0}
-# the line yaw's error on the real tour: median 0.8 deg, 90th percentile about 2 deg (docs/pose_align.md)
+# the line yaw's error on the real tour: median 0.44 deg, 90th percentile 1.4, worst 1.65 (docs/pose_align.md)
 LINE_YAW_SIGMA_RAD = math.radians(1.5)
 LINE_YAW_MAX_HEIGHT = 256  # rows of the images the line yaw is computed from (manhattan works at 256 x 512)
 
@@ -66,20 +66,18 @@ def exported_onnx_dir(ckpt: Checkpoint) -> Path:
 
 
 def line_yaw_candidates(anchor: torch.Tensor, secondary: torch.Tensor) -> List[Optional[np.ndarray]]:
-    """Per pair, the four yaws of B in A that line up the wall lines of both images (psmnet_core.pose.manhattan),
-    or None where either image has no clear wall direction. Images are (N, 3, H, W) in [0, 1]."""
-    from .pose.manhattan import manhattan_yaw, relative_yaw_candidates
-
+    """``line_yaw_from_images`` of every pair of a batch of (N, 3, H, W) images in [0, 1]."""
     def rgb(t: torch.Tensor) -> np.ndarray:
         return (t.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
 
-    return [relative_yaw_candidates(manhattan_yaw(rgb(a)), manhattan_yaw(rgb(b))) for a, b in zip(anchor, secondary)]
+    return [line_yaw_from_images(rgb(a), rgb(b)) for a, b in zip(anchor, secondary)]
 
 
 def line_yaw_from_images(anchor_rgb: np.ndarray, secondary_rgb: np.ndarray,
                          max_height: int = LINE_YAW_MAX_HEIGHT) -> Optional[np.ndarray]:
-    """The line-yaw candidates of one pair from RGB uint8 panoramas of any size (larger ones are first
-    reduced to ``max_height`` rows, the line detector's working size)."""
+    """Per pair, the four yaws of B in A that line up the wall lines of both images (psmnet_core.pose.manhattan),
+    or None where either image has no clear wall direction. RGB uint8 panoramas of any size (larger ones are
+    first reduced to ``max_height`` rows, the line detector's working size)."""
     from .pose.manhattan import manhattan_yaw, relative_yaw_candidates
 
     def fit(img: np.ndarray) -> np.ndarray:
@@ -102,22 +100,6 @@ def _snap_to_lines(pose: torch.Tensor, guess: torch.Tensor, candidates: Sequence
         if cand is not None:
             out[k, 2] = snap_yaw(float(g[k, 2]), cand)
     return out
-
-
-def _align(refiner_for, pose: torch.Tensor, stage: Any, use_lines: Sequence[bool]) -> Tuple[torch.Tensor, list]:
-    """The boundary registration of every pair, those with a line yaw under the narrow-yaw configuration."""
-    out = pose.clone()
-    results: list = [None] * len(pose)
-    for flag in (False, True):
-        idx = [k for k, u in enumerate(use_lines) if u == flag]
-        if not idx:
-            continue
-        refiner = refiner_for(flag)
-        sel = torch.as_tensor(idx, device=pose.device)
-        out[sel] = refiner(pose[sel], stage.equi_logits_anchor[sel], stage.equi_logits_secondary[sel])
-        for j, k in enumerate(idx):
-            results[k] = refiner.results[j]
-    return out, results
 
 
 def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose_guess: torch.Tensor,
@@ -155,11 +137,11 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
             line_ms = (time.perf_counter() - t0) * 1e3 / max(len(candidates), 1)
         if pose_refinement == "sp2+align":
             base = align_config or AlignConfig()
-
-            def refiner_for(lines: bool) -> BoundaryPoseRefiner:
-                return BoundaryPoseRefiner(dataclasses.replace(base, **LINE_YAW_ALIGN) if lines else base)
-
-            pose, align = _align(refiner_for, pose.detach(), stage, use_lines)
+            narrow = dataclasses.replace(base, **LINE_YAW_ALIGN)
+            refiner = BoundaryPoseRefiner(base)
+            pose = refiner(pose.detach(), stage.equi_logits_anchor, stage.equi_logits_secondary,
+                           configs=[narrow if u else base for u in use_lines])
+            align = refiner.results
     out = {
         "equi_logits_anchor": stage.equi_logits_anchor,
         "equi_logits_secondary": stage.equi_logits_secondary,

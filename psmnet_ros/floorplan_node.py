@@ -28,11 +28,9 @@ from pathlib import Path
 from typing import Any, Callable, Deque, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -246,13 +244,7 @@ class FloorplanNode(LifecycleNode):
         self._reset_tour()
         self._guard_change_state_service()
 
-        for name, (default, desc) in PARAMETERS.items():
-            self.declare_parameter(name, default, desc)
-        for name in PARAMETERS:
-            reason = validate_parameter(name, self.get_parameter(name).value)
-            if reason:
-                self.destroy_node()
-                raise ValueError(f"invalid parameter {name}: {reason}")
+        pair_node.declare_checked_parameters(self, PARAMETERS, validate_parameter)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         if self.get_parameter("autostart").value:
             if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
@@ -262,11 +254,7 @@ class FloorplanNode(LifecycleNode):
         return self.get_parameter(name).value
 
     def _on_set_parameters(self, params: List[Any]) -> SetParametersResult:
-        for p in params:
-            reason = validate_parameter(p.name, p.value)
-            if reason:
-                return SetParametersResult(successful=False, reason=reason)
-        return SetParametersResult(successful=True)
+        return pair_node.refuse_invalid(params, validate_parameter) or SetParametersResult(successful=True)
 
     def _reset_tour(self) -> None:
         self._odom_stamps: List[int] = []
@@ -678,29 +666,7 @@ class FloorplanNode(LifecycleNode):
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Console entry point ``psmnet_floorplan_node`` (ROS arguments: ``--ros-args -p name:=value -r from:=to``)."""
-    rclpy.init(args=sys.argv if argv is None else ["psmnet_floorplan_node", *argv])
-    context = rclpy.get_default_context()
-    node = None
-    code = 0
-    try:
-        executor = SingleThreadedExecutor()
-        node = FloorplanNode()
-        if node.configure_error:
-            code = 1
-        else:
-            executor.add_node(node)
-            executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if context.ok():  # a shutdown mid-transition raises a plain RCLError: the normal stop (see node.main)
-            raise
-    finally:
-        if node is not None:
-            node._release_all()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return pair_node.run_node(FloorplanNode, "psmnet_floorplan_node", argv)
 
 
 if __name__ == "__main__":

@@ -148,6 +148,28 @@ def validate_parameter(name: str, value: Any) -> Optional[str]:
     return None
 
 
+def declare_checked_parameters(node: Any, parameters: Dict[str, Tuple[Any, ParameterDescriptor]],
+                               validate: Callable[[str, Any], Optional[str]]) -> None:
+    """Declare every parameter, then check the values given at start-up; the first bad one destroys the node
+    and raises ValueError naming it (both nodes of the package start this way)."""
+    for name, (default, desc) in parameters.items():
+        node.declare_parameter(name, default, desc)
+    for name in parameters:
+        reason = validate(name, node.get_parameter(name).value)
+        if reason:
+            node.destroy_node()
+            raise ValueError(f"invalid parameter {name}: {reason}")
+
+
+def refuse_invalid(params: List[Any], validate: Callable[[str, Any], Optional[str]]) -> Optional[SetParametersResult]:
+    """The refusal of a run-time parameter change holding a bad value, or None when every value is good."""
+    for p in params:
+        reason = validate(p.name, p.value)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+    return None
+
+
 class PsmnetNode(LifecycleNode):
     """Lifecycle node: configure loads the model, activate subscribes, deactivate/cleanup release them."""
 
@@ -178,13 +200,7 @@ class PsmnetNode(LifecycleNode):
         self.configure_error: Optional[str] = None
         self._guard_change_state_service()
 
-        for name, (default, desc) in PARAMETERS.items():
-            self.declare_parameter(name, default, desc)
-        for name in PARAMETERS:
-            reason = validate_parameter(name, self.get_parameter(name).value)
-            if reason:
-                self.destroy_node()
-                raise ValueError(f"invalid parameter {name}: {reason}")
+        declare_checked_parameters(self, PARAMETERS, validate_parameter)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         if self.get_parameter("autostart").value:
@@ -196,10 +212,9 @@ class PsmnetNode(LifecycleNode):
         return self.get_parameter(name).value
 
     def _on_set_parameters(self, params: List[Any]) -> SetParametersResult:
-        for p in params:
-            reason = validate_parameter(p.name, p.value)
-            if reason:
-                return SetParametersResult(successful=False, reason=reason)
+        refused = refuse_invalid(params, validate_parameter)
+        if refused is not None:
+            return refused
         for p in params:  # apply the run-time ones
             if p.name == "max_pose_translation_m" and hasattr(self._estimator, "max_pose_translation_m"):
                 self._estimator.max_pose_translation_m = float(p.value)  # the estimator checks guesses too
@@ -559,15 +574,16 @@ class PsmnetNode(LifecycleNode):
                 pub.publish(msg)
 
 
-def main(argv: Optional[List[str]] = None) -> int:
-    """Console entry point ``psmnet_node`` (ROS arguments: ``--ros-args -p name:=value -r from:=to``)."""
-    rclpy.init(args=sys.argv if argv is None else ["psmnet_node", *argv])
+def run_node(node_cls: Callable[[], Any], program: str, argv: Optional[List[str]] = None) -> int:
+    """Start rclpy, spin one lifecycle node of ``node_cls`` until Ctrl-C or SIGTERM, release it; the exit code
+    (1 when the node's configuration failed at start-up). The console entry points of both nodes."""
+    rclpy.init(args=sys.argv if argv is None else [program, *argv])
     context = rclpy.get_default_context()
     node = None
     code = 0
     try:
         executor = SingleThreadedExecutor()
-        node = PsmnetNode()
+        node = node_cls()
         if node.configure_error:
             code = 1
         else:
@@ -588,6 +604,11 @@ def main(argv: Optional[List[str]] = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return code
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Console entry point ``psmnet_node`` (ROS arguments: ``--ros-args -p name:=value -r from:=to``)."""
+    return run_node(PsmnetNode, "psmnet_node", argv)
 
 
 if __name__ == "__main__":

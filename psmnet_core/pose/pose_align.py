@@ -438,7 +438,8 @@ class BoundaryPoseRefiner:
         self.config = config or AlignConfig()
         self.results: list = []
 
-    def __call__(self, pose, equi_logits_anchor, equi_logits_secondary):
+    def __call__(self, pose, equi_logits_anchor, equi_logits_secondary, configs=None):
+        """``configs``: one AlignConfig per pair (None: ``self.config`` for every pair)."""
         import time
 
         import torch
@@ -448,9 +449,11 @@ class BoundaryPoseRefiner:
         init = pose.detach().double().cpu().numpy()
         out = init.copy()
         self.results = []
+        if configs is not None and len(configs) != len(init):
+            raise ValueError(f"configs holds {len(configs)} entries for {len(init)} pairs")
         for k in range(len(init)):
             t0 = time.perf_counter()
-            res = align_pose(prob_a[k], prob_b[k], init[k], self.config)
+            res = align_pose(prob_a[k], prob_b[k], init[k], self.config if configs is None else configs[k])
             self.results.append((res, (time.perf_counter() - t0) * 1e3))
             if res.reliable:
                 out[k] = res.pose
