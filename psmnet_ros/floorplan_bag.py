@@ -101,18 +101,12 @@ def _odometry(reader: Any, conns: List[Any], topic: str, options: BagTourOptions
 
 def _messages(reader: Any, conns: List[Any], topic: str, skipped: List[str]) -> Any:
     """The topic's messages; a reader error (a damaged chunk) ends them with a message."""
-    it = iter(reader.messages(connections=conns))
-    n = 0
-    while True:
-        try:
-            item = next(it)
-        except StopIteration:
-            return
-        except Exception as exc:  # noqa: BLE001 - a damaged chunk ends the reading, not the tour
-            skipped.append(f"{topic}: the bag cannot be read past message {n} ({type(exc).__name__}: {exc})")
-            return
-        n += 1
-        yield item
+    from psmnet_ros.replay import _Messages
+
+    messages = _Messages(reader, conns)
+    yield from messages
+    if messages.error:
+        skipped.append(f"{topic}: {messages.error}")
 
 
 def read_bag_tour(bag: Path, image_dir: Path, options: BagTourOptions = BagTourOptions()) -> Tour:

@@ -290,24 +290,25 @@ def _output_connections(writer: Any, reader: Any, ts: Any, options: ReplayOption
 
 
 class _Messages:
-    """The bag's messages; a reader error (a damaged chunk) ends them and is kept in ``error``."""
+    """The bag's messages (of ``connections``, default all); a reader error (a damaged chunk) ends them and is
+    kept in ``error``. Shared by the replay, ``iter_bag_pairs`` and the floor-plan bag reader."""
 
-    def __init__(self, reader: Any) -> None:
+    def __init__(self, reader: Any, connections: Optional[List[Any]] = None) -> None:
         self.reader = reader
+        self.connections = connections
         self.count = 0
         self.error: Optional[str] = None
 
     def __iter__(self) -> Iterator[tuple]:
-        messages = iter(self.reader.messages())
+        messages = iter(self.reader.messages() if self.connections is None
+                        else self.reader.messages(connections=self.connections))
         while True:
             try:
                 item = next(messages)
             except StopIteration:
                 return
-            except Exception as exc:  # noqa: BLE001 - a damaged chunk ends the reading, not the replay
-                self.error = (f"the bag cannot be read past message {self.count} "
-                              f"({type(exc).__name__}: {exc}); the pairs before it were replayed")
-                tqdm.write(f"psmnet-replay: error: {self.error}", file=sys.stderr)
+            except Exception as exc:  # noqa: BLE001 - a damaged chunk ends the reading, not the run
+                self.error = f"the bag cannot be read past message {self.count} ({type(exc).__name__}: {exc})"
                 return
             self.count += 1
             yield item
@@ -382,6 +383,9 @@ def iter_bag_pairs(input_bag: Path, options: ReplayOptions = ReplayOptions(),
                     continue
                 yield PairFromBag(pair_id, stamp, pair.anchor_rgb, pair.secondary_rgb, np.asarray(pair.guess, float),
                               camera_height)
+    if messages.error:
+        counts["read_error"] = counts.get("read_error", 0) + 1
+        tqdm.write(f"{input_bag}: {messages.error}; the pairs before it were read", file=sys.stderr)
 
 
 def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: ReplayOptions = ReplayOptions()
@@ -448,12 +452,16 @@ def replay_bag(input_bag: Path, output_bag: Path, estimator: Any, options: Repla
                     answer(matched.pop(0), timestamp, writer, result_conns)
                     bar.set_postfix(pairs=len(records))
             bar.close()
+    read_error = None
+    if messages.error:
+        read_error = f"{messages.error}; the pairs before it were replayed"
+        tqdm.write(f"psmnet-replay: error: {read_error}", file=sys.stderr)
 
     if options.jsonl is not None:
         _write_jsonl_atomic(Path(options.jsonl), [record_to_json(r) for r in records])
     return ReplayResult(pairs=records, output_bag=output_bag, topics=chosen, camera_height=camera_height,
                         ground_truth=ground_truth, messages_read=messages.count, skipped_messages=skipped,
-                        read_error=messages.error)
+                        read_error=read_error)
 
 
 def _process(index: int, triple: tuple, estimator: Any, types: Any, camera_height: float,
