@@ -40,7 +40,9 @@ class EstimatorOptions:
     pose_refinement: str = DEFAULT_POSE_REFINEMENT
     yaw_from_lines: bool = True
     two_way: bool = False
-    mask_threshold: float = 0.5
+    single_view_blend: float = 0.5  # psmnet_core.layout.view_fusion; 0: PSMNet's map alone
+    single_view_checkpoint: str = ""  # empty: the shipped single-view model
+    mask_threshold: float = 0.6
     polygon_method: str = "mostly_manhattan"
     manhattan_threshold_deg: float = 10.0
     max_pose_translation_m: float = MAX_POSE_TRANSLATION_M
@@ -62,6 +64,7 @@ class EstimatorOptions:
         out = asdict(self)
         out.pop("device")
         out["onnx_dir"] = out["onnx_dir"] or None
+        out["single_view_checkpoint"] = out["single_view_checkpoint"] or None
         return out
 
     def changed_kwargs(self) -> Dict[str, Any]:
@@ -82,6 +85,11 @@ SPECS: Dict[str, OptionSpec] = {
                                  "multiple of 90 deg nearest the guess (psmnet_core.pose.manhattan; docs/pose_align.md)"),
     "two_way": OptionSpec("a second network pass with B as the anchor; the layout comes from a top-down view twice "
                           "as wide, so big rooms are not cut at its edge (twice the network time)"),
+    "single_view_blend": OptionSpec("share of the single-view model's two floors (merged through the refined pose) "
+                                    "in the floor map the layout is read from; 0: PSMNet's map alone "
+                                    "(docs/results.md, \"Blending in the single views\")", range=(0.0, 1.0)),
+    "single_view_checkpoint": OptionSpec("single-view model .pt for single_view_blend (empty: the shipped "
+                                         "single_view_default.pt)"),
     "mask_threshold": OptionSpec("probability above which a top-down pixel is floor", range=(0.0, 1.0), lo_open=True,
                                  hi_open=True),
     "polygon_method": OptionSpec("post-processing of the floor map into a polygon", choices=POLYGON_METHODS,

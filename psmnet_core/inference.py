@@ -31,8 +31,10 @@ from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
 from .pose.pose_align import AlignConfig, BoundaryPoseRefiner
 from .layout.two_way import canvas_grid, two_way_probs
+from .layout.view_fusion import blend_with_single_views
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
+DEFAULT_SINGLE_VIEW_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "single_view_default.pt"
 # pose refinements: "none": the pose is known exactly and the layout uses it as given (the paper's
 # ground-truth-pose setting); "sp2": the network's pose; "sp2+align": then register the two predicted floor
 # boundaries (psmnet_core.pose.pose_align), starting from the network's pose, keeping it when the registration is
@@ -274,6 +276,12 @@ class PSMNetEstimator:
                   top-down canvas twice as wide as A's view, B's pass filling it beyond A's grid
                   (psmnet_core.layout.two_way), so that big rooms are not cut at the view's edge; twice the
                   network time, off by default. ``topdown_prob`` stays A's own (S, S) map.
+    single_view_blend: share of the single-view model's two floor maps, merged through the refined pose, in
+                  the map the layout is read from (psmnet_core.layout.view_fusion; 0.5 by default, 0: PSMNet's
+                  map alone). The single-view model is ``single_view_checkpoint`` (None: the shipped
+                  ``single_view_default.pt``) or ``single_view_model``; it runs on the same backend. A
+                  ``model`` passed directly is used alone unless a single-view model or checkpoint is given too.
+                  ``topdown_prob`` is then the blended map.
     """
 
     def __init__(
@@ -292,6 +300,9 @@ class PSMNetEstimator:
         max_pose_translation_m: float = MAX_POSE_TRANSLATION_M,
         backend: str = "torch",
         onnx_dir: Union[str, os.PathLike, None] = None,
+        single_view_blend: float = 0.5,
+        single_view_checkpoint: Union[str, os.PathLike, Checkpoint, None] = None,
+        single_view_model: Optional[torch.nn.Module] = None,
     ) -> None:
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
@@ -303,17 +314,21 @@ class PSMNetEstimator:
             raise ValueError(f"manhattan_threshold_deg must be in (0, 45] degrees, got {manhattan_threshold_deg}")
         if not max_pose_translation_m > 0.0:
             raise ValueError(f"max_pose_translation_m must be a positive number of metres, got {max_pose_translation_m}")
+        if not 0.0 <= single_view_blend <= 1.0:  # NaN fails too
+            raise ValueError(f"single_view_blend must be in [0, 1], got {single_view_blend}")
         if num_threads is not None and int(num_threads) < 1:
             raise ValueError(f"num_threads must be >= 1, got {num_threads}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if backend == "onnxruntime" and model is not None:
+        if backend == "onnxruntime" and (model is not None or single_view_model is not None):
             raise ValueError("backend='onnxruntime' runs exported graphs; pass a checkpoint or onnx_dir, not a model")
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
         self.device = resolve_device(device)
         self.backend = backend
         self.metadata: dict = {}
+        use_single_views = single_view_blend > 0.0 and (
+            model is None or single_view_model is not None or single_view_checkpoint is not None)
         if model is None:
             if checkpoint is None:
                 if not DEFAULT_CHECKPOINT.is_file():
@@ -354,6 +369,72 @@ class PSMNetEstimator:
         self.max_pose_translation_m = float(max_pose_translation_m)
         # the grid the layout is read from: A's view, or the two-way canvas (an odd size is refused here)
         self.layout_grid = canvas_grid(self.grid) if self.two_way else self.grid
+        self.single_view_blend = float(single_view_blend) if use_single_views else 0.0
+        self.single_view_model = None
+        if self.single_view_blend > 0.0:
+            self.single_view_model = self._single_view(single_view_model, single_view_checkpoint, backend, num_threads)
+            if self.single_view_model is None:
+                self.single_view_blend = 0.0
+
+    def _single_view(self, model: Optional[torch.nn.Module], checkpoint: Union[str, os.PathLike, Checkpoint, None],
+                     backend: str, num_threads: Optional[int]) -> Optional[torch.nn.Module]:
+        """The single-view model to blend in, checked against this PSMNet before anything is built or exported;
+        None where the shipped one (neither given) does not fit."""
+        from .model import PSMNetConfig
+
+        if model is not None:
+            problem = self._single_view_mismatch(model.cfg)
+            if problem:
+                raise ValueError(f"single_view_model: {problem}; pass a matching single-view model or single_view_blend=0")
+            return model.to(self.device).eval()
+        shipped = checkpoint is None
+        if shipped:
+            if not DEFAULT_SINGLE_VIEW_CHECKPOINT.is_file():
+                raise FileNotFoundError(
+                    f"the shipped single-view checkpoint {DEFAULT_SINGLE_VIEW_CHECKPOINT} is missing; pass "
+                    "single_view_checkpoint=PATH or single_view_blend=0 (PSMNet's map alone)")
+            checkpoint = DEFAULT_SINGLE_VIEW_CHECKPOINT
+        ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+        try:  # compared with its defaults filled in, as an export writes it
+            cfg = PSMNetConfig.from_dict(ckpt.config)
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint {ckpt.path}: its config does not build a model: {exc}") from exc
+        problem = self._single_view_mismatch(cfg)
+        if problem and shipped:
+            # the shipped single-view model fits only the shipped PSMNet's sizes: a PSMNet trained at another
+            # size runs alone, as it was trained, and says so
+            warnings.warn(f"the shipped single-view model does not fit this PSMNet ({problem}); the layout comes "
+                          "from PSMNet's map alone (pass single_view_checkpoint to blend one in)")
+            return None
+        if problem:
+            raise ValueError(f"single_view_checkpoint {ckpt.path}: {problem}; pass a matching single-view "
+                             "checkpoint or single_view_blend=0")
+        if backend == "onnxruntime":
+            from .onnx_export import OnnxPSMNet
+
+            sv: torch.nn.Module = OnnxPSMNet(exported_onnx_dir(ckpt), expect_config=cfg.to_dict(),
+                                             num_threads=num_threads)
+        else:
+            sv = build_model_from_checkpoint(ckpt)
+        return sv.to(self.device).eval()
+
+    def _single_view_mismatch(self, sv_cfg: Any) -> str:
+        """What keeps a single-view model from blending with this PSMNet ("" when nothing)."""
+        if not sv_cfg.single_view:
+            return "it holds a two-view PSMNet, not a single-view model"
+        if (sv_cfg.topdown_size, sv_cfg.topdown_fov_deg) != (self.cfg.topdown_size, self.cfg.topdown_fov_deg):
+            return (f"its top-down grid ({sv_cfg.topdown_size} px, {sv_cfg.topdown_fov_deg:g} deg) differs from "
+                    f"PSMNet's ({self.cfg.topdown_size} px, {self.cfg.topdown_fov_deg:g} deg)")
+        if sv_cfg.equi_height != self.cfg.equi_height:
+            return f"it takes {sv_cfg.equi_height}-row panoramas, PSMNet {self.cfg.equi_height}"
+        return ""
+
+    def single_view_probs(self, anchor: torch.Tensor, secondary: torch.Tensor) -> Tuple[np.ndarray, np.ndarray]:
+        """The single-view model's (N, S, S) floor probabilities of the anchors and of the secondaries."""
+        n = anchor.shape[0]
+        logits = self.single_view_model(torch.cat([anchor, secondary], 0))["topdown_logits"]
+        prob = torch.sigmoid(logits.float())[:, 0].cpu().numpy()
+        return prob[:n], prob[n:]
 
     @classmethod
     def from_options(cls, checkpoint: Union[str, os.PathLike, Checkpoint, None], options: EstimatorOptions,
@@ -398,12 +479,19 @@ class PSMNetEstimator:
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
+            sv_ms = 0.0
+            if self.single_view_model is not None:
+                t_sv = time.perf_counter()
+                view_a, view_b = self.single_view_probs(a, b)
+                prob = np.stack([blend_with_single_views(prob[k], view_a[k], view_b[k], pose[k], self.grid,
+                                                         self.single_view_blend) for k in range(len(pairs))])
+                sv_ms = (time.perf_counter() - t_sv) * 1e3 / len(pairs)
             layout_prob = prob
             if self.two_way:
                 layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)
         self._sync()
         line_ms = out["line_yaw_ms"]
-        model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs) - line_ms
+        model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs) - line_ms - sv_ms
         results = []
         for k, p in enumerate(pairs):
             t1 = time.perf_counter()
@@ -422,6 +510,8 @@ class PSMNetEstimator:
                 "model_ms": model_ms,
                 "postprocess_ms": post_ms,
             }
+            if self.single_view_model is not None:
+                timing["single_view"] = sv_ms
             refinement = None
             if align:
                 cov, refinement = self._alignment_report(align[k][0], cov, h)
@@ -435,7 +525,7 @@ class PSMNetEstimator:
                     cov[2, :] = cov[:, 2] = 0.0
                     cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
             timing["total_ms"] = (p.preprocess_ms + model_ms + post_ms + timing.get("align", 0.0)
-                                  + timing.get("line_yaw", 0.0))
+                                  + timing.get("line_yaw", 0.0) + timing.get("single_view", 0.0))
             if len(pairs) > 1:
                 timing["batch_size"] = float(len(pairs))
             results.append(

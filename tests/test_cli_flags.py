@@ -30,10 +30,10 @@ def test_every_estimator_option_is_offered_alike_by_the_cli_tools_and_the_node()
         assert PARAMETERS[name][1].description == SPECS[name].help, name
         assert PARAMETERS[name][1].read_only == (not SPECS[name].runtime), name
     assert from_cli(infer) == defaults and from_cli(replay) == defaults
-    chosen = ["--pose-refinement", "sp2", "--mask-threshold", "0.6", "--polygon-method", "douglas_peucker",
+    chosen = ["--pose-refinement", "sp2", "--mask-threshold", "0.7", "--polygon-method", "douglas_peucker",
               "--backend", "onnxruntime", "--max-pose-translation-m", "20", "--two-way"]
     a = from_cli(infer_parser().parse_args(["p.jsonl", "--out", "o.jsonl", *chosen]))
     b = from_cli(replay_parser().parse_args(["bag", "--out", "o", *chosen]))
-    assert a == b and a.changed_kwargs() == {"pose_refinement": "sp2", "mask_threshold": 0.6,
+    assert a == b and a.changed_kwargs() == {"pose_refinement": "sp2", "mask_threshold": 0.7,
                                              "polygon_method": "douglas_peucker", "backend": "onnxruntime",
                                              "max_pose_translation_m": 20.0, "two_way": True}

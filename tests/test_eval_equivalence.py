@@ -35,3 +35,28 @@ def test_evaluation_and_estimator_agree_on_the_same_pairs(tiny_ckpt, refinement)
         ev_layout = mask_to_polygon(ev.prob, est.grid, threshold=est.mask_threshold).polygon * h
         assert len(got.layout) >= 3  # a real polygon, not two empty ones
         assert got.layout.shape == ev_layout.shape and np.allclose(got.layout, ev_layout, atol=1e-6)
+
+
+def test_evaluation_blends_the_single_views_as_the_estimator_does(tiny_ckpt):
+    import torch
+
+    from psmnet_core.experiments.evaluate import SingleViewUnionPredictor
+    from psmnet_core.model import PSMNet, PSMNetConfig
+
+    torch.manual_seed(3)
+    sv = PSMNet(PSMNetConfig.tiny(single_view=True)).eval()
+    est = PSMNetEstimator(tiny_ckpt, single_view_model=sv, single_view_blend=0.5)
+    alone = PSMNetEstimator(tiny_ckpt, single_view_blend=0.0)
+    cfg = est.cfg
+    p = make_pair(5, width=2 * cfg.equi_height)
+    rec = synth_pair_to_record(p)
+    guess = rec.pose + np.array([0.1, 0.1, 0.15])
+    batch = collate_pairs([record_to_item(dataclasses.replace(rec, pose_guess=guess), est.grid, cfg.equi_height)])
+    ev = PSMNetPredictor(est.model, "cpu", single_views=SingleViewUnionPredictor(sv), single_view_blend=0.5)(batch)[0]
+    h = p.camera_height
+    args = (p.anchor_rgb, p.secondary_rgb, (guess[0] * h, guess[1] * h, guess[2]), h)
+    got = est.estimate(*args)
+    np.testing.assert_allclose(got.topdown_prob, ev.prob, atol=1e-5)
+    assert not np.allclose(got.topdown_prob, alone.estimate(*args).topdown_prob, atol=1e-3)
+    with pytest.raises(ValueError, match="single-view model"):
+        PSMNetPredictor(est.model, "cpu", single_view_blend=0.5)

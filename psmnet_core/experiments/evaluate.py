@@ -24,7 +24,12 @@ uniform in [-40, 40] degrees (seeded by the pair's position, so every row and ru
 sees the same noise). The sweep (paper Fig. 5) uses fixed sizes k x (0.1 m, 4 deg),
 k = 0..10, in a random direction with a random sign.
 
-Every table thresholds the top-down maps at ``--mask-threshold`` (0.5, as the estimator), but one:
+PSMNet's row is the estimator's layout: with ``--single-view-blend`` above 0 (0.5 by default, as the
+estimator) its floor map is PSMNet's joint map blended with the single-view model's two maps merged
+through PSMNet's refined pose (psmnet_core.layout.view_fusion); ``--single-view-blend 0`` is PSMNet's
+map alone. The union row is the baseline above, through the guess, whatever the blend.
+
+Every table thresholds the top-down maps at ``--mask-threshold`` (0.6, as the estimator), but one:
 the threshold table gives the overall IoU at several thresholds (``--threshold-table``), with the true
 and the noisy pose, for PSMNet, the union baseline, two other ways to merge the single views (the
 paper's: per-view polygons, their union, then Mostly Manhattan; and plain per-view Mostly Manhattan
@@ -70,6 +75,7 @@ from ..estimator_options import EstimatorOptions
 from ..inference import (DEFAULT_POSE_REFINEMENT, LINE_YAW_MAX_HEIGHT, POSE_REFINEMENTS, line_yaw_from_images,
                         run_stages)
 from ..layout.two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
+from ..layout.view_fusion import blend_with_single_views
 from ..geometry.topdown import TopDownGrid
 from ..layout.postprocess import mask_to_polygon, polygon_to_mostly_manhattan
 
@@ -126,11 +132,20 @@ def check_same_grid(psmnet_cfg, single_view_cfg) -> None:
 
 
 class PSMNetPredictor:
-    """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference)."""
+    """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference);
+    with ``single_views`` (the union baseline's predictor, for its per-view maps) and ``single_view_blend`` > 0,
+    the floor map blended with the single views through the refined pose, as the estimator's."""
 
     def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT,
                  two_way: bool = False, yaw_from_lines: bool = True,
-                 line_source: Optional[Callable[[str], Optional[np.ndarray]]] = None):
+                 line_source: Optional[Callable[[str], Optional[np.ndarray]]] = None,
+                 single_views: Optional["SingleViewUnionPredictor"] = None, single_view_blend: float = 0.0):
+        if not 0.0 <= single_view_blend <= 1.0:
+            raise ValueError(f"single_view_blend must be in [0, 1], got {single_view_blend}")
+        if single_view_blend > 0.0 and single_views is None:
+            raise ValueError("single_view_blend > 0 needs the single-view model (single_views)")
+        self.single_views = single_views if single_view_blend > 0.0 else None
+        self.single_view_blend = float(single_view_blend) if self.single_views is not None else 0.0
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
         self.model, self.device, self.pose_refinement = model, device, pose_refinement
@@ -156,6 +171,10 @@ class PSMNetPredictor:
                             yaw_from_lines=self.yaw_from_lines, line_candidates=lines)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
+        if self.single_views is not None:
+            views = self.single_views.view_probs(batch)
+            prob = np.stack([blend_with_single_views(prob[i], va, vb, pose[i], self.grid, self.single_view_blend)
+                             for i, (va, vb) in enumerate(views)])
         if self.two_way:
             prob = two_way_probs(self.model, b["anchor"], b["secondary"], out["pose"], prob, self.grid)
         return [Prediction(pose=pose[i], prob=prob[i], grid=self.canvas) for i in range(len(prob))]
@@ -610,8 +629,13 @@ def build_parser() -> argparse.ArgumentParser:
                    default="on" if EstimatorOptions().yaw_from_lines else "off",
                    help="the yaw from both images' wall lines before the refinement, as the estimator's option "
                         "(psmnet_core.pose.manhattan; default as in the estimator)")
-    p.add_argument("--mask-threshold", type=float, default=0.5,  # range checked below, naming only this option
-                   help="probability above which a top-down pixel is floor, both rows (default 0.5, as the estimator)")
+    p.add_argument("--mask-threshold", type=float, default=EstimatorOptions().mask_threshold,  # range checked below
+                   help=f"probability above which a top-down pixel is floor, both rows (default "
+                        f"{EstimatorOptions().mask_threshold:g}, as the estimator)")
+    p.add_argument("--single-view-blend", type=float, default=EstimatorOptions().single_view_blend,
+                   help="share of the single-view model's floors in PSMNet's row, merged through PSMNet's refined "
+                        "pose (psmnet_core.layout.view_fusion; 0: PSMNet's map alone; default "
+                        f"{EstimatorOptions().single_view_blend:g}, as the estimator)")
     p.add_argument("--threshold-table", default=",".join(f"{t:g}" for t in THRESHOLDS),
                    help="comma-separated thresholds of the threshold table (empty: skip it)")
     p.add_argument("--pictures", type=int_in(0, MAX_PICTURES), default=0,
@@ -648,6 +672,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             raise ValueError(f"--threshold-table: expected comma-separated numbers in (0, 1), got {args.threshold_table!r}")
         if not 0.0 < args.mask_threshold < 1.0:
             raise ValueError(f"--mask-threshold: expected a number in (0, 1), got {args.mask_threshold}")
+        if not 0.0 <= args.single_view_blend <= 1.0:
+            raise ValueError(f"--single-view-blend: expected a number in [0, 1], got {args.single_view_blend}")
         if not 0 <= args.pictures <= MAX_PICTURES:
             raise ValueError(f"--pictures: expected a number of pairs from 0 to {MAX_PICTURES}, got {args.pictures}")
         weights = Path(__file__).resolve().parents[1] / "weights"
@@ -664,16 +690,20 @@ def main(argv: Optional[List[str]] = None) -> int:
             cfg = model.cfg
             two_way = args.two_way == "on"
             lines = args.yaw_from_lines == "on"
-            psm = PSMNetPredictor(model, args.device, args.pose_refinement, two_way, lines)
-            psm_true = PSMNetPredictor(model, args.device, args.true_pose_refinement, two_way, lines)
             sv = args.single_view_checkpoint or str(weights / "single_view_default.pt")
             uni = None
             if sv and Path(sv).is_file() or args.single_view_checkpoint:
                 sv_model = load_model(sv, args.device, single_view=True)
                 check_same_grid(cfg, sv_model.cfg)
                 uni = SingleViewUnionPredictor(sv_model, args.device, extend=two_way)
+            elif args.single_view_blend > 0:
+                raise FileNotFoundError(f"no single-view checkpoint ({sv}) for --single-view-blend "
+                                        f"{args.single_view_blend:g}; pass --single-view-checkpoint or --single-view-blend 0")
             else:
                 log.warning("no single-view checkpoint (%s): the union baseline row is left out", sv)
+            blend = {"single_views": uni, "single_view_blend": args.single_view_blend}
+            psm = PSMNetPredictor(model, args.device, args.pose_refinement, two_way, lines, **blend)
+            psm_true = PSMNetPredictor(model, args.device, args.true_pose_refinement, two_way, lines, **blend)
         kind = detect_kind(args.data)
         spec: Dict[str, Any] = {"kind": kind, "path": args.data, "root": args.data}
         if kind == "pair_files":
@@ -704,6 +734,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             "true_pose_refinement": None if args.oracle else args.true_pose_refinement,
             "two_way": None if args.oracle else psm.two_way,
             "yaw_from_lines": None if args.oracle else psm.yaw_from_lines,
+            "single_view_blend": None if args.oracle else psm.single_view_blend,
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "mask_threshold": args.mask_threshold, "seed": args.seed, "seconds": round(time.time() - t0, 1)}

@@ -1,0 +1,45 @@
+"""PSMNet's joint floor map blended with the single-view model's two floors, merged through PSMNet's pose.
+
+Why: on real panoramas the single-view model's floors, merged through a pose, carry over better than
+PSMNet's joint map (the real sample tour with the true pose: the union at a threshold of 0.8 scores
+73.1 % against PSMNet's 69.3 %), while on our synthetic rooms PSMNet's map is the better one, and only
+PSMNet refines the pose. Their mean keeps both: where PSMNet drops the floor one camera sees (the tour's
+second largest failure kind) the two single views still hold it, and where a single view calls floor
+through a door PSMNet's map pulls it back. Measured and chosen in docs/results.md ("Blending in the
+single views").
+
+    fused = (1 - share) * joint + share * max(view_A, view_B warped into A through the pose)
+
+``share`` (the estimator's ``single_view_blend``) 0 is PSMNet's map alone. The union takes the maximum,
+as the single-view baseline does, and over-covers; the blend is read at a mask threshold of 0.6
+(the estimator's default), which suits PSMNet's map alone as well as 0.5 does.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry.topdown import TopDownGrid
+from .two_way import warp_topdown
+
+DEFAULT_SINGLE_VIEW_SHARE = 0.5  # chosen on the synthetic validation pairs and the tour's select half
+
+
+def single_view_union(view_a: np.ndarray, view_b: np.ndarray, pose: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+    """The two single-view (S, S) floor maps merged in A's grid: the per-pixel maximum of A's map and B's
+    warped through the pose of B in A (camera heights)."""
+    return np.maximum(np.asarray(view_a, np.float32), warp_topdown(view_b, pose, grid))
+
+
+def blend_with_single_views(joint: np.ndarray, view_a: np.ndarray, view_b: np.ndarray, pose: np.ndarray,
+                            grid: TopDownGrid, share: float = DEFAULT_SINGLE_VIEW_SHARE) -> np.ndarray:
+    """(1 - ``share``) x PSMNet's joint (S, S) map + ``share`` x the single views' union through ``pose``."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"the single views' share must be in [0, 1], got {share}")
+    joint = np.asarray(joint, np.float32)
+    if joint.shape != (grid.size, grid.size) or np.shape(view_a) != joint.shape or np.shape(view_b) != joint.shape:
+        raise ValueError(f"the maps must all be {grid.size} x {grid.size} (the top-down grid), got "
+                         f"{joint.shape}, {np.shape(view_a)} and {np.shape(view_b)}")
+    if share == 0.0:
+        return joint
+    union = single_view_union(view_a, view_b, pose, grid)
+    return ((1.0 - share) * joint + share * union).astype(np.float32)

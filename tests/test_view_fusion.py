@@ -1,0 +1,116 @@
+"""The blend of PSMNet's joint map with the single-view model's floors (psmnet_core.layout.view_fusion), and the
+estimator's single_view_blend option."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from psmnet_core.geometry.topdown import TopDownGrid
+from psmnet_core.inference import PSMNetEstimator
+from psmnet_core.layout.two_way import warp_topdown
+from psmnet_core.layout.view_fusion import blend_with_single_views, single_view_union
+from psmnet_core.model import PSMNet, PSMNetConfig
+
+
+GRID = TopDownGrid(size=64, fov_deg=160.0)
+
+
+def _square(r0: int, r1: int, c0: int, c1: int, value: float = 1.0) -> np.ndarray:
+    m = np.zeros((GRID.size, GRID.size), np.float32)
+    m[r0:r1, c0:c1] = value
+    return m
+
+
+def test_share_zero_is_psmnet_alone_and_share_one_the_union():
+    rng = np.random.default_rng(0)
+    joint, va, vb = (rng.random((64, 64)).astype(np.float32) for _ in range(3))
+    pose = np.array([0.3, -0.2, 0.4])
+    assert np.array_equal(blend_with_single_views(joint, va, vb, pose, GRID, share=0.0), joint)
+    union = single_view_union(va, vb, pose, GRID)
+    assert np.allclose(blend_with_single_views(joint, va, vb, pose, GRID, share=1.0), union)
+    half = blend_with_single_views(joint, va, vb, pose, GRID, share=0.5)
+    assert np.allclose(half, 0.5 * joint + 0.5 * union, atol=1e-6)
+
+
+def test_b_floor_is_carried_through_the_pose():
+    """B's floor lands in A's grid where the pose puts it: the pixels only B calls floor are raised by the share,
+    the pixels nobody calls floor stay at PSMNet's value."""
+    view_a = _square(20, 30, 20, 30)
+    view_b = _square(20, 30, 20, 30)
+    pose = np.array([GRID.pixel_size * 16, 0.0, 0.0])  # B stands 16 pixels along +x of A
+    joint = np.zeros_like(view_a)
+    fused = blend_with_single_views(joint, view_a, view_b, pose, GRID, share=0.4)
+    warped = warp_topdown(view_b, pose, GRID)
+    moved = np.argwhere(warped > 0.99)
+    assert len(moved) > 50 and not np.array_equal(warped > 0.99, view_a > 0.99)
+    assert np.allclose(fused[warped > 0.99], 0.4)  # B's floor at its place in A
+    assert np.allclose(fused[view_a > 0.99], 0.4)  # A's own
+    nobody = (warped < 1e-6) & (view_a < 1e-6)
+    assert np.all(fused[nobody] == 0.0)
+
+
+def test_blend_pulls_back_floor_that_only_the_single_views_claim():
+    joint = _square(10, 40, 10, 40, 0.9)  # PSMNet: this room
+    view_a = _square(10, 50, 10, 50, 0.9)  # A's single view also calls the next room floor
+    fused = blend_with_single_views(joint, view_a, np.zeros_like(joint), np.zeros(3), GRID, share=0.5)
+    assert np.all(fused[15:35, 15:35] > 0.6)  # both agree: above the default threshold
+    assert np.all(fused[42:48, 42:48] < 0.6)  # the single view alone: below it
+
+
+def test_bad_maps_and_shares_are_refused_by_name():
+    m = np.zeros((64, 64), np.float32)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        blend_with_single_views(m, m, m, np.zeros(3), GRID, share=1.5)
+    with pytest.raises(ValueError, match="64 x 64"):
+        blend_with_single_views(m, np.zeros((32, 32)), m, np.zeros(3), GRID)
+
+
+# ---- the estimator ----------------------------------------------------------------------------------
+
+def _models():
+    torch.manual_seed(0)
+    psm = PSMNet(PSMNetConfig.tiny()).eval()
+    torch.manual_seed(1)
+    sv = PSMNet(PSMNetConfig.tiny(single_view=True)).eval()
+    return psm, sv
+
+
+def _pano(h: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return cv2.resize(rng.integers(0, 256, (h // 8, h // 4, 3), dtype=np.uint8), (2 * h, h))
+
+
+def test_estimator_blends_the_single_views_through_its_refined_pose():
+    psm, sv = _models()
+    a, b, guess, h = _pano(128, 1), _pano(128, 2), np.array([0.8, -0.4, 0.3]), 1.5
+    alone = PSMNetEstimator(model=psm, single_view_blend=0.0).estimate(a, b, guess, h)
+    est = PSMNetEstimator(model=psm, single_view_model=sv, single_view_blend=0.5)
+    res = est.estimate(a, b, guess, h)
+    assert np.allclose(res.pose, alone.pose)  # the blend changes the layout only
+    ta, tb = (est.prepare(a, b, guess, h).anchor[None], est.prepare(a, b, guess, h).secondary[None])
+    with torch.no_grad():
+        views = torch.sigmoid(sv(torch.cat([ta, tb]))["topdown_logits"])[:, 0].numpy()
+    pose_units = np.array([res.pose[0] / h, res.pose[1] / h, res.pose[2]])
+    expect = blend_with_single_views(alone.topdown_prob, views[0], views[1], pose_units, est.grid, 0.5)
+    assert np.allclose(res.topdown_prob, expect, atol=1e-5)
+    assert not np.allclose(res.topdown_prob, alone.topdown_prob, atol=1e-3)
+    assert res.timing_ms["single_view"] > 0 and "single_view" not in alone.timing_ms
+
+
+def test_a_model_passed_alone_runs_alone():
+    psm, _ = _models()
+    est = PSMNetEstimator(model=psm)
+    assert est.single_view_blend == 0.0 and est.single_view_model is None
+
+
+def test_mismatched_single_view_models_are_refused_naming_what_differs():
+    psm, sv = _models()
+    with pytest.raises(ValueError, match="two-view PSMNet"):
+        PSMNetEstimator(model=psm, single_view_model=psm)
+    big = PSMNet(PSMNetConfig.tiny(single_view=True, topdown_size=32)).eval()
+    with pytest.raises(ValueError, match=r"top-down grid \(32 px"):
+        PSMNetEstimator(model=psm, single_view_model=big)
+    with pytest.raises(ValueError, match=r"single_view_blend must be in \[0, 1\]"):
+        PSMNetEstimator(model=psm, single_view_model=sv, single_view_blend=-0.1)
