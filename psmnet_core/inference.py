@@ -106,7 +106,9 @@ def _snap_to_lines(pose: torch.Tensor, guess: torch.Tensor, candidates: Sequence
 
 def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose_guess: torch.Tensor,
                pose_refinement: str, align_config: Optional[Any] = None, yaw_from_lines: bool = False,
-               line_candidates: Optional[Sequence[Optional[np.ndarray]]] = None) -> Tuple[dict, list]:
+               line_candidates: Optional[Sequence[Optional[np.ndarray]]] = None,
+               single_view_equi: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+               single_view_share: float = 0.0) -> Tuple[dict, list]:
     """The network as the estimator and the evaluation run it: pose stage -> refinement -> layout stage.
 
     ``pose_refinement``: "none" (the layout through the guess, taken as exact), "sp2" (through SP2's pose)
@@ -115,7 +117,10 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
     wall lines of both images (psmnet_core.pose.manhattan) where both have a clear direction; the registration
     then starts there and may move the yaw only a few degrees (``LINE_YAW_ALIGN``). ``line_candidates``: per
     pair, the candidates from larger images than the network's (``line_yaw_from_images``); None: from
-    ``anchor`` and ``secondary`` as given. Returns the output dict
+    ``anchor`` and ``secondary`` as given. ``single_view_equi``: the single-view model's equirect floor logits
+    (N, 1, H, W) of the anchors and of the secondaries; with "sp2+align" the registration then aligns the
+    boundaries of (1 - ``single_view_share``) x PSMNet's logits + ``single_view_share`` x the single view's
+    (psmnet_core.layout.view_fusion; docs/results.md). Returns the output dict
     (``pose`` is the pose the layout used, ``line_yaw`` per pair whether the line yaw was used) and, for
     "sp2+align", the (AlignResult, milliseconds) of each pair."""
     if pose_refinement not in POSE_REFINEMENTS:
@@ -141,8 +146,12 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
             base = align_config or AlignConfig()
             narrow = dataclasses.replace(base, **LINE_YAW_ALIGN)
             refiner = BoundaryPoseRefiner(base)
-            pose = refiner(pose.detach(), stage.equi_logits_anchor, stage.equi_logits_secondary,
-                           configs=[narrow if u else base for u in use_lines])
+            logits_a, logits_b = stage.equi_logits_anchor, stage.equi_logits_secondary
+            if single_view_equi is not None and single_view_share > 0.0:
+                s = float(single_view_share)
+                logits_a = (1.0 - s) * logits_a + s * single_view_equi[0].to(logits_a)
+                logits_b = (1.0 - s) * logits_b + s * single_view_equi[1].to(logits_b)
+            pose = refiner(pose.detach(), logits_a, logits_b, configs=[narrow if u else base for u in use_lines])
             align = refiner.results
     out = {
         "equi_logits_anchor": stage.equi_logits_anchor,
@@ -429,18 +438,14 @@ class PSMNetEstimator:
             return f"it takes {sv_cfg.equi_height}-row panoramas, PSMNet {self.cfg.equi_height}"
         return ""
 
-    def single_view_probs(self, anchor: torch.Tensor, secondary: torch.Tensor) -> Tuple[np.ndarray, np.ndarray]:
-        """The single-view model's (N, S, S) floor probabilities of the anchors and of the secondaries."""
+    def single_view_outputs(self, anchor: torch.Tensor, secondary: torch.Tensor) -> dict:
+        """The single-view model on both views: ``topdown_prob`` (anchors, secondaries), each (N, S, S) numpy,
+        and ``equi_logits`` (anchors, secondaries), each (N, 1, H, W), for the registration."""
         n = anchor.shape[0]
-        logits = self.single_view_model(torch.cat([anchor, secondary], 0))["topdown_logits"]
-        prob = torch.sigmoid(logits.float())[:, 0].cpu().numpy()
-        return prob[:n], prob[n:]
-
-    @classmethod
-    def from_options(cls, checkpoint: Union[str, os.PathLike, Checkpoint, None], options: EstimatorOptions,
-                     num_threads: Optional[int] = None) -> "PSMNetEstimator":
-        """The estimator an entry point's options describe (psmnet_core.estimator_options)."""
-        return cls(checkpoint, device=options.device, num_threads=num_threads, **options.estimator_kwargs())
+        out = self.single_view_model(torch.cat([anchor, secondary], 0))
+        prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
+        equi = out["equi_logits_anchor"]
+        return {"topdown_prob": (prob[:n], prob[n:]), "equi_logits": (equi[:n], equi[n:])}
 
     # ------------------------------------------------------------------------------------------
     def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:
@@ -472,20 +477,24 @@ class PSMNetEstimator:
         b = torch.stack([p.secondary for p in pairs]).to(self.device)
         guess = torch.as_tensor(np.stack([p.pose_units for p in pairs]), dtype=torch.float32, device=self.device)
         with torch.inference_mode():
+            sv_ms, views = 0.0, None
+            if self.single_view_model is not None:
+                t_sv = time.perf_counter()
+                views = self.single_view_outputs(a, b)
+                sv_ms = (time.perf_counter() - t_sv) * 1e3 / len(pairs)
             # the alignment runs between SP2 and the layout branch, so the layout uses the aligned pose
             out, align = run_stages(self.model, a, b, guess, self.pose_refinement, self.align_config,
                                     yaw_from_lines=self.yaw_from_lines,
-                                    line_candidates=[p.line_candidates for p in pairs])
+                                    line_candidates=[p.line_candidates for p in pairs],
+                                    single_view_equi=None if views is None else views["equi_logits"],
+                                    single_view_share=self.single_view_blend)
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
-            sv_ms = 0.0
-            if self.single_view_model is not None:
-                t_sv = time.perf_counter()
-                view_a, view_b = self.single_view_probs(a, b)
+            if views is not None:
+                view_a, view_b = views["topdown_prob"]
                 prob = np.stack([blend_with_single_views(prob[k], view_a[k], view_b[k], pose[k], self.grid,
                                                          self.single_view_blend) for k in range(len(pairs))])
-                sv_ms = (time.perf_counter() - t_sv) * 1e3 / len(pairs)
             layout_prob = prob
             if self.two_way:
                 layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)

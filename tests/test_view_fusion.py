@@ -114,3 +114,36 @@ def test_mismatched_single_view_models_are_refused_naming_what_differs():
         PSMNetEstimator(model=psm, single_view_model=big)
     with pytest.raises(ValueError, match=r"single_view_blend must be in \[0, 1\]"):
         PSMNetEstimator(model=psm, single_view_model=sv, single_view_blend=-0.1)
+
+
+def test_the_registration_aligns_the_blended_boundaries():
+    """run_stages registers (1 - s) x PSMNet's + s x the single view's equirect logits: the single view's logits
+    equal to PSMNet's leave the pose as it was; true floor boundaries in their place pull it to the true pose."""
+    from psmnet_core.inference import run_stages
+    from psmnet_core.synth import make_pair
+
+    psm, _ = _models()
+    est = PSMNetEstimator(model=psm, single_view_blend=0.0)
+    p = make_pair(11, width=128)
+    h = p.camera_height
+    guess_m = p.pose + np.array([0.25 * h, -0.2 * h, 0.0])
+    prep = est.prepare(p.anchor_rgb, p.secondary_rgb, guess_m, h)
+    a, b = prep.anchor[None], prep.secondary[None]
+    guess = torch.as_tensor(prep.pose_units[None], dtype=torch.float32)
+
+    def logits(mask):
+        return torch.as_tensor(np.where(mask, 8.0, -8.0), dtype=torch.float32)[None, None]
+
+    with torch.no_grad():
+        stage = psm.pose_stage(a, b, guess)
+        base, _ = run_stages(psm, a, b, guess, "sp2+align")
+        same, _ = run_stages(psm, a, b, guess, "sp2+align",
+                             single_view_equi=(stage.equi_logits_anchor, stage.equi_logits_secondary),
+                             single_view_share=0.7)
+        truth = (logits(p.floor_mask_anchor), logits(p.floor_mask_secondary))
+        fitted, _ = run_stages(psm, a, b, guess, "sp2+align", single_view_equi=truth, single_view_share=1.0)
+    assert torch.allclose(same["pose"], base["pose"], atol=1e-5)
+    true_units = np.array([p.pose[0] / h, p.pose[1] / h, p.pose[2]])
+    err = np.hypot(*(fitted["pose"][0, :2].double().numpy() - true_units[:2]))
+    err_base = np.hypot(*(base["pose"][0, :2].double().numpy() - true_units[:2]))
+    assert err < 0.08 and err < 0.5 * err_base

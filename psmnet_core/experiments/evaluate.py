@@ -167,14 +167,16 @@ class PSMNetPredictor:
                 if k not in self._lines:
                     self._lines[k] = self.line_source(k)
             lines = [self._lines[k] for k in b["id"]]
+        views = self.single_views.view_outputs(batch) if self.single_views is not None else None
+        equi = None if views is None else tuple(torch.stack([v[k] for v in views]).to(self.device) for k in (2, 3))
         out, _ = run_stages(self.model, b["anchor"], b["secondary"], b["pose_guess"], self.pose_refinement,
-                            yaw_from_lines=self.yaw_from_lines, line_candidates=lines)
+                            yaw_from_lines=self.yaw_from_lines, line_candidates=lines,
+                            single_view_equi=equi, single_view_share=self.single_view_blend)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
-        if self.single_views is not None:
-            views = self.single_views.view_probs(batch)
-            prob = np.stack([blend_with_single_views(prob[i], va, vb, pose[i], self.grid, self.single_view_blend)
-                             for i, (va, vb) in enumerate(views)])
+        if views is not None:
+            prob = np.stack([blend_with_single_views(prob[i], v[0], v[1], pose[i], self.grid, self.single_view_blend)
+                             for i, v in enumerate(views)])
         if self.two_way:
             prob = two_way_probs(self.model, b["anchor"], b["secondary"], out["pose"], prob, self.grid)
         return [Prediction(pose=pose[i], prob=prob[i], grid=self.canvas) for i in range(len(prob))]
@@ -209,17 +211,24 @@ class SingleViewUnionPredictor:
         self._cache: Dict[str, tuple] = {}
 
     @torch.no_grad()
-    def view_probs(self, batch: Dict[str, Any]) -> List[tuple]:
-        """(prob A, prob B) per pair, cached by pair id (they do not depend on the pose)."""
+    def view_outputs(self, batch: Dict[str, Any]) -> List[tuple]:
+        """(top-down prob A, prob B, equirect floor logits A, logits B) per pair, cached by pair id (they do
+        not depend on the pose)."""
         ids = batch["id"]
         todo = [i for i, k in enumerate(ids) if k not in self._cache]
         if todo:
             imgs = torch.cat([batch["anchor"][todo], batch["secondary"][todo]], 0).to(self.device)
-            prob = torch.sigmoid(self.model(imgs)["topdown_logits"].float())[:, 0].cpu().numpy()
+            out = self.model(imgs)
+            prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
+            equi = out["equi_logits_anchor"].cpu()
             n = len(todo)
             for j, i in enumerate(todo):
-                self._cache[ids[i]] = (prob[j], prob[n + j])
+                self._cache[ids[i]] = (prob[j], prob[n + j], equi[j], equi[n + j])
         return [self._cache[k] for k in ids]
+
+    def view_probs(self, batch: Dict[str, Any]) -> List[tuple]:
+        """(prob A, prob B) per pair."""
+        return [v[:2] for v in self.view_outputs(batch)]
 
     def __call__(self, batch: Dict[str, Any]) -> List[Prediction]:
         guesses = batch["pose_guess"].double().numpy()
