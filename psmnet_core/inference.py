@@ -447,6 +447,12 @@ class PSMNetEstimator:
         equi = out["equi_logits_anchor"]
         return {"topdown_prob": (prob[:n], prob[n:]), "equi_logits": (equi[:n], equi[n:])}
 
+    @classmethod
+    def from_options(cls, checkpoint: Union[str, os.PathLike, Checkpoint, None], options: EstimatorOptions,
+                     num_threads: Optional[int] = None) -> "PSMNetEstimator":
+        """The estimator an entry point's options describe (psmnet_core.estimator_options)."""
+        return cls(checkpoint, device=options.device, num_threads=num_threads, **options.estimator_kwargs())
+
     # ------------------------------------------------------------------------------------------
     def prepare(self, anchor_rgb: np.ndarray, secondary_rgb: np.ndarray, pose_guess: Any, camera_height: float) -> PreparedPair:
         """Validate and resize one pair (ValueError naming the problem)."""

@@ -222,7 +222,7 @@ class _MapsAsLogits(torch.nn.Module):
 
     def forward(self, imgs):
         m = torch.as_tensor(np.stack(self.masks[: len(imgs)]), dtype=torch.float32)[:, None]
-        return {"topdown_logits": 20.0 * (m - 0.5)}
+        return {"topdown_logits": 20.0 * (m - 0.5), "equi_logits_anchor": torch.zeros(len(imgs), 1, *imgs.shape[-2:])}
 
 
 def test_union_on_the_canvas_reaches_past_a_s_view():
