@@ -42,6 +42,7 @@ class EstimatorOptions:
     two_way: bool = False
     single_view_blend: float = 0.5  # psmnet_core.layout.view_fusion; 0: PSMNet's map alone
     single_view_checkpoint: str = ""  # empty: the shipped single-view model
+    mirror_tta: bool = True  # psmnet_core.layout.mirror
     mask_threshold: float = 0.6
     polygon_method: str = "mostly_manhattan"
     manhattan_threshold_deg: float = 10.0
@@ -90,6 +91,8 @@ SPECS: Dict[str, OptionSpec] = {
                                     "(docs/results.md, \"Blending in the single views\")", range=(0.0, 1.0)),
     "single_view_checkpoint": OptionSpec("single-view model .pt for single_view_blend (empty: the shipped "
                                          "single_view_default.pt)"),
+    "mirror_tta": OptionSpec("also run the networks on the left-right mirrored panoramas and average the floor "
+                             "maps (test-time augmentation, about 1.7x the network time; docs/results.md)"),
     "mask_threshold": OptionSpec("probability above which a top-down pixel is floor", range=(0.0, 1.0), lo_open=True,
                                  hi_open=True),
     "polygon_method": OptionSpec("post-processing of the floor map into a polygon", choices=POLYGON_METHODS,

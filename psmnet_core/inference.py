@@ -31,7 +31,8 @@ from .estimate import PairEstimate
 from .geometry.equirect import check_equirect_shape
 from .pose.pose_align import AlignConfig, BoundaryPoseRefiner
 from .layout.two_way import canvas_grid, two_way_probs
-from .layout.view_fusion import blend_with_single_views
+from .layout.mirror import mirrored_joint_probs
+from .layout.view_fusion import blend_with_single_views, single_view_outputs
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "psmnet_default.pt"
 DEFAULT_SINGLE_VIEW_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "single_view_default.pt"
@@ -291,6 +292,10 @@ class PSMNetEstimator:
                   ``single_view_default.pt``) or ``single_view_model``; it runs on the same backend. A
                   ``model`` passed directly is used alone unless a single-view model or checkpoint is given too.
                   ``topdown_prob`` is then the blended map.
+    mirror_tta:   also run PSMNet's layout (through the mirrored refined pose) and the single-view model on
+                  the left-right mirrored panoramas and average the floor maps of both passes
+                  (psmnet_core.layout.mirror); the pose is the first pass's. On by default; about 1.7 times
+                  the network time.
     """
 
     def __init__(
@@ -310,6 +315,7 @@ class PSMNetEstimator:
         backend: str = "torch",
         onnx_dir: Union[str, os.PathLike, None] = None,
         single_view_blend: float = 0.5,
+        mirror_tta: bool = True,
         single_view_checkpoint: Union[str, os.PathLike, Checkpoint, None] = None,
         single_view_model: Optional[torch.nn.Module] = None,
     ) -> None:
@@ -378,6 +384,7 @@ class PSMNetEstimator:
         self.max_pose_translation_m = float(max_pose_translation_m)
         # the grid the layout is read from: A's view, or the two-way canvas (an odd size is refused here)
         self.layout_grid = canvas_grid(self.grid) if self.two_way else self.grid
+        self.mirror_tta = bool(mirror_tta)
         self.single_view_blend = float(single_view_blend) if use_single_views else 0.0
         self.single_view_model = None
         if self.single_view_blend > 0.0:
@@ -438,15 +445,6 @@ class PSMNetEstimator:
             return f"it takes {sv_cfg.equi_height}-row panoramas, PSMNet {self.cfg.equi_height}"
         return ""
 
-    def single_view_outputs(self, anchor: torch.Tensor, secondary: torch.Tensor) -> dict:
-        """The single-view model on both views: ``topdown_prob`` (anchors, secondaries), each (N, S, S) numpy,
-        and ``equi_logits`` (anchors, secondaries), each (N, 1, H, W), for the registration."""
-        n = anchor.shape[0]
-        out = self.single_view_model(torch.cat([anchor, secondary], 0))
-        prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
-        equi = out["equi_logits_anchor"]
-        return {"topdown_prob": (prob[:n], prob[n:]), "equi_logits": (equi[:n], equi[n:])}
-
     @classmethod
     def from_options(cls, checkpoint: Union[str, os.PathLike, Checkpoint, None], options: EstimatorOptions,
                      num_threads: Optional[int] = None) -> "PSMNetEstimator":
@@ -486,7 +484,7 @@ class PSMNetEstimator:
             sv_ms, views = 0.0, None
             if self.single_view_model is not None:
                 t_sv = time.perf_counter()
-                views = self.single_view_outputs(a, b)
+                views = single_view_outputs(self.single_view_model, a, b, mirror=self.mirror_tta)
                 sv_ms = (time.perf_counter() - t_sv) * 1e3 / len(pairs)
             # the alignment runs between SP2 and the layout branch, so the layout uses the aligned pose
             out, align = run_stages(self.model, a, b, guess, self.pose_refinement, self.align_config,
@@ -497,6 +495,11 @@ class PSMNetEstimator:
             prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
+            mirror_ms = 0.0
+            if self.mirror_tta:
+                t_m = time.perf_counter()
+                prob = 0.5 * (prob + mirrored_joint_probs(self.model, a, b, out["pose"]))
+                mirror_ms = (time.perf_counter() - t_m) * 1e3 / len(pairs)
             if views is not None:
                 view_a, view_b = views["topdown_prob"]
                 prob = np.stack([blend_with_single_views(prob[k], view_a[k], view_b[k], pose[k], self.grid,
@@ -506,7 +509,7 @@ class PSMNetEstimator:
                 layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)
         self._sync()
         line_ms = out["line_yaw_ms"]
-        model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs) - line_ms - sv_ms
+        model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs) - line_ms - sv_ms - mirror_ms
         results = []
         for k, p in enumerate(pairs):
             t1 = time.perf_counter()
@@ -527,6 +530,8 @@ class PSMNetEstimator:
             }
             if self.single_view_model is not None:
                 timing["single_view"] = sv_ms
+            if self.mirror_tta:
+                timing["mirror"] = mirror_ms
             refinement = None
             if align:
                 cov, refinement = self._alignment_report(align[k][0], cov, h)
@@ -540,7 +545,8 @@ class PSMNetEstimator:
                     cov[2, :] = cov[:, 2] = 0.0
                     cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
             timing["total_ms"] = (p.preprocess_ms + model_ms + post_ms + timing.get("align", 0.0)
-                                  + timing.get("line_yaw", 0.0) + timing.get("single_view", 0.0))
+                                  + timing.get("line_yaw", 0.0) + timing.get("single_view", 0.0)
+                                  + timing.get("mirror", 0.0))
             if len(pairs) > 1:
                 timing["batch_size"] = float(len(pairs))
             results.append(

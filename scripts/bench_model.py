@@ -17,7 +17,9 @@ the default with the edge-orientation input channels (``edge_channels``),
 batch ``--train-batch``, the training configs' 6) on one fixed batch of synthetic
 pairs after a warm-up step, so data loading is not in it; peak memory then
 includes training.
-Without ``--checkpoint`` the weights are random; post-processing is then also
+With ``--checkpoint`` the estimator is built from it as an entry point builds it, so the shipped
+single-view model is blended in (``single_view_blend``) and timed as ``single_views``; ``--two-way``
+turns on the second pass. Without ``--checkpoint`` the weights are random; post-processing is then also
 timed on the ground-truth mask of a synthetic pair, which is what a trained
 model's output resembles.
 """
@@ -89,7 +91,7 @@ def _train_step_ms(model, cfg, steps: int, batch_size: int, device) -> float:
 
 
 def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str | None, train_steps: int = 0,
-           train_batch: int = 6) -> dict:
+           train_batch: int = 6, two_way: bool = False) -> dict:
     import cv2
     import numpy as np
     import torch
@@ -102,12 +104,12 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
     from psmnet_core.layout.postprocess import mask_to_polygon
 
     if checkpoint and setting == "default":
-        model = build_model_from_checkpoint(checkpoint)
+        # the estimator as shipped: with the single-view model blended in (single_view_blend) when it fits
+        est = PSMNetEstimator(checkpoint, device=device, two_way=two_way)
     else:
         cfg = _config(setting)
         torch.manual_seed(0)
-        model = PSMNet(cfg)
-    est = PSMNetEstimator(model=model, device=device)
+        est = PSMNetEstimator(model=PSMNet(cfg), device=device, two_way=two_way)
     a, b, pose, h, synth = _pair_images()
     jpg_a = cv2.imencode(".jpg", cv2.cvtColor(a, cv2.COLOR_RGB2BGR))[1].tobytes()
     jpg_b = cv2.imencode(".jpg", cv2.cvtColor(b, cv2.COLOR_RGB2BGR))[1].tobytes()
@@ -117,7 +119,8 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
         return cv2.cvtColor(cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
     rss_after_import = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    times = {"decode_ms": [], "preprocess_ms": [], "line_yaw_ms": [], "model_ms": [], "postprocess_ms": [], "total_ms": []}
+    times = {"decode_ms": [], "preprocess_ms": [], "line_yaw_ms": [], "model_ms": [], "single_view_ms": [],
+             "align_ms": [], "postprocess_ms": [], "total_ms": []}
     for i in range(runs + 3):  # 3 warm-up runs
         t0 = time.perf_counter()
         ra, rb = decode(jpg_a), decode(jpg_b)
@@ -128,9 +131,12 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
             for k in ("preprocess_ms", "model_ms", "postprocess_ms"):
                 times[k].append(res.timing_ms[k])
             times["line_yaw_ms"].append(res.timing_ms.get("line_yaw", 0.0))  # the yaw from wall lines
+            times["single_view_ms"].append(res.timing_ms.get("single_view", 0.0))  # the blended single views
+            times["align_ms"].append(res.timing_ms.get("align", 0.0))
             times["total_ms"].append(dec + res.timing_ms["total_ms"])
     out = {
-        "setting": setting, "device": str(est.device), "threads": threads, "runs": runs,
+        "setting": setting, "device": str(est.device), "threads": threads, "runs": runs, "two_way": two_way,
+        "single_view_blend": est.single_view_blend,
         "equi_input": f"{est.cfg.equi_height}x{est.cfg.equi_width}", "topdown": est.cfg.topdown_size,
         "params": count_parameters(est.model),
         "weights": checkpoint if checkpoint and setting == "default" else "random",
@@ -167,11 +173,12 @@ def main(argv=None) -> int:
     ap.add_argument("--train-batch", type=int, default=6, help="batch size of the timed training steps")
     ap.add_argument("--devices", nargs="+", default=None, help="default: cpu, plus cuda when available")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
+    ap.add_argument("--two-way", action="store_true", help="the estimator with two_way=True")
     ap.add_argument("--worker", nargs=2, metavar=("SETTING", "DEVICE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(args.worker[0], args.worker[1], args.threads, args.runs, args.checkpoint,
-                                args.train_steps, args.train_batch)))
+                                args.train_steps, args.train_batch, args.two_way)))
         return 0
     import torch
 
@@ -184,6 +191,8 @@ def main(argv=None) -> int:
                    "--train-steps", str(args.train_steps), "--train-batch", str(args.train_batch)]
             if args.checkpoint:
                 cmd += ["--checkpoint", args.checkpoint]
+            if args.two_way:
+                cmd += ["--two-way"]
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if proc.returncode != 0:
                 print(f"[{setting} / {device}] failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
@@ -193,7 +202,8 @@ def main(argv=None) -> int:
             print(
                 f"{setting:8s} {r['device']:6s} in {r['equi_input']:>9s} td {r['topdown']:4d}  params {r['params'] / 1e6:6.2f}M  "
                 f"decode {r['decode_ms']:7.1f}  resize {r['preprocess_ms']:6.1f}  lines {r.get('line_yaw_ms', 0.0):5.1f}  "
-                f"model {r['model_ms']:8.1f}  "
+                f"model {r['model_ms']:8.1f}  single views {r.get('single_view_ms', 0.0):5.1f}  "
+                f"align {r.get('align_ms', 0.0):5.1f}  "
                 f"post {r['postprocess_ms']:6.1f} (gt mask {r.get('postprocess_gt_mask_ms', float('nan')):5.1f})  "
                 f"total {r['total_ms']:8.1f} ms (min {r['total_ms_min']:.1f})  peak RSS {r['peak_rss_mb']:.0f} MB"
                 + (f"  CUDA peak {r['cuda_peak_mb']:.0f} MB" if "cuda_peak_mb" in r else "")

@@ -26,7 +26,8 @@ def test_evaluation_and_estimator_agree_on_the_same_pairs(tiny_ckpt, refinement)
         records.append(dataclasses.replace(rec, pose_guess=guess))
         guesses.append(guess)
     batch = collate_pairs([record_to_item(r, est.grid, cfg.equi_height) for r in records])
-    evaluated = PSMNetPredictor(est.model, "cpu", refinement)(batch)
+    assert est.mirror_tta  # the default: the mirrored pass is part of what must agree
+    evaluated = PSMNetPredictor(est.model, "cpu", refinement, mirror_tta=True)(batch)
     for p, rec, guess, ev in zip(pairs, records, guesses, evaluated):
         h = p.camera_height
         got = est.estimate(p.anchor_rgb, p.secondary_rgb, (guess[0] * h, guess[1] * h, guess[2]), h)
@@ -52,7 +53,8 @@ def test_evaluation_blends_the_single_views_as_the_estimator_does(tiny_ckpt):
     rec = synth_pair_to_record(p)
     guess = rec.pose + np.array([0.1, 0.1, 0.15])
     batch = collate_pairs([record_to_item(dataclasses.replace(rec, pose_guess=guess), est.grid, cfg.equi_height)])
-    ev = PSMNetPredictor(est.model, "cpu", single_views=SingleViewUnionPredictor(sv), single_view_blend=0.5)(batch)[0]
+    ev = PSMNetPredictor(est.model, "cpu", single_views=SingleViewUnionPredictor(sv), single_view_blend=0.5,
+                         mirror_tta=True)(batch)[0]
     h = p.camera_height
     args = (p.anchor_rgb, p.secondary_rgb, (guess[0] * h, guess[1] * h, guess[2]), h)
     got = est.estimate(*args)

@@ -33,7 +33,7 @@ def _pano(h, seed):
 
 
 def test_estimate_converts_to_metres(ckpt_path):
-    est = PSMNetEstimator(ckpt_path)
+    est = PSMNetEstimator(ckpt_path, mirror_tta=False)  # one pass, compared with the raw model below
     assert est.metadata["steps"] == 0
     a, b = _pano(128, 1), _pano(128, 2)
     guess, h = np.array([1.2, -0.6, 0.4]), 1.5

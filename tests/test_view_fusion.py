@@ -85,8 +85,9 @@ def _pano(h: int, seed: int) -> np.ndarray:
 def test_estimator_blends_the_single_views_through_its_refined_pose():
     psm, sv = _models()
     a, b, guess, h = _pano(128, 1), _pano(128, 2), np.array([0.8, -0.4, 0.3]), 1.5
-    alone = PSMNetEstimator(model=psm, single_view_blend=0.0).estimate(a, b, guess, h)
-    est = PSMNetEstimator(model=psm, single_view_model=sv, single_view_blend=0.5)
+    # one pass each (mirror_tta off), so that the blend can be recomputed by hand below
+    alone = PSMNetEstimator(model=psm, single_view_blend=0.0, mirror_tta=False).estimate(a, b, guess, h)
+    est = PSMNetEstimator(model=psm, single_view_model=sv, single_view_blend=0.5, mirror_tta=False)
     res = est.estimate(a, b, guess, h)
     assert np.allclose(res.pose, alone.pose)  # the blend changes the layout only
     ta, tb = (est.prepare(a, b, guess, h).anchor[None], est.prepare(a, b, guess, h).secondary[None])

@@ -27,7 +27,9 @@ k = 0..10, in a random direction with a random sign.
 PSMNet's row is the estimator's layout: with ``--single-view-blend`` above 0 (0.5 by default, as the
 estimator) its floor map is PSMNet's joint map blended with the single-view model's two maps merged
 through PSMNet's refined pose (psmnet_core.layout.view_fusion); ``--single-view-blend 0`` is PSMNet's
-map alone. The union row is the baseline above, through the guess, whatever the blend.
+map alone; with ``--mirror-tta`` (on by default, as the estimator) PSMNet and the blended single views also
+run on the mirrored pair and the maps are averaged (psmnet_core.layout.mirror). The union row is the
+baseline above, through the guess, whatever the blend, without the mirrored pass.
 
 Every table thresholds the top-down maps at ``--mask-threshold`` (0.6, as the estimator), but one:
 the threshold table gives the overall IoU at several thresholds (``--threshold-table``), with the true
@@ -75,7 +77,8 @@ from ..estimator_options import EstimatorOptions
 from ..inference import (DEFAULT_POSE_REFINEMENT, LINE_YAW_MAX_HEIGHT, POSE_REFINEMENTS, line_yaw_from_images,
                         run_stages)
 from ..layout.two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
-from ..layout.view_fusion import blend_with_single_views
+from ..layout.mirror import mirrored_joint_probs
+from ..layout.view_fusion import blend_with_single_views, single_view_outputs
 from ..geometry.topdown import TopDownGrid
 from ..layout.postprocess import mask_to_polygon, polygon_to_mostly_manhattan
 
@@ -134,18 +137,21 @@ def check_same_grid(psmnet_cfg, single_view_cfg) -> None:
 class PSMNetPredictor:
     """PSMNet as the estimator runs it: ``pose_refinement`` "none", "sp2" or "sp2+align" (psmnet_core.inference);
     with ``single_views`` (the union baseline's predictor, for its per-view maps) and ``single_view_blend`` > 0,
-    the floor map blended with the single views through the refined pose, as the estimator's."""
+    the floor map blended with the single views through the refined pose, and with ``mirror_tta`` averaged
+    with the mirrored pair's, as the estimator's."""
 
     def __init__(self, model: torch.nn.Module, device: str = "cpu", pose_refinement: str = DEFAULT_POSE_REFINEMENT,
                  two_way: bool = False, yaw_from_lines: bool = True,
                  line_source: Optional[Callable[[str], Optional[np.ndarray]]] = None,
-                 single_views: Optional["SingleViewUnionPredictor"] = None, single_view_blend: float = 0.0):
+                 single_views: Optional["SingleViewUnionPredictor"] = None, single_view_blend: float = 0.0,
+                 mirror_tta: bool = False):
         if not 0.0 <= single_view_blend <= 1.0:
             raise ValueError(f"single_view_blend must be in [0, 1], got {single_view_blend}")
         if single_view_blend > 0.0 and single_views is None:
             raise ValueError("single_view_blend > 0 needs the single-view model (single_views)")
         self.single_views = single_views if single_view_blend > 0.0 else None
         self.single_view_blend = float(single_view_blend) if self.single_views is not None else 0.0
+        self.mirror_tta = bool(mirror_tta)
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
         self.model, self.device, self.pose_refinement = model, device, pose_refinement
@@ -167,13 +173,15 @@ class PSMNetPredictor:
                 if k not in self._lines:
                     self._lines[k] = self.line_source(k)
             lines = [self._lines[k] for k in b["id"]]
-        views = self.single_views.view_outputs(batch) if self.single_views is not None else None
+        views = self.single_views.view_outputs(batch, self.mirror_tta) if self.single_views is not None else None
         equi = None if views is None else tuple(torch.stack([v[k] for v in views]).to(self.device) for k in (2, 3))
         out, _ = run_stages(self.model, b["anchor"], b["secondary"], b["pose_guess"], self.pose_refinement,
                             yaw_from_lines=self.yaw_from_lines, line_candidates=lines,
                             single_view_equi=equi, single_view_share=self.single_view_blend)
         prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
         pose = out["pose"].double().cpu().numpy()
+        if self.mirror_tta:
+            prob = 0.5 * (prob + mirrored_joint_probs(self.model, b["anchor"], b["secondary"], out["pose"]))
         if views is not None:
             prob = np.stack([blend_with_single_views(prob[i], v[0], v[1], pose[i], self.grid, self.single_view_blend)
                              for i, v in enumerate(views)])
@@ -211,20 +219,19 @@ class SingleViewUnionPredictor:
         self._cache: Dict[str, tuple] = {}
 
     @torch.no_grad()
-    def view_outputs(self, batch: Dict[str, Any]) -> List[tuple]:
+    def view_outputs(self, batch: Dict[str, Any], mirror: bool = False) -> List[tuple]:
         """(top-down prob A, prob B, equirect floor logits A, logits B) per pair, cached by pair id (they do
-        not depend on the pose)."""
+        not depend on the pose); ``mirror``: each the mean with the mirrored pass (psmnet_core.layout.mirror)."""
         ids = batch["id"]
-        todo = [i for i, k in enumerate(ids) if k not in self._cache]
+        todo = [i for i, k in enumerate(ids) if (k, mirror) not in self._cache]
         if todo:
-            imgs = torch.cat([batch["anchor"][todo], batch["secondary"][todo]], 0).to(self.device)
-            out = self.model(imgs)
-            prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
-            equi = out["equi_logits_anchor"].cpu()
-            n = len(todo)
+            a = batch["anchor"][todo].to(self.device)
+            b = batch["secondary"][todo].to(self.device)
+            out = single_view_outputs(self.model, a, b, mirror=mirror)
+            (pa, pb), (ea, eb) = out["topdown_prob"], out["equi_logits"]
             for j, i in enumerate(todo):
-                self._cache[ids[i]] = (prob[j], prob[n + j], equi[j], equi[n + j])
-        return [self._cache[k] for k in ids]
+                self._cache[(ids[i], mirror)] = (pa[j], pb[j], ea[j].cpu(), eb[j].cpu())
+        return [self._cache[(k, mirror)] for k in ids]
 
     def view_probs(self, batch: Dict[str, Any]) -> List[tuple]:
         """(prob A, prob B) per pair."""
@@ -638,6 +645,10 @@ def build_parser() -> argparse.ArgumentParser:
                    default="on" if EstimatorOptions().yaw_from_lines else "off",
                    help="the yaw from both images' wall lines before the refinement, as the estimator's option "
                         "(psmnet_core.pose.manhattan; default as in the estimator)")
+    p.add_argument("--mirror-tta", nargs="?", const="on", choices=("on", "off"),
+                   default="on" if EstimatorOptions().mirror_tta else "off",
+                   help="PSMNet's row also from the mirrored panoramas, the floor maps averaged, as the estimator's "
+                        "option (psmnet_core.layout.mirror; default as in the estimator)")
     p.add_argument("--mask-threshold", type=float, default=EstimatorOptions().mask_threshold,  # range checked below
                    help=f"probability above which a top-down pixel is floor, both rows (default "
                         f"{EstimatorOptions().mask_threshold:g}, as the estimator)")
@@ -710,7 +721,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                                         f"{args.single_view_blend:g}; pass --single-view-checkpoint or --single-view-blend 0")
             else:
                 log.warning("no single-view checkpoint (%s): the union baseline row is left out", sv)
-            blend = {"single_views": uni, "single_view_blend": args.single_view_blend}
+            blend = {"single_views": uni, "single_view_blend": args.single_view_blend,
+                     "mirror_tta": args.mirror_tta == "on"}
             psm = PSMNetPredictor(model, args.device, args.pose_refinement, two_way, lines, **blend)
             psm_true = PSMNetPredictor(model, args.device, args.true_pose_refinement, two_way, lines, **blend)
         kind = detect_kind(args.data)
@@ -744,6 +756,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             "two_way": None if args.oracle else psm.two_way,
             "yaw_from_lines": None if args.oracle else psm.yaw_from_lines,
             "single_view_blend": None if args.oracle else psm.single_view_blend,
+            "mirror_tta": None if args.oracle else psm.mirror_tta,
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "mask_threshold": args.mask_threshold, "seed": args.seed, "seconds": round(time.time() - t0, 1)}

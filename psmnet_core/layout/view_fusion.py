@@ -16,9 +16,13 @@ as the single-view baseline does, and over-covers; the blend is read at a mask t
 """
 from __future__ import annotations
 
+from typing import Dict, Tuple
+
 import numpy as np
+import torch
 
 from ..geometry.topdown import TopDownGrid
+from .mirror import mirror_panoramas, unmirror_equirect, unmirror_topdown
 from .two_way import warp_topdown
 
 DEFAULT_SINGLE_VIEW_SHARE = 0.5  # chosen on the synthetic validation pairs and the tour's select half
@@ -43,3 +47,20 @@ def blend_with_single_views(joint: np.ndarray, view_a: np.ndarray, view_b: np.nd
         return joint
     union = single_view_union(view_a, view_b, pose, grid)
     return ((1.0 - share) * joint + share * union).astype(np.float32)
+
+
+def single_view_outputs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor,
+                        mirror: bool = False) -> Dict[str, Tuple]:
+    """The single-view model on both views of N pairs, in one batch: ``topdown_prob`` (anchors, secondaries),
+    each (N, S, S) numpy, and ``equi_logits`` (anchors, secondaries), each (N, 1, H, W), the registration's
+    boundaries. ``mirror``: also on the mirrored panoramas, each output the mean of both passes
+    (psmnet_core.layout.mirror)."""
+    n = anchor.shape[0]
+    views = [anchor, secondary] + ([mirror_panoramas(anchor), mirror_panoramas(secondary)] if mirror else [])
+    out = model(torch.cat(views, 0))
+    prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
+    equi = out["equi_logits_anchor"]
+    if mirror:
+        prob = 0.5 * (prob[:2 * n] + unmirror_topdown(prob[2 * n:]))
+        equi = 0.5 * (equi[:2 * n] + unmirror_equirect(equi[2 * n:]))
+    return {"topdown_prob": (prob[:n], prob[n:]), "equi_logits": (equi[:n], equi[n:])}
