@@ -91,7 +91,7 @@ def _train_step_ms(model, cfg, steps: int, batch_size: int, device) -> float:
 
 
 def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str | None, train_steps: int = 0,
-           train_batch: int = 6, two_way: bool = False) -> dict:
+           train_batch: int = 6, two_way: bool = False, mirror_tta: bool = True, single_view_blend: float = 0.5) -> dict:
     import cv2
     import numpy as np
     import torch
@@ -105,11 +105,12 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
 
     if checkpoint and setting == "default":
         # the estimator as shipped: with the single-view model blended in (single_view_blend) when it fits
-        est = PSMNetEstimator(checkpoint, device=device, two_way=two_way)
+        est = PSMNetEstimator(checkpoint, device=device, two_way=two_way, mirror_tta=mirror_tta,
+                              single_view_blend=single_view_blend)
     else:
         cfg = _config(setting)
         torch.manual_seed(0)
-        est = PSMNetEstimator(model=PSMNet(cfg), device=device, two_way=two_way)
+        est = PSMNetEstimator(model=PSMNet(cfg), device=device, two_way=two_way, mirror_tta=mirror_tta)
     a, b, pose, h, synth = _pair_images()
     jpg_a = cv2.imencode(".jpg", cv2.cvtColor(a, cv2.COLOR_RGB2BGR))[1].tobytes()
     jpg_b = cv2.imencode(".jpg", cv2.cvtColor(b, cv2.COLOR_RGB2BGR))[1].tobytes()
@@ -136,7 +137,7 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
             times["total_ms"].append(dec + res.timing_ms["total_ms"])
     out = {
         "setting": setting, "device": str(est.device), "threads": threads, "runs": runs, "two_way": two_way,
-        "single_view_blend": est.single_view_blend,
+        "single_view_blend": est.single_view_blend, "mirror_tta": est.mirror_tta,
         "equi_input": f"{est.cfg.equi_height}x{est.cfg.equi_width}", "topdown": est.cfg.topdown_size,
         "params": count_parameters(est.model),
         "weights": checkpoint if checkpoint and setting == "default" else "random",
@@ -174,11 +175,14 @@ def main(argv=None) -> int:
     ap.add_argument("--devices", nargs="+", default=None, help="default: cpu, plus cuda when available")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     ap.add_argument("--two-way", action="store_true", help="the estimator with two_way=True")
+    ap.add_argument("--no-mirror-tta", dest="mirror_tta", action="store_false", help="the estimator with mirror_tta=False")
+    ap.add_argument("--single-view-blend", type=float, default=0.5, help="the estimator's single_view_blend (default 0.5)")
     ap.add_argument("--worker", nargs=2, metavar=("SETTING", "DEVICE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(args.worker[0], args.worker[1], args.threads, args.runs, args.checkpoint,
-                                args.train_steps, args.train_batch, args.two_way)))
+                                args.train_steps, args.train_batch, args.two_way, args.mirror_tta,
+                                args.single_view_blend)))
         return 0
     import torch
 
@@ -193,6 +197,9 @@ def main(argv=None) -> int:
                 cmd += ["--checkpoint", args.checkpoint]
             if args.two_way:
                 cmd += ["--two-way"]
+            if not args.mirror_tta:
+                cmd += ["--no-mirror-tta"]
+            cmd += ["--single-view-blend", str(args.single_view_blend)]
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if proc.returncode != 0:
                 print(f"[{setting} / {device}] failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
