@@ -13,7 +13,7 @@
     mask_threshold: 0.6             # probability above which a top-down pixel is floor, (0, 1) (read-only)
     single_view_blend: 0.5          # share of the single-view floors in the map the layout is read from; 0 = PSMNet alone (read-only)
     single_view_checkpoint: ""      # single-view model .pt for the blend; empty = the shipped one (read-only)
-    mirror_tta: true                # also run on the mirrored panoramas, floor maps averaged; ~1.7x network time (read-only)
+    mirror_tta: true                # also run on the mirrored panoramas, floor maps averaged; ~2x network time (read-only)
     polygon_method: mostly_manhattan  # mostly_manhattan | douglas_peucker (read-only)
     manhattan_threshold_deg: 10.0   # layout edges within this of the main directions are snapped (read-only)
     pose_refinement: sp2+align      # none | sp2 | sp2+align (geometric alignment after the network) (read-only)

@@ -92,7 +92,7 @@ SPECS: Dict[str, OptionSpec] = {
     "single_view_checkpoint": OptionSpec("single-view model .pt for single_view_blend (empty: the shipped "
                                          "single_view_default.pt)"),
     "mirror_tta": OptionSpec("also run the networks on the left-right mirrored panoramas and average the floor "
-                             "maps (test-time augmentation, about 1.7x the network time; docs/results.md)"),
+                             "maps (test-time augmentation, about twice the network time; docs/results.md)"),
     "mask_threshold": OptionSpec("probability above which a top-down pixel is floor", range=(0.0, 1.0), lo_open=True,
                                  hi_open=True),
     "polygon_method": OptionSpec("post-processing of the floor map into a polygon", choices=POLYGON_METHODS,

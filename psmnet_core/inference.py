@@ -294,7 +294,7 @@ class PSMNetEstimator:
                   ``topdown_prob`` is then the blended map.
     mirror_tta:   also run PSMNet's layout (through the mirrored refined pose) and the single-view model on
                   the left-right mirrored panoramas and average the floor maps of both passes
-                  (psmnet_core.layout.mirror); the pose is the first pass's. On by default; about 1.7 times
+                  (psmnet_core.layout.mirror); the pose is the first pass's. On by default; about twice
                   the network time.
     """
 
