@@ -132,7 +132,7 @@ def add_cli_arguments(parser: argparse.ArgumentParser, skip: Iterable[str] = ())
             parser.add_argument("--onnx", dest=name, type=Path, default=None, help=spec.help)
         else:
             parser.add_argument(*names, dest=name, default=default, choices=spec.choices,
-                                help=f"{spec.help} (default {default})")
+                                help=f"{spec.help} (default {default})" if default != "" else spec.help)
 
 
 def from_cli(args: argparse.Namespace) -> EstimatorOptions:
