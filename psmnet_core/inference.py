@@ -445,6 +445,20 @@ class PSMNetEstimator:
             return f"it takes {sv_cfg.equi_height}-row panoramas, PSMNet {self.cfg.equi_height}"
         return ""
 
+    def single_view_layout(self, rgb: np.ndarray, camera_height: float) -> np.ndarray:
+        """One panorama's own visible layout (N, 2), metres, its frame, from the single-view model as the blend
+        runs it (the mirrored pass with ``mirror_tta``), post-processed as the pair layouts are; for floor plans
+        whose rooms are made of each panorama's own layout (psmnet_core.floorplan.rooms)."""
+        if self.single_view_model is None:
+            raise ValueError("this estimator has no single-view model (single_view_blend=0 or none that fits)")
+        _, h = validate_pose((0.0, 0.0, 0.0), camera_height, self.max_pose_translation_m)
+        x = prepare_panorama(rgb, self.cfg.equi_height, "panorama")[None].to(self.device)
+        with torch.inference_mode():
+            prob = single_view_outputs(self.single_view_model, x, mirror=self.mirror_tta)["topdown_prob"][0][0]
+        poly = _mask_to_polygon()(prob, self.grid, self.polygon_method, threshold=self.mask_threshold,
+                                  gamma_deg=self.manhattan_threshold_deg)
+        return np.asarray(poly.polygon, dtype=np.float64).reshape(-1, 2) * h
+
     @classmethod
     def from_options(cls, checkpoint: Union[str, os.PathLike, Checkpoint, None], options: EstimatorOptions,
                      num_threads: Optional[int] = None) -> "PSMNetEstimator":

@@ -41,7 +41,7 @@ from psmnet_core.floorplan.incremental import (Grid, IncrementalFloorplan, Keyfr
                                                occupancy_grid, pose_at)
 from psmnet_core.floorplan.output import write_geojson
 from psmnet_core.floorplan.pairs import PairingConfig
-from psmnet_core.floorplan.rooms import Room, RoomConfig
+from psmnet_core.floorplan.rooms import ROOM_LAYOUTS, Room, RoomConfig
 from psmnet_core.floorplan.tour import DriftModel, Tour, TourPano
 from psmnet_ros import node as pair_node
 from psmnet_ros.diagnostics import NodeStats, level_of, make_diagnostic_array
@@ -93,8 +93,11 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "robust_k": (GraphConfig.robust_k, _d("Kernel width in sigmas", read_only=True, float_range=(0.001, 100.0))),
     "room_iou": (RoomConfig.iou_threshold, _d("Layouts overlapping by at least this IoU belong to one room",
                                               read_only=True, float_range=(0.01, 1.0))),
-    "single_views": (True, _d("Run a keyframe no pair reached against itself, for its room's layout",
-                              read_only=True)),
+    "room_layouts": (RoomConfig.layouts, _d("The layouts the rooms are made of: every keyframe's own single-view "
+                                            "layout, or the pair layouts (docs/floorplan.md)", read_only=True,
+                                            constraints="single_views | pairs")),
+    "single_views": (True, _d("Run a keyframe against itself for its room's layout (with room_layouts pairs: only "
+                              "a keyframe no pair reached)", read_only=True)),
     "grid_resolution": (0.05, _d("Occupancy grid cell size (m)", float_range=(0.001, 10.0))),
     "grid_margin": (0.5, _d("Unknown border around the rooms in the occupancy grid (m)", float_range=(0.0, 100.0))),
     "grid_wall_cells": (2, _d("Wall thickness in the occupancy grid (cells)", int_range=(1, 100))),
@@ -119,6 +122,8 @@ def validate_parameter(name: str, value: Any) -> Optional[str]:
         return f"odom_type must be 'odometry' or 'pose_stamped', got {value!r}"
     if name == "robust" and value not in ("huber", "cauchy"):
         return f"robust must be 'huber' or 'cauchy', got {value!r}"
+    if name == "room_layouts" and value not in ROOM_LAYOUTS:
+        return f"room_layouts must be one of {', '.join(ROOM_LAYOUTS)}, got {value!r}"
     if name == "geojson_path" and not str(value):
         return "geojson_path must not be empty"
     return pair_node.validate_parameter(name, value)
@@ -197,6 +202,10 @@ class _Session:
         return rgb
 
     def measure(self, tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
+        if a == b and getattr(self.estimator, "single_view_model", None) is not None:
+            # a keyframe with itself: its own single-view layout, as psmnet-floorplan measures it
+            layout = self.estimator.single_view_layout(self.image(a), tour.panos[a].camera_height)
+            return PairMeasurement(a, a, np.zeros(3), np.eye(3), np.asarray(layout, np.float64).reshape(-1, 2))
         est = self.estimator.estimate(self.image(a), self.image(b), tuple(float(v) for v in guess),
                                       tour.panos[a].camera_height)
         check_estimate(est)
@@ -294,7 +303,8 @@ class FloorplanNode(LifecycleNode):
             pairing=PairingConfig(float(self._p("max_pair_distance")), False, max_pairs),
             drift=DriftModel(float(self._p("drift_translation")), float(self._p("drift_yaw_deg"))),
             graph_cfg=GraphConfig(robust=self._p("robust"), robust_k=float(self._p("robust_k"))),
-            room_cfg=RoomConfig(iou_threshold=float(self._p("room_iou"))), single_views=bool(self._p("single_views"))))
+            room_cfg=RoomConfig(iou_threshold=float(self._p("room_iou")), layouts=str(self._p("room_layouts"))),
+            single_views=bool(self._p("single_views"))))
         self._selector = KeyframeSelector(KeyframeRule(float(self._p("keyframe_distance")),
                                                        float(self._p("keyframe_turn_deg"))))
         self._worker = EstimatorWorker(self._process, on_error=self._on_worker_error, name="psmnet-floorplan")

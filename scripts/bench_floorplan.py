@@ -7,15 +7,17 @@ Synthetic tour k (k = 0 .. N-1) is ``floorplan.synth_tour`` seed k with 8 + k % 
 (drift seed k, the default DriftModel), rendered at --width x --width/2 and written once into
 --out/tours/seed_KK (reused when present); the ZInD tour is read with drift seed 0 (evaluation only).
 Every pair within --max-pair-distance of guessed position is estimated once with the shipped PSMNet
-(cached as JSON in --out), each panorama once with the shipped single-view model, and each tour is scored
-as psmnet-floorplan scores it (cli.solve, cli.score):
+(cached as JSON in --out), and each panorama once with the estimator's single-view model (its own layout, as
+psmnet-floorplan measures it), and each tour is scored as psmnet-floorplan scores it (cli.solve, cli.score):
 
-- odometry + single-view layouts: each panorama's own layout (single_view_default.pt) placed through its
-  guessed pose, grouped and merged as rooms.py does;
-- odometry + PSMNet pair layouts: the pair layouts placed through the guessed poses (cli.solve's baseline);
-- pose graph + PSMNet pair layouts: psmnet-floorplan (pair factors, Huber, rooms without the rejected pairs);
+- odometry + single-view layouts: each panorama's own layout placed through its guessed pose, grouped and
+  merged as rooms.py does;
+- odometry + PSMNet pair layouts: the pair layouts placed through the guessed poses (cli.solve's baseline
+  with --room-layouts pairs);
+- pose graph + single-view layouts: psmnet-floorplan (pair factors, Huber, the rooms of the single views);
+- pose graph + PSMNet pair layouts: psmnet-floorplan --room-layouts pairs (without the rejected pairs);
 - pose graph variants from the same estimates: the Cauchy kernel; same-room pairs only;
-- three controls: the same pair layouts through the true poses (the layouts' own limit), the graph without
+- three controls: the single views through the true poses (the layouts' own limit), the graph without
   the truly wrong pairs (a rejection that knew the truth) and the graph with exact pair poses on the same
   pairs (what a perfect estimator would give).
 
@@ -49,7 +51,7 @@ from psmnet_core.floorplan import synth_tour  # noqa: E402
 from psmnet_core.floorplan.graph import (GraphConfig, PairMeasurement, measurement_from_truth,  # noqa: E402
                                         optimise_tour)
 from psmnet_core.floorplan.pairs import PairingConfig, select_pairs  # noqa: E402
-from psmnet_core.floorplan.rooms import RoomConfig, build_rooms  # noqa: E402
+from psmnet_core.floorplan.rooms import RoomConfig, build_rooms, room_layouts  # noqa: E402
 from psmnet_core.floorplan.tour import DriftModel, Tour, read_tour_jsonl, read_zind_tour, relative_guess  # noqa: E402
 from psmnet_core.geometry import pose2d  # noqa: E402
 
@@ -62,15 +64,18 @@ VARIANTS = {
     "cauchy, rooms 0.5": (GraphConfig(robust="cauchy"), 0.5),
 }
 SV, ODO, GRAPH, TRUE_POSES, EXACT = ("odometry + single-view layouts", "odometry + PSMNet pair layouts",
-                                     "pose graph + PSMNet pair layouts",
-                                     "control: true poses + PSMNet pair layouts",
+                                     "pose graph + single-view layouts (psmnet-floorplan)",
+                                     "control: true poses + single-view layouts",
                                      "control: pose graph, exact pair poses")
 # variants of the graph scored from the same estimates (no network time): another kernel, fewer pairs
-CAUCHY, SAME_ROOM = "pose graph (Cauchy) + PSMNet pair layouts", "pose graph, same-room pairs only + PSMNet layouts"
+CAUCHY, SAME_ROOM = "pose graph (Cauchy) + single-view layouts", "pose graph, same-room pairs only + single-view layouts"
 # what a rejection that knew the truth would give: the graph on the pairs that are not truly wrong
 RIGHT_ONLY = "control: pose graph, truly wrong pairs left out"
-METHODS = (SV, ODO, GRAPH, CAUCHY, SAME_ROOM, TRUE_POSES, RIGHT_ONLY, EXACT)
-GRAPHS = (GRAPH, CAUCHY, SAME_ROOM, RIGHT_ONLY)
+# the rooms made of the pair layouts instead (psmnet-floorplan --room-layouts pairs)
+GRAPH_PAIRS = "pose graph + PSMNet pair layouts (--room-layouts pairs)"
+METHODS = (SV, ODO, GRAPH, GRAPH_PAIRS, CAUCHY, SAME_ROOM, TRUE_POSES, RIGHT_ONLY, EXACT)
+GRAPHS = (GRAPH, GRAPH_PAIRS, CAUCHY, SAME_ROOM, RIGHT_ONLY)
+PAIR_ROOMS = RoomConfig(layouts="pairs")
 
 
 def _to_json(ms):
@@ -81,34 +86,6 @@ def _to_json(ms):
 def _from_json(rows):
     return [PairMeasurement(r["a"], r["b"], np.array(r["pose"]), np.array(r["covariance"]),
                             np.array(r["layout"], np.float64).reshape(-1, 2)) for r in rows]
-
-
-class SingleViewLayouts:
-    """Each panorama's own visible layout from the single-view model, post-processed as the estimator does
-    (mostly Manhattan, threshold 0.5, 10 degrees), as a measurement of the panorama with itself."""
-
-    def __init__(self, checkpoint: Path, num_threads: int):
-        import torch
-
-        from psmnet_core.experiments.evaluate import load_model
-
-        torch.set_num_threads(num_threads)
-        self.torch = torch
-        self.model = load_model(str(checkpoint), "cpu", single_view=True)
-        self.grid = self.model.cfg.grid
-
-    def __call__(self, tour: Tour, i: int) -> PairMeasurement:
-        from psmnet_core.image_decode import read_image_file
-        from psmnet_core.inference import prepare_panorama
-        from psmnet_core.layout.postprocess import mask_to_polygon
-
-        p = tour.panos[i]
-        x = prepare_panorama(read_image_file(p.image, what="panorama"), self.model.cfg.equi_height)[None]
-        with self.torch.inference_mode():
-            prob = self.torch.sigmoid(self.model(x)["topdown_logits"].float())[0, 0].numpy()
-        poly = mask_to_polygon(prob, self.grid, "mostly_manhattan", threshold=0.5, gamma_deg=10.0)
-        layout = np.asarray(poly.polygon, np.float64).reshape(-1, 2) * p.camera_height
-        return PairMeasurement(i, i, np.zeros(3), np.eye(3), layout)
 
 
 def _cached(path: Path, make):
@@ -136,9 +113,9 @@ def _ate(poses: np.ndarray, tour: Tour) -> Dict[str, float]:
 
 
 def _graph_row(tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasurement], cfg: GraphConfig,
-               wrong: Sequence[bool]) -> Dict[str, Any]:
+               wrong: Sequence[bool], room_cfg: RoomConfig = RoomConfig()) -> Dict[str, Any]:
     """psmnet-floorplan's graph and rooms on these pairs: ATE, floor plan, and which factors it rejected."""
-    result, rooms, _ = cli.solve(tour, ms, singles, DriftModel(), cfg, RoomConfig())
+    result, rooms, _ = cli.solve(tour, ms, singles, DriftModel(), cfg, room_cfg)
     s = cli.score(tour, result, rooms, [])
     rejected = [r.down_weighted for r in result.pairs]
     return {"ate_m": s["trajectory_error"]["optimised"]["translation_rmse_m"],
@@ -163,18 +140,21 @@ def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], singles: List[P
     same = [tour.panos[m.a].room_true == tour.panos[m.b].room_true for m in ms]
     exact = [measurement_from_truth(true, m.a, m.b) for m in ms]
     guess_ate = _ate(tour.guesses, tour)
-    odo = build_rooms(list(ms) + list(singles), tour.guesses, h, room_cfg)  # cli.solve's baseline
+    # every panorama's single view (sv) is what psmnet-floorplan measures; with pair rooms it uses those of the
+    # panoramas no pair gives a layout (rooms.room_layouts)
+    odo = build_rooms(room_layouts(ms, sv, PAIR_ROOMS), tour.guesses, h, room_cfg)  # cli.solve's pair baseline
     methods = {
         SV: {**guess_ate, **_plan(tour, [r.polygon for r in build_rooms(sv, tour.guesses, h, room_cfg)], tour.guesses)},
         ODO: {**guess_ate, **_plan(tour, [r.polygon for r in odo], tour.guesses)},
-        GRAPH: _graph_row(tour, ms, singles, GraphConfig(), wrong),
-        CAUCHY: _graph_row(tour, ms, singles, GraphConfig(robust="cauchy"), wrong),
-        SAME_ROOM: _graph_row(tour, [m for m, k in zip(ms, same) if k], singles, GraphConfig(),
+        GRAPH: _graph_row(tour, ms, sv, GraphConfig(), wrong),
+        GRAPH_PAIRS: _graph_row(tour, ms, sv, GraphConfig(), wrong, PAIR_ROOMS),
+        CAUCHY: _graph_row(tour, ms, sv, GraphConfig(robust="cauchy"), wrong),
+        SAME_ROOM: _graph_row(tour, [m for m, k in zip(ms, same) if k], sv, GraphConfig(),
                               [w for w, k in zip(wrong, same) if k]),
-        RIGHT_ONLY: _graph_row(tour, [m for m, w in zip(ms, wrong) if not w], singles, GraphConfig(),
+        RIGHT_ONLY: _graph_row(tour, [m for m, w in zip(ms, wrong) if not w], sv, GraphConfig(),
                                [False] * (len(ms) - sum(wrong))),
         TRUE_POSES: {"ate_m": 0.0, "ate_deg": 0.0,
-                     **_plan(tour, [r.polygon for r in build_rooms(list(ms) + list(singles), true, h, room_cfg)], true)},
+                     **_plan(tour, [r.polygon for r in build_rooms(sv, true, h, room_cfg)], true)},
         EXACT: _ate(optimise_tour(tour.guesses, exact, DriftModel(), GraphConfig()).poses, tour),
     }
     cross = [e for e, k in zip(errors, same) if not k]
@@ -185,7 +165,7 @@ def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], singles: List[P
             "methods": methods}
 
 
-def measure_tour(tour: Tour, cache: Path, pairs, psmnet, single_view, args) -> tuple:
+def measure_tour(tour: Tour, cache: Path, pairs, psmnet, args) -> tuple:
     """PSMNet pairs (+ PSMNet single views for panoramas in no pair with a layout) and single-view layouts,
     each cached."""
     def pairs_and_singles():
@@ -196,8 +176,9 @@ def measure_tour(tour: Tour, cache: Path, pairs, psmnet, single_view, args) -> t
         return {"pairs": _to_json(ms), "singles": _to_json(singles)}
 
     d = _cached(cache.with_name(cache.name + "_psmnet.json"), pairs_and_singles)
-    sv = _cached(cache.with_name(cache.name + "_single_view.json"),
-                 lambda: {"layouts": _to_json([single_view()(tour, i) for i in range(len(tour))])})
+    # the floor plan's own single views (EstimatorMeasure with a == b: the estimator's single-view model)
+    sv = _cached(cache.with_name(cache.name + "_single_view_estimator.json"),
+                 lambda: {"layouts": _to_json([psmnet()(tour, i, i, np.zeros(3)) for i in range(len(tour))])})
     return _from_json(d["pairs"]), _from_json(d["singles"]), _from_json(sv["layouts"]), d["seconds"] + sv["seconds"]
 
 
@@ -268,10 +249,6 @@ def synthetic_main(args) -> int:
                                                    pose_refinement=args.pose_refinement)
         return state["psmnet"]
 
-    def single_view():
-        if "sv" not in state:
-            state["sv"] = SingleViewLayouts(args.single_view_checkpoint, args.num_threads)
-        return state["sv"]
 
     pairing = PairingConfig(args.max_pair_distance)
     tag = f"{args.max_pair_distance:g}_{args.pose_refinement}"
@@ -283,7 +260,7 @@ def synthetic_main(args) -> int:
         tour = synthetic_tour(k, args.out / "tours" / name, args.width)
         t_render = time.time() - t0
         ms, singles, sv, secs = measure_tour(tour, args.out / f"{name}_{args.width}_{tag}", select_pairs(tour, pairing),
-                                             psmnet, single_view, args)
+                                             psmnet, args)
         row = score_tour(name, tour, ms, singles, sv, args.wrong_m, args.wrong_deg)
         row.update({"render_seconds": t_render, "estimate_seconds": secs})
         rows.append(row)
@@ -299,7 +276,7 @@ def synthetic_main(args) -> int:
     if args.zind:
         tour = read_zind_tour(args.zind, DriftModel(), 0)
         ms, singles, sv, secs = measure_tour(tour, args.out / f"zind_seed0_{tag}", select_pairs(tour, pairing),
-                                             psmnet, single_view, args)
+                                             psmnet, args)
         zind = score_tour("ZInD sample (drift seed 0)", tour, ms, singles, sv, args.wrong_m, args.wrong_deg)
         zind["estimate_seconds"] = secs
     text = print_tables(rows, zind, args)
@@ -402,7 +379,6 @@ def main() -> int:
     ap.add_argument("--wrong-m", type=float, default=0.5, help="a pair measurement off by more is truly wrong")
     ap.add_argument("--wrong-deg", type=float, default=10.0, help="a pair measurement off by more is truly wrong")
     ap.add_argument("--budget-s", type=float, default=0.0, help="stop starting synthetic tours after this many s")
-    ap.add_argument("--single-view-checkpoint", type=Path, default=WEIGHTS / "single_view_default.pt")
     ap.add_argument("--tour", type=Path, default=None, help="the earlier ZInD study: this ZInD tour over --seeds")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--out", type=Path, required=True)

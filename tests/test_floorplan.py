@@ -336,7 +336,7 @@ def test_cli_goes_on_past_an_unreadable_image(tmp_path, tiny_ckpt, capsys):
     (tmp_path / "t" / "p3.png").write_bytes(b"\x89PNG\r\n\x1a\n not a picture")
     out = tmp_path / "out"
     rc = cli.main([str(path), "--out", str(out), "--checkpoint", str(tiny_ckpt), "--num-threads", "1",
-                   "--no-progress", "--no-single-views"])
+                   "--no-progress", "--no-single-views", "--room-layouts", "pairs"])
     assert rc == 0
     err = capsys.readouterr().err
     assert "p3.png" in err
@@ -360,3 +360,39 @@ def test_cli_drops_a_pair_with_an_unusable_covariance(zind_sample_dir, tmp_path,
     s = json.loads((out / "summary.json").read_text())
     assert s["pairs"]["estimated"] == 9 and "not finite" in s["pairs"]["failed"][0]
     assert "not finite" in capsys.readouterr().err
+
+
+def _square_measure(calls: list):
+    """A stand-in whose single views are small squares around each camera and whose pair layouts span both
+    cameras and far beyond: the rooms of the single views stay apart, those of the pairs chain into one."""
+
+    def measure(tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
+        calls.append((a, b))
+        if a == b:
+            sq = np.array([[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3], [-0.3, 0.3]])
+            return PairMeasurement(a, a, np.zeros(3), np.eye(3) * 1e-4, sq)
+        big = np.array([[-4.0, -3.0], [6.0, -3.0], [6.0, 3.0], [-4.0, 3.0]])
+        return measurement_from_truth(tour.true_poses, a, b, 0.02, 0.01, big)
+
+    return measure
+
+
+def test_rooms_are_made_of_the_single_views_by_default_and_of_the_pairs_on_request(tmp_path, capsys):
+    path = _jsonl_tour(tmp_path / "t", n_missing=0)
+    summaries = {}
+    for layouts in ("single_views", "pairs"):
+        calls: list = []
+        out = tmp_path / layouts
+        extra = [] if layouts == "single_views" else ["--room-layouts", "pairs"]
+        assert cli.main([str(path), "--out", str(out), "--no-progress", *extra], measure=_square_measure(calls)) == 0
+        summaries[layouts] = json.loads((out / "summary.json").read_text())
+        singles = sorted(a for a, b in calls if a == b)
+        # single-view rooms: every panorama's own layout; pair rooms: only panoramas no pair gave one (none here)
+        assert singles == ([0, 1, 2, 3] if layouts == "single_views" else [])
+    assert summaries["single_views"]["rooms"]["optimised"] == 4  # four 0.6 m squares 0.75 m apart stay apart
+    assert summaries["pairs"]["rooms"]["optimised"] == 1  # the pair layouts overlap: one room
+    assert summaries["single_views"]["settings"]["room_layouts"] == "single_views"
+    # without single views there is nothing to make the default rooms of: refused, naming the way out
+    assert cli.main([str(path), "--out", str(tmp_path / "x"), "--no-progress", "--no-single-views"],
+                    measure=_square_measure([])) == 2
+    assert "--room-layouts pairs" in capsys.readouterr().err

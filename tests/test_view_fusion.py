@@ -148,3 +148,20 @@ def test_the_registration_aligns_the_blended_boundaries():
     err = np.hypot(*(fitted["pose"][0, :2].double().numpy() - true_units[:2]))
     err_base = np.hypot(*(base["pose"][0, :2].double().numpy() - true_units[:2]))
     assert err < 0.08 and err < 0.5 * err_base
+
+
+def test_single_view_layout_is_the_blend_s_single_view_polygon_in_metres():
+    from psmnet_core.layout.postprocess import mask_to_polygon
+    from psmnet_core.layout.view_fusion import single_view_outputs
+
+    psm, sv = _models()
+    est = PSMNetEstimator(model=psm, single_view_model=sv, mask_threshold=0.5)  # the random model's maps sit near 0.5
+    img, h = _pano(128, 7), 1.4
+    x = est.prepare(img, img, np.zeros(3), h).anchor[None]
+    with torch.no_grad():
+        prob = single_view_outputs(sv, x, mirror=True)["topdown_prob"][0][0]
+    expect = mask_to_polygon(prob, est.grid, threshold=est.mask_threshold).polygon * h
+    got = est.single_view_layout(img, h)
+    assert len(got) >= 3 and got.shape == expect.shape and np.allclose(got, expect)
+    with pytest.raises(ValueError, match="no single-view model"):
+        PSMNetEstimator(model=psm).single_view_layout(img, h)

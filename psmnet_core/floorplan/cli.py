@@ -27,7 +27,7 @@ from .graph import GraphConfig, PairMeasurement, optimise_tour, pair_noise_covar
 from .incremental import KeyframeRule
 from .output import write_geojson, write_json, write_picture, write_poses_jsonl
 from .pairs import PairingConfig, select_pairs
-from .rooms import RoomConfig, build_rooms
+from .rooms import ROOM_LAYOUTS, RoomConfig, build_rooms, room_layouts
 from .tour import DriftModel, Tour, read_tour, relative_guess
 
 # measure(tour, a, b, guess of b in a) -> PairMeasurement; a == b asks for the single view of panorama a
@@ -38,7 +38,8 @@ OUTPUTS = ("poses.jsonl", "floorplan.geojson", "floorplan.png", "summary.json")
 
 class EstimatorMeasure:
     """Pair measurements from the PSMNet estimator, panoramas read through the shared decoder (a few cached:
-    pairs are taken anchor by anchor, so the anchor's image is reused)."""
+    pairs are taken anchor by anchor, so the anchor's image is reused). A panorama with itself (a == b) is its
+    single-view layout from the estimator's single-view model (PSMNet with itself when it has none)."""
 
     def __init__(self, checkpoint: Optional[Path], device: str, num_threads: Optional[int], cache: int = 6,
                  pose_refinement: str = "sp2+align"):
@@ -63,6 +64,9 @@ class EstimatorMeasure:
 
     def __call__(self, tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
         pa, pb = tour.panos[a], tour.panos[b]
+        if a == b and self.estimator.single_view_model is not None:
+            layout = self.estimator.single_view_layout(self._image(pa.image), pa.camera_height)
+            return PairMeasurement(a, a, np.zeros(3), np.eye(3), layout)
         r = self.estimator.estimate(self._image(pa.image), self._image(pb.image), tuple(guess), pa.camera_height)
         return PairMeasurement(a, b, np.asarray(r.pose, np.float64), np.asarray(r.covariance, np.float64),
                                np.asarray(r.layout, np.float64).reshape(-1, 2))
@@ -86,8 +90,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--same-room", action="store_true",
                     help="pair only panoramas with the same true room label (ZInD complete rooms)")
     ap.add_argument("--max-pairs", type=int_in(1), default=None, help="keep only the N nearest pairs")
+    ap.add_argument("--room-layouts", choices=ROOM_LAYOUTS, default=RoomConfig.layouts,
+                    help="the layouts the rooms are made of: every panorama's own single-view layout (default), or "
+                         "the pair layouts, which run through doors (docs/floorplan.md)")
     ap.add_argument("--no-single-views", action="store_true",
-                    help="do not run a panorama in no pair against itself for its room's layout")
+                    help="with --room-layouts pairs: do not run a panorama in no pair against itself for its "
+                         "room's layout")
     ap.add_argument("--robust", choices=("huber", "cauchy"), default=GraphConfig.robust,
                     help="robust kernel of the pair factors (default %(default)s)")
     ap.add_argument("--robust-k", type=float_in(0.0, 100.0, lo_open=True), default=GraphConfig.robust_k,
@@ -154,14 +162,15 @@ def _pair_factor_rows(tour: Tour, measurements: Sequence[PairMeasurement], resul
 
 def solve(tour: Tour, measurements: Sequence[PairMeasurement], singles: Sequence[PairMeasurement],
           drift: DriftModel, graph_cfg: GraphConfig, room_cfg: RoomConfig) -> tuple:
-    """The pose graph, then the rooms twice: through the optimised poses (without the layouts of the pairs the
-    robust kernel down-weighted: their pose disagrees with the rest, so their layout is placed wrongly too) and,
-    as the baseline, through the guessed poses with every layout."""
+    """The pose graph, then the rooms twice from the layouts ``room_cfg.layouts`` names: through the optimised
+    poses (with "pairs", without the layouts of the pairs the robust kernel down-weighted: their pose disagrees
+    with the rest, so their layout is placed wrongly too) and, as the baseline, through the guessed poses with
+    every layout."""
     result = optimise_tour(tour.guesses, measurements, drift, graph_cfg)
     h = float(np.median([p.camera_height for p in tour.panos]))
     kept = [m for m, r in zip(measurements, result.pairs) if not r.down_weighted]
-    rooms = build_rooms(kept + list(singles), result.poses, h, room_cfg)
-    rooms_guess = build_rooms(list(measurements) + list(singles), tour.guesses, h, room_cfg)
+    rooms = build_rooms(room_layouts(kept, singles, room_cfg), result.poses, h, room_cfg)
+    rooms_guess = build_rooms(room_layouts(measurements, singles, room_cfg), tour.guesses, h, room_cfg)
     return result, rooms, rooms_guess
 
 
@@ -192,6 +201,9 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         _check_outputs(args)
     except OutputPathError as exc:
         _err(str(exc))
+        return 2
+    if args.no_single_views and args.room_layouts == "single_views":
+        _err("--no-single-views leaves the rooms no layouts with --room-layouts single_views; add --room-layouts pairs")
         return 2
     drift = DriftModel(args.drift_translation, args.drift_yaw_deg)
     try:
@@ -232,7 +244,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
     if not args.no_single_views:
         with_layout = {i for m in measurements if len(m.layout) >= 3 for i in (m.a, m.b)}
         for i in range(len(tour)):
-            if i in with_layout:
+            if i in with_layout and args.room_layouts == "pairs":
                 continue
             try:
                 singles.append(measure(tour, i, i, np.zeros(3)))
@@ -240,7 +252,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
                 failed.append(f"{tour.panos[i].id} (single view): {exc}")
                 _err(f"single view {failed[-1]}")
     t_graph = time.time()
-    room_cfg = RoomConfig(iou_threshold=args.room_iou)
+    room_cfg = RoomConfig(iou_threshold=args.room_iou, layouts=args.room_layouts)
     result, rooms, rooms_guess = solve(tour, measurements, singles, drift, graph_cfg, room_cfg)
     t_write = time.time()
 
@@ -257,7 +269,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         "settings": {"seed": args.seed, "drift_translation": args.drift_translation,
                      "drift_yaw_deg": args.drift_yaw_deg, "max_pair_distance_m": args.max_pair_distance,
                      "same_room": args.same_room, "pose_refinement": args.pose_refinement,
-                     "max_pairs": args.max_pairs, "room_iou": args.room_iou,
+                     "max_pairs": args.max_pairs, "room_iou": args.room_iou, "room_layouts": args.room_layouts,
                      "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped"},
     }
     summary.update(score(tour, result, rooms, rooms_guess))

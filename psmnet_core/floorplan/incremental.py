@@ -27,7 +27,7 @@ from ..geometry import pose2d
 from .graph import (GraphConfig, GraphResult, PairMeasurement, odometry_factor, pair_factor, pair_noise_covariance,
                     pair_report, prior_factor, robust_kernel)
 from .pairs import PairingConfig, pair_distance
-from .rooms import Room, RoomConfig, build_rooms
+from .rooms import Room, RoomConfig, build_rooms, room_layouts
 from .tour import DriftModel, Tour, TourPano, relative_guess
 
 # measure(tour, a, b, guess of b in a) -> PairMeasurement; a == b asks for the single view of panorama a
@@ -237,9 +237,10 @@ class IncrementalFloorplan:
     ``measure`` estimates a pair (the ``cli.Measure`` signature: the tour, the anchor's and the secondary's
     indices, the guess of the secondary in the anchor's frame from the odometry). A pair that fails (any
     exception of ``measure``, a pose that is not finite or a covariance the graph cannot take) is reported and
-    left out, so the tour and the graph always hold the same keyframes. A keyframe that no pair reached is run
-    against itself (the single view) for its room's layout;
-    as in psmnet-floorplan, that layout is used only while no pair gives the keyframe one.
+    left out, so the tour and the graph always hold the same keyframes. Every keyframe is run against itself
+    (its single view) when the rooms are made of single views (``room_cfg.layouts``, the default), else only a
+    keyframe that no pair reached, whose layout is then used only while no pair gives the keyframe one, as in
+    psmnet-floorplan.
     ``pairing.max_pairs`` keeps the nearest N earlier keyframes of each new one.
     """
 
@@ -286,7 +287,9 @@ class IncrementalFloorplan:
         except Exception:
             self.tour.panos.pop()  # the graph refused it: the keyframe is not kept
             raise
-        if self.single_views and not any(len(m.layout) >= 3 for m in measurements):
+        # every keyframe's own layout when the rooms are made of single views, else only where no pair gave one
+        wanted = self.room_cfg.layouts == "single_views" or not any(len(m.layout) >= 3 for m in measurements)
+        if self.single_views and wanted:
             try:
                 self.singles.append(self._estimate(k, k, np.zeros(3)))
                 report.single_view = True
@@ -302,10 +305,8 @@ class IncrementalFloorplan:
         result = self.graph.result()
         measurements = self.graph.measurements
         kept = [m for m, r in zip(measurements, result.pairs) if not r.down_weighted]
-        with_layout = {i for m in measurements if len(m.layout) >= 3 for i in (m.a, m.b)}
-        singles = [s for s in self.singles if s.a not in with_layout]
         h = float(np.median([p.camera_height for p in self.tour.panos]))
-        return result, build_rooms(kept + singles, result.poses, h, self.room_cfg)
+        return result, build_rooms(room_layouts(kept, self.singles, self.room_cfg), result.poses, h, self.room_cfg)
 
 
 # ------------------------------------------------------------------------------------------------ occupancy grid

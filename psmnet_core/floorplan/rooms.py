@@ -26,14 +26,23 @@ from ..layout.postprocess import polygon_to_mostly_manhattan
 from .graph import PairMeasurement
 
 
+ROOM_LAYOUTS = ("single_views", "pairs")
+
+
 @dataclass(frozen=True)
 class RoomConfig:
     iou_threshold: float = 0.5  # 0.3 joined neighbouring rooms seen through openings (docs/floorplan.md)
     manhattan: bool = True
     grid_size: int = 128  # pixels of the post-processing grid (supersampled 4x inside), as the model's view
     margin: float = 1.2  # the grid's half-extent over the room's largest half-extent
+    # which layouts make the rooms: "single_views" (each panorama's own single-view layout, placed through its
+    # pose: they stay in their room) or "pairs" (the pair layouts, a panorama in no pair its single view; they
+    # run through doors and chain rooms together); docs/floorplan.md
+    layouts: str = "single_views"
 
     def __post_init__(self) -> None:
+        if self.layouts not in ROOM_LAYOUTS:
+            raise ValueError(f"rooms: layouts must be one of {', '.join(ROOM_LAYOUTS)}, got {self.layouts!r}")
         if not 0.0 < self.iou_threshold <= 1.0:
             raise ValueError(f"rooms: iou_threshold must be in (0, 1], got {self.iou_threshold}")
         if self.grid_size < 16:
@@ -138,3 +147,13 @@ def build_rooms(measurements: Sequence[PairMeasurement], poses: np.ndarray, came
         panos = sorted({measurements[i].a for i in group} | {measurements[i].b for i in group})
         rooms.append(Room(poly, list(group), panos, union))
     return rooms
+
+
+def room_layouts(measurements: Sequence[PairMeasurement], singles: Sequence[PairMeasurement],
+                 cfg: RoomConfig) -> List[PairMeasurement]:
+    """The measurements whose layouts make the rooms (``cfg.layouts``): the single views alone, or the pairs' with
+    the single views of panoramas no pair gives a layout."""
+    if cfg.layouts == "single_views":
+        return list(singles)
+    with_layout = {i for m in measurements if len(m.layout) >= 3 for i in (m.a, m.b)}
+    return list(measurements) + [s for s in singles if s.a not in with_layout]

@@ -16,7 +16,7 @@ as the single-view baseline does, and over-covers; the blend is read at a mask t
 """
 from __future__ import annotations
 
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 import torch
@@ -49,18 +49,23 @@ def blend_with_single_views(joint: np.ndarray, view_a: np.ndarray, view_b: np.nd
     return ((1.0 - share) * joint + share * union).astype(np.float32)
 
 
-def single_view_outputs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor,
+def single_view_outputs(model: torch.nn.Module, anchor: torch.Tensor, secondary: Optional[torch.Tensor] = None,
                         mirror: bool = False) -> Dict[str, Tuple]:
     """The single-view model on both views of N pairs, in one batch: ``topdown_prob`` (anchors, secondaries),
     each (N, S, S) numpy, and ``equi_logits`` (anchors, secondaries), each (N, 1, H, W), the registration's
-    boundaries. ``mirror``: also on the mirrored panoramas, each output the mean of both passes
-    (psmnet_core.layout.mirror)."""
-    n = anchor.shape[0]
-    views = [anchor, secondary] + ([mirror_panoramas(anchor), mirror_panoramas(secondary)] if mirror else [])
+    boundaries; ``secondary`` None: the anchors alone (the second entries None). ``mirror``: also on the
+    mirrored panoramas, each output the mean of both passes (psmnet_core.layout.mirror)."""
+    views = [anchor] if secondary is None else [anchor, secondary]
+    k = len(views) * anchor.shape[0]
+    if mirror:
+        views += [mirror_panoramas(v) for v in views]
     out = model(torch.cat(views, 0))
     prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
     equi = out["equi_logits_anchor"]
     if mirror:
-        prob = 0.5 * (prob[:2 * n] + unmirror_topdown(prob[2 * n:]))
-        equi = 0.5 * (equi[:2 * n] + unmirror_equirect(equi[2 * n:]))
+        prob = 0.5 * (prob[:k] + unmirror_topdown(prob[k:]))
+        equi = 0.5 * (equi[:k] + unmirror_equirect(equi[k:]))
+    n = anchor.shape[0]
+    if secondary is None:
+        return {"topdown_prob": (prob, None), "equi_logits": (equi, None)}
     return {"topdown_prob": (prob[:n], prob[n:]), "equi_logits": (equi[:n], equi[n:])}
