@@ -166,6 +166,28 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
     return out, align
 
 
+def layout_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, out: dict,
+                 grid: Any, views: Optional[Tuple[Sequence[np.ndarray], Sequence[np.ndarray]]] = None,
+                 single_view_share: float = 0.0, mirror: bool = False) -> Tuple[np.ndarray, float]:
+    """The (N, S, S) floor map the layout is read from, as the estimator and the evaluation make it from
+    ``run_stages``' output: PSMNet's map, averaged with the mirrored pair's through the mirrored pose
+    (``mirror``, psmnet_core.layout.mirror), then blended with the single views' maps ``views`` (anchors',
+    secondaries') through the pose the layout used (psmnet_core.layout.view_fusion). Also returns the
+    mirrored pass's milliseconds per pair."""
+    prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
+    mirror_ms = 0.0
+    if mirror:
+        t0 = time.perf_counter()
+        prob = 0.5 * (prob + mirrored_joint_probs(model, anchor, secondary, out["pose"]))
+        mirror_ms = (time.perf_counter() - t0) * 1e3 / max(len(prob), 1)
+    if views is not None:
+        pose = out["pose"].double().cpu().numpy()
+        view_a, view_b = views
+        prob = np.stack([blend_with_single_views(prob[k], view_a[k], view_b[k], pose[k], grid, single_view_share)
+                         for k in range(len(prob))])
+    return prob, mirror_ms
+
+
 def resolve_device(device: Union[str, torch.device]) -> torch.device:
     """``cpu``, ``cuda`` or ``cuda:N``; CUDA falls back to the CPU with a warning when unavailable."""
     try:
@@ -506,18 +528,11 @@ class PSMNetEstimator:
                                     line_candidates=[p.line_candidates for p in pairs],
                                     single_view_equi=None if views is None else views["equi_logits"],
                                     single_view_share=self.single_view_blend)
-            prob = torch.sigmoid(out["topdown_logits"][:, 0]).cpu().numpy()
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
-            mirror_ms = 0.0
-            if self.mirror_tta:
-                t_m = time.perf_counter()
-                prob = 0.5 * (prob + mirrored_joint_probs(self.model, a, b, out["pose"]))
-                mirror_ms = (time.perf_counter() - t_m) * 1e3 / len(pairs)
-            if views is not None:
-                view_a, view_b = views["topdown_prob"]
-                prob = np.stack([blend_with_single_views(prob[k], view_a[k], view_b[k], pose[k], self.grid,
-                                                         self.single_view_blend) for k in range(len(pairs))])
+            prob, mirror_ms = layout_probs(self.model, a, b, out, self.grid,
+                                           None if views is None else views["topdown_prob"],
+                                           self.single_view_blend, self.mirror_tta)
             layout_prob = prob
             if self.two_way:
                 layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)

@@ -74,11 +74,10 @@ from ..datasets.common import batch_to_device, polygon_union
 from ..datasets.zind_split import PARTS, part_indices
 from ..geometry import pose2d
 from ..estimator_options import EstimatorOptions
-from ..inference import (DEFAULT_POSE_REFINEMENT, LINE_YAW_MAX_HEIGHT, POSE_REFINEMENTS, line_yaw_from_images,
-                        run_stages)
+from ..inference import (DEFAULT_POSE_REFINEMENT, LINE_YAW_MAX_HEIGHT, POSE_REFINEMENTS, layout_probs,
+                         line_yaw_from_images, run_stages)
 from ..layout.two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
-from ..layout.mirror import mirrored_joint_probs
-from ..layout.view_fusion import blend_with_single_views, single_view_outputs
+from ..layout.view_fusion import single_view_outputs
 from ..geometry.topdown import TopDownGrid
 from ..layout.postprocess import mask_to_polygon, polygon_to_mostly_manhattan
 
@@ -178,13 +177,10 @@ class PSMNetPredictor:
         out, _ = run_stages(self.model, b["anchor"], b["secondary"], b["pose_guess"], self.pose_refinement,
                             yaw_from_lines=self.yaw_from_lines, line_candidates=lines,
                             single_view_equi=equi, single_view_share=self.single_view_blend)
-        prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
+        maps = None if views is None else ([v[0] for v in views], [v[1] for v in views])
+        prob, _ = layout_probs(self.model, b["anchor"], b["secondary"], out, self.grid, maps,
+                               self.single_view_blend, self.mirror_tta)
         pose = out["pose"].double().cpu().numpy()
-        if self.mirror_tta:
-            prob = 0.5 * (prob + mirrored_joint_probs(self.model, b["anchor"], b["secondary"], out["pose"]))
-        if views is not None:
-            prob = np.stack([blend_with_single_views(prob[i], v[0], v[1], pose[i], self.grid, self.single_view_blend)
-                             for i, v in enumerate(views)])
         if self.two_way:
             prob = two_way_probs(self.model, b["anchor"], b["secondary"], out["pose"], prob, self.grid)
         return [Prediction(pose=pose[i], prob=prob[i], grid=self.canvas) for i in range(len(prob))]
