@@ -188,6 +188,29 @@ def layout_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.
     return prob, mirror_ms
 
 
+def _checkpoint_config(ckpt: Checkpoint) -> Any:
+    """The checkpoint's PSMNetConfig (its defaults filled in, as an export writes it), or CheckpointError."""
+    from .model import PSMNetConfig
+
+    try:
+        return PSMNetConfig.from_dict(ckpt.config)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {ckpt.path}: its config does not build a model: {exc}") from exc
+
+
+def _model_from_checkpoint(ckpt: Checkpoint, backend: str, onnx_dir: Union[str, os.PathLike, None],
+                           num_threads: Optional[int]) -> torch.nn.Module:
+    """The network of ``ckpt`` on ``backend``: eager PyTorch, or its exported graphs (``onnx_dir``, by default
+    the checkpoint exported once into the cache) checked against its config."""
+    if backend != "onnxruntime":
+        return build_model_from_checkpoint(ckpt)
+    from .onnx_export import OnnxPSMNet
+
+    folder = onnx_dir if onnx_dir is not None else exported_onnx_dir(ckpt)
+    expect = _checkpoint_config(ckpt).to_dict()
+    return OnnxPSMNet(folder, expect_config=expect, num_threads=num_threads)
+
+
 def resolve_device(device: Union[str, torch.device]) -> torch.device:
     """``cpu``, ``cuda`` or ``cuda:N``; CUDA falls back to the CPU with a warning when unavailable."""
     try:
@@ -377,18 +400,7 @@ class PSMNetEstimator:
             ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
             self.metadata = dict(ckpt.metadata)
             self.checkpoint_path = ckpt.path
-            if backend == "onnxruntime":
-                from .model import PSMNetConfig
-                from .onnx_export import OnnxPSMNet
-
-                folder = onnx_dir if onnx_dir is not None else exported_onnx_dir(ckpt)
-                try:  # compared with its defaults filled in, as the export wrote it
-                    expect = PSMNetConfig.from_dict(ckpt.config).to_dict()
-                except (TypeError, ValueError) as exc:
-                    raise CheckpointError(f"checkpoint {ckpt.path}: its config does not build a model: {exc}") from exc
-                model = OnnxPSMNet(folder, expect_config=expect, num_threads=num_threads)
-            else:
-                model = build_model_from_checkpoint(ckpt)
+            model = _model_from_checkpoint(ckpt, backend, onnx_dir, num_threads)
         else:
             self.checkpoint_path = None
         self.model = model.to(self.device).eval()
@@ -418,8 +430,6 @@ class PSMNetEstimator:
                      backend: str, num_threads: Optional[int]) -> Optional[torch.nn.Module]:
         """The single-view model to blend in, checked against this PSMNet before anything is built or exported;
         None where the shipped one (neither given) does not fit."""
-        from .model import PSMNetConfig
-
         if model is not None:
             problem = self._single_view_mismatch(model.cfg)
             if problem:
@@ -433,11 +443,7 @@ class PSMNetEstimator:
                     "single_view_checkpoint=PATH or single_view_blend=0 (PSMNet's map alone)")
             checkpoint = DEFAULT_SINGLE_VIEW_CHECKPOINT
         ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
-        try:  # compared with its defaults filled in, as an export writes it
-            cfg = PSMNetConfig.from_dict(ckpt.config)
-        except (TypeError, ValueError) as exc:
-            raise CheckpointError(f"checkpoint {ckpt.path}: its config does not build a model: {exc}") from exc
-        problem = self._single_view_mismatch(cfg)
+        problem = self._single_view_mismatch(_checkpoint_config(ckpt))
         if problem and shipped:
             # the shipped single-view model fits only the shipped PSMNet's sizes: a PSMNet trained at another
             # size runs alone, as it was trained, and says so
@@ -447,14 +453,8 @@ class PSMNetEstimator:
         if problem:
             raise ValueError(f"single_view_checkpoint {ckpt.path}: {problem}; pass a matching single-view "
                              "checkpoint or single_view_blend=0")
-        if backend == "onnxruntime":
-            from .onnx_export import OnnxPSMNet
-
-            sv: torch.nn.Module = OnnxPSMNet(exported_onnx_dir(ckpt), expect_config=cfg.to_dict(),
-                                             num_threads=num_threads)
-        else:
-            sv = build_model_from_checkpoint(ckpt)
-        return sv.to(self.device).eval()
+        # onnx_dir names PSMNet's graphs; the single-view model's are exported once into the cache
+        return _model_from_checkpoint(ckpt, backend, None, num_threads).to(self.device).eval()
 
     def _single_view_mismatch(self, sv_cfg: Any) -> str:
         """What keeps a single-view model from blending with this PSMNet ("" when nothing)."""
