@@ -102,15 +102,25 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     return Checkpoint(config=config, state_dict=state, metadata=meta, path=path)
 
 
+def checkpoint_config(ckpt: Checkpoint):
+    """The checkpoint's PSMNetConfig, its defaults filled in (as an export writes it), or CheckpointError."""
+    from .model import PSMNetConfig
+
+    try:
+        return PSMNetConfig.from_dict(ckpt.config)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {ckpt.path or '<in memory>'}: its config does not build a model: {exc}") from exc
+
+
 def build_model_from_checkpoint(ckpt: Checkpoint | str | os.PathLike, map_location: str | torch.device = "cpu"):
     """A PSMNet in eval mode with the checkpoint's config and weights (CheckpointError on any mismatch)."""
-    from .model import PSMNet, PSMNetConfig
+    from .model import PSMNet
 
     if not isinstance(ckpt, Checkpoint):
         ckpt = load_checkpoint(ckpt)
     where = ckpt.path or "<in memory>"
+    cfg = checkpoint_config(ckpt)
     try:
-        cfg = PSMNetConfig.from_dict(ckpt.config)
         model = PSMNet(cfg)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {where}: its config does not build a model: {exc}") from exc

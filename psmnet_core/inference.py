@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import torch
 
-from .checkpoint import Checkpoint, CheckpointError, build_model_from_checkpoint, load_checkpoint
+from .checkpoint import Checkpoint, build_model_from_checkpoint, checkpoint_config, load_checkpoint
 from .cli_io import short_repr
 from .estimator_options import (BACKENDS, DEFAULT_POSE_REFINEMENT, MAX_POSE_TRANSLATION_M,  # noqa: F401 - re-exported
                                 POLYGON_METHODS, POSE_REFINEMENTS, EstimatorOptions)
@@ -188,16 +188,6 @@ def layout_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.
     return prob, mirror_ms
 
 
-def _checkpoint_config(ckpt: Checkpoint) -> Any:
-    """The checkpoint's PSMNetConfig (its defaults filled in, as an export writes it), or CheckpointError."""
-    from .model import PSMNetConfig
-
-    try:
-        return PSMNetConfig.from_dict(ckpt.config)
-    except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"checkpoint {ckpt.path}: its config does not build a model: {exc}") from exc
-
-
 def _model_from_checkpoint(ckpt: Checkpoint, backend: str, onnx_dir: Union[str, os.PathLike, None],
                            num_threads: Optional[int]) -> torch.nn.Module:
     """The network of ``ckpt`` on ``backend``: eager PyTorch, or its exported graphs (``onnx_dir``, by default
@@ -207,7 +197,7 @@ def _model_from_checkpoint(ckpt: Checkpoint, backend: str, onnx_dir: Union[str, 
     from .onnx_export import OnnxPSMNet
 
     folder = onnx_dir if onnx_dir is not None else exported_onnx_dir(ckpt)
-    expect = _checkpoint_config(ckpt).to_dict()
+    expect = checkpoint_config(ckpt).to_dict()
     return OnnxPSMNet(folder, expect_config=expect, num_threads=num_threads)
 
 
@@ -443,7 +433,7 @@ class PSMNetEstimator:
                     "single_view_checkpoint=PATH or single_view_blend=0 (PSMNet's map alone)")
             checkpoint = DEFAULT_SINGLE_VIEW_CHECKPOINT
         ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
-        problem = self._single_view_mismatch(_checkpoint_config(ckpt))
+        problem = self._single_view_mismatch(checkpoint_config(ckpt))
         if problem and shipped:
             # the shipped single-view model fits only the shipped PSMNet's sizes: a PSMNet trained at another
             # size runs alone, as it was trained, and says so

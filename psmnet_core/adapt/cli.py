@@ -106,7 +106,7 @@ def options_from_args(args: argparse.Namespace) -> AdaptOptions:
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from ..checkpoint import CheckpointError, load_checkpoint
+    from ..checkpoint import CheckpointError, checkpoint_config, load_checkpoint
     from ..inference import DEFAULT_CHECKPOINT
 
     def fatal(msg: str, code: int = 2) -> int:
@@ -144,14 +144,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         return fatal(str(exc))
     try:
         ck = load_checkpoint(start)
+        cfg = checkpoint_config(ck)
     except (CheckpointError, FileNotFoundError) as exc:
         return fatal(str(exc))
-    from ..model import PSMNetConfig
-
-    try:
-        cfg = PSMNetConfig.from_dict(ck.config)
-    except (TypeError, ValueError) as exc:
-        return fatal(f"checkpoint {start}: its config does not build a model: {exc}")
     try:
         pairing = PairingConfig(args.max_pair_distance, args.same_room, args.max_pairs)
         data = read_input(args.input, cfg.equi_height, pairing, args.tour_seed, args.zind_half)
