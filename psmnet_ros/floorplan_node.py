@@ -36,6 +36,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from psmnet_core.estimator_options import SPECS as OPTION_SPECS
 from psmnet_core.estimator_options import EstimatorOptions
+from psmnet_core.floorplan.cli import estimator_measurement
 from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement
 from psmnet_core.floorplan.incremental import (Grid, IncrementalFloorplan, KeyframeRule, KeyframeSelector,
                                                occupancy_grid, pose_at)
@@ -202,16 +203,8 @@ class _Session:
         return rgb
 
     def measure(self, tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
-        if a == b and getattr(self.estimator, "single_view_model", None) is not None:
-            # a keyframe with itself: its own single-view layout, as psmnet-floorplan measures it
-            layout = self.estimator.single_view_layout(self.image(a), tour.panos[a].camera_height)
-            return PairMeasurement(a, a, np.zeros(3), np.eye(3), np.asarray(layout, np.float64).reshape(-1, 2))
-        est = self.estimator.estimate(self.image(a), self.image(b), tuple(float(v) for v in guess),
-                                      tour.panos[a].camera_height)
-        check_estimate(est)
-        return PairMeasurement(a, b, np.asarray(est.pose, np.float64).reshape(3),
-                               np.asarray(est.covariance, np.float64).reshape(3, 3),
-                               np.asarray(est.layout, np.float64).reshape(-1, 2))
+        return estimator_measurement(self.estimator, a, b, self.image(a), self.image(b), guess,
+                                     tour.panos[a].camera_height, check=check_estimate)
 
 
 class FloorplanNode(LifecycleNode):

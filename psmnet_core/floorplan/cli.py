@@ -64,12 +64,24 @@ class EstimatorMeasure:
 
     def __call__(self, tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
         pa, pb = tour.panos[a], tour.panos[b]
-        if a == b and self.estimator.single_view_model is not None:
-            layout = self.estimator.single_view_layout(self._image(pa.image), pa.camera_height)
-            return PairMeasurement(a, a, np.zeros(3), np.eye(3), layout)
-        r = self.estimator.estimate(self._image(pa.image), self._image(pb.image), tuple(guess), pa.camera_height)
-        return PairMeasurement(a, b, np.asarray(r.pose, np.float64), np.asarray(r.covariance, np.float64),
-                               np.asarray(r.layout, np.float64).reshape(-1, 2))
+        return estimator_measurement(self.estimator, a, b, self._image(pa.image), self._image(pb.image), guess,
+                                     pa.camera_height)
+
+
+def estimator_measurement(estimator: Any, a: int, b: int, rgb_a: np.ndarray, rgb_b: np.ndarray, guess: np.ndarray,
+                          camera_height: float, check: Optional[Callable[[Any], None]] = None) -> PairMeasurement:
+    """Panoramas ``a`` and ``b`` measured by a ``PSMNetEstimator`` (psmnet-floorplan's and the node's way): a
+    panorama with itself (a == b) is its own single-view layout where the estimator has a single-view model
+    (PSMNet run with itself where not); ``check`` may refuse an estimate before it becomes a measurement."""
+    if a == b and getattr(estimator, "single_view_model", None) is not None:
+        layout = estimator.single_view_layout(rgb_a, camera_height)
+        return PairMeasurement(a, a, np.zeros(3), np.eye(3), np.asarray(layout, np.float64).reshape(-1, 2))
+    est = estimator.estimate(rgb_a, rgb_b, tuple(float(v) for v in guess), camera_height)
+    if check is not None:
+        check(est)
+    return PairMeasurement(a, b, np.asarray(est.pose, np.float64).reshape(3),
+                           np.asarray(est.covariance, np.float64).reshape(3, 3),
+                           np.asarray(est.layout, np.float64).reshape(-1, 2))
 
 
 def build_parser() -> argparse.ArgumentParser:
