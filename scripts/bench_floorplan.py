@@ -125,8 +125,8 @@ def _graph_row(tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasurem
             "rejected_wrong": int(sum(x and y for x, y in zip(rejected, wrong)))}
 
 
-def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasurement],
-               sv: List[PairMeasurement], wrong_m: float, wrong_deg: float) -> Dict[str, Any]:
+def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], sv: List[PairMeasurement], wrong_m: float,
+               wrong_deg: float) -> Dict[str, Any]:
     """Every method of METHODS on one tour."""
     room_cfg = RoomConfig()
     h = float(np.median([p.camera_height for p in tour.panos]))
@@ -159,27 +159,23 @@ def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], singles: List[P
     }
     cross = [e for e, k in zip(errors, same) if not k]
     return {"tour": name, "panoramas": len(tour), "rooms_true": len(tour.rooms_true), "pairs": len(ms),
-            "same_room_pairs": int(sum(same)), "single_views": len(singles),
+            "same_room_pairs": int(sum(same)), "single_views": len(sv),
             "median_pair_error": [float(np.median([e[i] for e in errors])) for i in (0, 1)] if errors else None,
             "median_cross_room_pair_error": [float(np.median([e[i] for e in cross])) for i in (0, 1)] if cross else None,
             "methods": methods}
 
 
 def measure_tour(tour: Tour, cache: Path, pairs, psmnet, args) -> tuple:
-    """PSMNet pairs (+ PSMNet single views for panoramas in no pair with a layout) and single-view layouts,
-    each cached."""
-    def pairs_and_singles():
+    """PSMNet's pair measurements and every panorama's single view, each cached."""
+    def pairs_only():
         est = psmnet()
-        ms = [est(tour, a, b, relative_guess(tour, a, b)) for a, b in pairs]
-        seen = {i for m in ms if len(m.layout) >= 3 for i in (m.a, m.b)}
-        singles = [est(tour, i, i, np.zeros(3)) for i in range(len(tour)) if i not in seen]
-        return {"pairs": _to_json(ms), "singles": _to_json(singles)}
+        return {"pairs": _to_json([est(tour, a, b, relative_guess(tour, a, b)) for a, b in pairs])}
 
-    d = _cached(cache.with_name(cache.name + "_psmnet.json"), pairs_and_singles)
+    d = _cached(cache.with_name(cache.name + "_psmnet.json"), pairs_only)
     # the floor plan's own single views (EstimatorMeasure with a == b: the estimator's single-view model)
     sv = _cached(cache.with_name(cache.name + "_single_view_estimator.json"),
                  lambda: {"layouts": _to_json([psmnet()(tour, i, i, np.zeros(3)) for i in range(len(tour))])})
-    return _from_json(d["pairs"]), _from_json(d["singles"]), _from_json(sv["layouts"]), d["seconds"] + sv["seconds"]
+    return _from_json(d["pairs"]), _from_json(sv["layouts"]), d["seconds"] + sv["seconds"]
 
 
 def synthetic_tour(k: int, folder: Path, width: int) -> Tour:
@@ -259,9 +255,9 @@ def synthetic_main(args) -> int:
         name = f"seed_{k:02d}"
         tour = synthetic_tour(k, args.out / "tours" / name, args.width)
         t_render = time.time() - t0
-        ms, singles, sv, secs = measure_tour(tour, args.out / f"{name}_{args.width}_{tag}", select_pairs(tour, pairing),
+        ms, sv, secs = measure_tour(tour, args.out / f"{name}_{args.width}_{tag}", select_pairs(tour, pairing),
                                              psmnet, args)
-        row = score_tour(name, tour, ms, singles, sv, args.wrong_m, args.wrong_deg)
+        row = score_tour(name, tour, ms, sv, args.wrong_m, args.wrong_deg)
         row.update({"render_seconds": t_render, "estimate_seconds": secs})
         rows.append(row)
         g = row["methods"]
@@ -275,9 +271,9 @@ def synthetic_main(args) -> int:
     zind = None
     if args.zind:
         tour = read_zind_tour(args.zind, DriftModel(), 0)
-        ms, singles, sv, secs = measure_tour(tour, args.out / f"zind_seed0_{tag}", select_pairs(tour, pairing),
+        ms, sv, secs = measure_tour(tour, args.out / f"zind_seed0_{tag}", select_pairs(tour, pairing),
                                              psmnet, args)
-        zind = score_tour("ZInD sample (drift seed 0)", tour, ms, singles, sv, args.wrong_m, args.wrong_deg)
+        zind = score_tour("ZInD sample (drift seed 0)", tour, ms, sv, args.wrong_m, args.wrong_deg)
         zind["estimate_seconds"] = secs
     text = print_tables(rows, zind, args)
     meta = {"command": " ".join(sys.argv), "width": args.width, "max_pair_distance_m": args.max_pair_distance,
@@ -312,7 +308,9 @@ def zind_study(args) -> int:
             atomic_write_text(cache, json.dumps(data))
         ms, singles = _from_json(data["pairs"]), _from_json(data["singles"])
         for name, (gcfg, room_iou) in VARIANTS.items():
-            result, rooms, rooms_guess = cli.solve(tour, ms, singles, drift, gcfg, RoomConfig(iou_threshold=room_iou))
+            # the earlier study's rooms are the pair layouts' (and its single views only the unpaired panoramas')
+            result, rooms, rooms_guess = cli.solve(tour, ms, singles, drift, gcfg,
+                                                   RoomConfig(iou_threshold=room_iou, layouts="pairs"))
             s = cli.score(tour, result, rooms, rooms_guess)
             te, fp = s["trajectory_error"], s["floorplan"]
             rows.append({"seed": seed, "variant": name, "pairs": len(ms), "down_weighted": len(result.down_weighted),
