@@ -11,7 +11,7 @@ import math
 import os
 import threading
 import time
-from typing import Any, Callable, List
+from typing import Any, List
 
 import numpy as np
 import pytest
@@ -22,6 +22,7 @@ from psmnet_core.floorplan.incremental import (IncrementalGraph, KeyframeRule, K
 from psmnet_core.floorplan.pairs import PairingConfig, select_pairs
 from psmnet_core.floorplan.tour import DriftModel, Tour, TourPano, drift_poses
 from psmnet_core.geometry import pose2d
+from waiting import wait_for
 from test_floorplan_bag import (NS, ROOMS, RULE, STEP_NS, T0, TruthEstimator, expected_keyframes, odometry,
                                 pano_rgb, room_ious, tour_truth)
 
@@ -194,15 +195,6 @@ def ros_context():
     executor.shutdown(timeout_sec=2.0)
     rclpy.shutdown(context=ctx)
     thread.join(5.0)
-
-
-def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 class Rig:

@@ -10,7 +10,7 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, List
+from typing import Any, List
 
 import numpy as np
 import pytest
@@ -31,6 +31,7 @@ from psmnet_ros.msg_types import rclpy_types  # noqa: E402
 from psmnet_ros.node import PsmnetNode  # noqa: E402
 from psmnet_ros.pose_conversion import covariance_3x3, make_header, make_pose_stamped  # noqa: E402
 from psmnet_ros.sync import NS_PER_S, stamp_to_ns  # noqa: E402
+from waiting import wait_for  # noqa: E402
 
 TYPES = rclpy_types()
 DELTA = np.array([0.05, -0.02, 0.01])
@@ -63,15 +64,6 @@ def ros_context():
     executor.shutdown(timeout_sec=2.0)
     rclpy.shutdown(context=ctx)
     thread.join(5.0)
-
-
-def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 class Rig:

@@ -29,7 +29,8 @@ from sensor_msgs.msg import CompressedImage, Image  # noqa: E402
 from psmnet_ros.node import PsmnetNode  # noqa: E402
 from psmnet_ros.pose_conversion import make_header, make_pose_stamped  # noqa: E402
 from psmnet_ros.sync import NS_PER_S, stamp_to_ns  # noqa: E402
-from test_ros_node import TYPES, GuessPlusDelta, Rig, _pano, wait_for  # noqa: E402
+from test_ros_node import TYPES, GuessPlusDelta, Rig, _pano  # noqa: E402
+from waiting import wait_for  # noqa: E402
 
 
 @pytest.fixture(scope="module")
