@@ -215,6 +215,8 @@ class FloorplanNode(LifecycleNode):
     _bad = pair_node.PsmnetNode._bad
     _guard_change_state_service = pair_node.PsmnetNode._guard_change_state_service
     _refuse_transition = pair_node.PsmnetNode._refuse_transition
+    on_cleanup = pair_node.PsmnetNode.on_cleanup  # each releases through its own _release_all
+    on_shutdown = pair_node.PsmnetNode.on_shutdown
     _qos_cb = pair_node.PsmnetNode._qos_cb
     _lost_cb = pair_node.PsmnetNode._lost_cb
 
@@ -363,14 +365,6 @@ class FloorplanNode(LifecycleNode):
         self._release_subscriptions()
         return super().on_deactivate(state)
 
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release_all()
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._release_all()
-        return TransitionCallbackReturn.SUCCESS
-
     def _release_subscriptions(self) -> None:
         self._active = False
         for sub in self._subs:
@@ -397,7 +391,12 @@ class FloorplanNode(LifecycleNode):
         self._session = None  # the floor plan goes with the model: a new configure starts a new tour
 
     # ------------------------------------------------------------------ inputs (executor thread)
-    def _stamp(self, name: str, msg: Any) -> Optional[int]:
+    def _admit(self, name: str, msg: Any) -> Optional[int]:
+        """Count an input and return its stamp, or None where it is not taken (inactive, or a bad stamp)."""
+        self._stats.input(name)
+        if not self._active:
+            self._stats.count("skipped_inactive")
+            return None
         try:
             return valid_stamp_ns(msg.header.stamp)
         except ValueError as exc:
@@ -405,11 +404,7 @@ class FloorplanNode(LifecycleNode):
             return None
 
     def _on_odom(self, msg: Any) -> None:
-        self._stats.input("odometry")
-        if not self._active:
-            self._stats.count("skipped_inactive")
-            return
-        stamp = self._stamp("odometry", msg)
+        stamp = self._admit("odometry", msg)
         if stamp is None:
             return
         try:
@@ -432,11 +427,7 @@ class FloorplanNode(LifecycleNode):
             self._offer(s, m)
 
     def _on_image(self, msg: Any) -> None:
-        self._stats.input("panorama")
-        if not self._active:
-            self._stats.count("skipped_inactive")
-            return
-        stamp = self._stamp("panorama", msg)
+        stamp = self._admit("panorama", msg)
         if stamp is None:
             return
         with self._input_lock:
