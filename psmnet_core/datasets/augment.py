@@ -16,6 +16,9 @@ Derivations (CONVENTIONS 2-3; pose = B in A, p_A = R(yaw) p_B + t):
   direction, rotation uniform in [-max, max]; the guess is pose + noise. This module owns
   the formula (``sample_pose_noise`` and its other draw order ``sample_pose_noise_signed``).
 - Photometric jitter: brightness, contrast, saturation and gamma, per image.
+- Appearance randomisation (``appearance.py``, off unless a probability is set): sun patches on
+  each camera's visible floor and blown-out highlights before the jitter, then the camera's tone
+  curve, a stitching seam and the sensor; labels unchanged.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 
 from ..geometry import equirect, pose2d
+from . import appearance
 from .common import PairRecord
 
 # camera height (m) assumed to convert metric noise when a source has no scale
@@ -49,6 +53,12 @@ class AugmentConfig:
     contrast: float = 0.2
     saturation: float = 0.2
     gamma: float = 0.2
+    # appearance randomisation (appearance.py): the share of images given each change
+    sun_patch_probability: float = 0.0
+    highlight_probability: float = 0.0
+    camera_tone_probability: float = 0.0
+    seam_probability: float = 0.0
+    sensor_probability: float = 0.0
 
     @classmethod
     def from_dict(cls, d: Optional[Mapping[str, Any]]) -> "AugmentConfig":
@@ -231,6 +241,37 @@ def photometric_jitter(image: np.ndarray, rng: np.random.Generator, cfg: Augment
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+def appearance_on(cfg: AugmentConfig) -> bool:
+    return any(p > 0 for p in (cfg.sun_patch_probability, cfg.highlight_probability, cfg.camera_tone_probability,
+                               cfg.seam_probability, cfg.sensor_probability))
+
+
+# the appearance steps in their order, each with a generator of its own per image, so that
+# switching one off or a step drawing more numbers does not change what the others draw
+_LOOK_STEPS = ("sun_patch", "highlight", "camera_tone", "seam", "sensor")
+
+
+def _look(image: np.ndarray, floor: np.ndarray, steps: tuple, seeds: np.ndarray, cfg: AugmentConfig) -> np.ndarray:
+    img = image.astype(np.float32) / 255.0
+    for name, seed in zip(_LOOK_STEPS, seeds):
+        if name not in steps:
+            continue
+        g = np.random.default_rng(int(seed))
+        if g.uniform() >= getattr(cfg, f"{name}_probability"):
+            continue
+        if name == "sun_patch":
+            img = appearance.sun_patches(img, floor, g)
+        elif name == "highlight":
+            img = appearance.blown_highlights(img, g)
+        elif name == "camera_tone":
+            img = appearance.camera_tone(img, g)
+        elif name == "seam":
+            img = appearance.stitch_seam(img, g)
+        else:
+            img = appearance.sensor(img, g)
+    return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
 def augment_record(rec: PairRecord, cfg: AugmentConfig, rng: np.random.Generator) -> PairRecord:
     """All enabled augmentations in a fixed order, drawing from ``rng`` (seed it per sample)."""
     # draw every random number up front, in a fixed order, so switching one
@@ -242,6 +283,8 @@ def augment_record(rec: PairRecord, cfg: AugmentConfig, rng: np.random.Generator
     noisy = rng.uniform() < cfg.noise_probability
     noise = sample_pose_noise(rng, cfg.noise_translation_m, math.radians(cfg.noise_rotation_deg))
     photo_seed = int(rng.integers(0, 2**31 - 1))
+    # drawn last and only when on, so configs without it keep their draws bit for bit
+    look_seed = int(rng.integers(0, 2**31 - 1)) if appearance_on(cfg) else None
 
     out = rec
     if swap:
@@ -258,9 +301,20 @@ def augment_record(rec: PairRecord, cfg: AugmentConfig, rng: np.random.Generator
     elif cfg.pose_noise:
         out = out.copy()
         out.pose_guess = np.asarray(out.pose, dtype=np.float64).copy()
+    if look_seed is not None:
+        seeds = np.random.default_rng(look_seed).integers(0, 2**31 - 1, size=(2, len(_LOOK_STEPS)))
+        out = out if out is not rec else rec.copy()
+        # scene light first (it is in the room), the camera's own changes after the jitter
+        scene = ("sun_patch", "highlight")
+        out.anchor_rgb = _look(out.anchor_rgb, out.layout_anchor, scene, seeds[0], cfg)
+        out.secondary_rgb = _look(out.secondary_rgb, out.layout_secondary, scene, seeds[1], cfg)
     if cfg.photometric:
         prng = np.random.default_rng(photo_seed)
         out = out if out is not rec else rec.copy()
         out.anchor_rgb = photometric_jitter(out.anchor_rgb, prng, cfg)
         out.secondary_rgb = photometric_jitter(out.secondary_rgb, prng, cfg)
+    if look_seed is not None:
+        camera = ("camera_tone", "seam", "sensor")
+        out.anchor_rgb = _look(out.anchor_rgb, out.layout_anchor, camera, seeds[0], cfg)
+        out.secondary_rgb = _look(out.secondary_rgb, out.layout_secondary, camera, seeds[1], cfg)
     return out
