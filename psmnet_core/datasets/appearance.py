@@ -9,7 +9,8 @@ docs/results.md ("Why real rooms are harder"):
   projected exactly, so they foreshorten as real ones do;
 - ``blown_highlights``: windows and lamps blown out to white with bloom spilling onto the walls and
   floor around them (floor called past windows and glass doors);
-- ``camera_tone``: white balance, exposure and a tone curve of a consumer 360 camera;
+- ``camera_tone``: white balance, exposure and a tone curve of a consumer 360 camera (moderate: the
+  photometric jitter of augment.py comes on top);
 - ``stitch_seam``: the exposure step where a two-lens camera joins its halves;
 - ``sensor``: chromatic fringes, softness, noise and JPEG compression.
 
@@ -88,12 +89,14 @@ def sun_patches(image: np.ndarray, floor_polygon: np.ndarray, rng: np.random.Gen
 
 
 def blown_highlights(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Pixels brighter than a random level (windows, lamps; at most the brightest 6 %) pushed to white,
+    """Pixels brighter than a random level (windows, lamps; at most the brightest 5 %) pushed to white,
     with bloom spilling onto the walls and floor around them."""
     _check(image)
     luma = image @ LUMA
-    level = max(rng.uniform(0.6, 0.85), float(np.quantile(luma, 0.94)))
-    hot = np.clip((luma - level) / 0.05 + 1.0, 0.0, 1.0).astype(np.float32)
+    level = max(rng.uniform(0.6, 0.85), float(np.quantile(luma, 0.95)))
+    hot = np.clip((luma - level) / 0.05, 0.0, 1.0).astype(np.float32)  # a ramp above the level, not below
+    if hot.mean() > 0.06:  # a bright, flat wall at the level: leave the picture as it is
+        return image
     if not hot.any():
         return image
     sigma = rng.uniform(1.0, 4.0) * image.shape[0] / 128.0
@@ -103,12 +106,12 @@ def blown_highlights(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def camera_tone(image: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
-    """White balance (+-15 %), exposure (+-0.5 stop) and an S- or flat tone curve, scaled by ``strength``."""
+    """White balance (+-8 %), exposure (+-0.35 stop) and an S- or flat tone curve, scaled by ``strength``."""
     _check(image)
     s = float(strength)
-    wb = np.exp(rng.uniform(-0.15, 0.15, 3) * s).astype(np.float32)
+    wb = np.exp(rng.uniform(-0.08, 0.08, 3) * s).astype(np.float32)
     wb /= float(wb @ LUMA)  # keep the grey level: white balance, not exposure
-    img = image * wb * float(2.0 ** (rng.uniform(-0.5, 0.5) * s))
+    img = image * wb * float(2.0 ** (rng.uniform(-0.35, 0.35) * s))
     img = np.clip(img, 0.0, 1.0)
     k = float(math.exp(rng.uniform(-0.5, 0.5) * s))  # > 1: S-curve (punchy), < 1: flat (log-like)
     num = img ** k
