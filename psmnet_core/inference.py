@@ -162,6 +162,7 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
         "pose_log_scale": stage.pose_log_scale,
         "line_yaw": use_lines,
         "line_yaw_ms": line_ms,  # per pair
+        "stage": stage,  # the pose stage, whose features a reverse pass reuses (two-way fusion)
     }
     return out, align
 
@@ -525,7 +526,7 @@ class PSMNetEstimator:
                                            self.single_view_blend, self.mirror_tta)
             layout_prob = prob
             if self.two_way:
-                layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid)
+                layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid, out["stage"])
         self._sync()
         line_ms = out["line_yaw_ms"]
         model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs) - line_ms - sv_ms - mirror_ms

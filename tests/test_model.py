@@ -339,3 +339,24 @@ def test_secondary_only_weight_scales_the_top_down_loss_where_only_b_adds_floor(
         PSMNetConfig(loss_secondary_only_weight=0.0)
     with pytest.raises(ValueError, match="loss_secondary_only_weight"):
         psmnet_loss(out, batch, {"b": -1.0})
+
+
+@pytest.mark.parametrize("switches", [dict(), dict(use_cp2=False), dict(use_sp2=False), dict(edge_channels=True)])
+def test_the_given_pose_and_reverse_passes_equal_the_two_stages(switches):
+    """layout_given_pose (the mirror's pass) and reverse_layout (two-way's) skip work, not results."""
+    from psmnet_core.geometry import pose2d
+
+    torch.manual_seed(0)
+    m = PSMNet(PSMNetConfig.tiny(**switches)).eval()
+    a, b, p = _inputs(2, 64)
+    pose = torch.tensor([[0.9, 0.2, -0.4], [0.1, -0.6, 2.2]])
+    inv = pose2d.invert(pose.double()).float()
+    with torch.no_grad():
+        given = m.layout_given_pose(a, b, pose)
+        ref = m.layout_stage(m.pose_stage(a, b, pose), b, pose)
+        reverse = m.reverse_layout(m.pose_stage(a, b, p), a, b, pose)  # any guess: only its features are reused
+        ref_rev = m.layout_stage(m.pose_stage(b, a, inv), a, inv)
+    assert torch.allclose(given, ref, atol=1e-5) and torch.allclose(reverse, ref_rev, atol=1e-5)
+    if m.cfg.use_cp2:  # the pose matters, so the comparison could fail
+        assert not torch.allclose(reverse, ref, atol=1e-3)
+        assert not torch.allclose(m.layout_given_pose(a, b, pose + 0.3), ref, atol=1e-3)

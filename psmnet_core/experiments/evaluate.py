@@ -182,7 +182,7 @@ class PSMNetPredictor:
                                self.single_view_blend, self.mirror_tta)
         pose = out["pose"].double().cpu().numpy()
         if self.two_way:
-            prob = two_way_probs(self.model, b["anchor"], b["secondary"], out["pose"], prob, self.grid)
+            prob = two_way_probs(self.model, b["anchor"], b["secondary"], out["pose"], prob, self.grid, out["stage"])
         return [Prediction(pose=pose[i], prob=prob[i], grid=self.canvas) for i in range(len(prob))]
 
 

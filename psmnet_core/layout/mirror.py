@@ -39,6 +39,8 @@ def mirrored_joint_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary
     pose the first pass's layout used, kept as given), back in A's original grid."""
     am, bm = mirror_panoramas(anchor), mirror_panoramas(secondary)
     pm = mirror_pose(pose.detach()).to(anchor.dtype)
-    stage = model.pose_stage(am, bm, pm)
-    logits = model.layout_stage(stage, bm, pm)
+    if hasattr(model, "layout_given_pose"):  # PyTorch: no SP2, each top-down view encoded once
+        logits = model.layout_given_pose(am, bm, pm)
+    else:  # the stage interface alone (ONNX Runtime): the same logits
+        logits = model.layout_stage(model.pose_stage(am, bm, pm), bm, pm)
     return unmirror_topdown(torch.sigmoid(logits.float())[:, 0].cpu().numpy())

@@ -15,7 +15,7 @@ pose that is already right and doubles the network time, so it is off by default
 """
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Any, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -79,9 +79,13 @@ def fuse_two_way(prob_a: np.ndarray, prob_b: np.ndarray, pose: np.ndarray, grid:
 
 
 def reverse_pass_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor,
-                       pose: torch.Tensor) -> np.ndarray:
+                       pose: torch.Tensor, stage: Optional[Any] = None) -> np.ndarray:
     """PSMNet run with B as the anchor through the inverse of ``pose`` (kept as given): (N, S, S) probabilities
-    in B's grid."""
+    in B's grid. ``stage``: the first pass's pose stage (``model.pose_stage(anchor, secondary, .)``), whose
+    equirect features the PyTorch model reuses (the same logits at a third of the time)."""
+    if stage is not None and hasattr(model, "reverse_layout"):
+        logits = model.reverse_layout(stage, anchor, secondary, pose)
+        return torch.sigmoid(logits.float())[:, 0].cpu().numpy()
     inv = pose2d.invert(pose.detach().to(torch.float64)).to(anchor.dtype)
     stage = model.pose_stage(secondary, anchor, inv)
     logits = model.layout_stage(stage, anchor, inv)  # through the inverse as given: no refinement of it
@@ -89,9 +93,10 @@ def reverse_pass_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: 
 
 
 def two_way_probs(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose: torch.Tensor,
-                  prob_a: np.ndarray, grid: TopDownGrid) -> np.ndarray:
+                  prob_a: np.ndarray, grid: TopDownGrid, stage: Optional[Any] = None) -> np.ndarray:
     """The first pass's maps ``prob_a`` (N, S, S) fused with a reverse pass through ``pose`` (N, 3):
-    (N, 2S, 2S) maps on ``canvas_grid(grid)``."""
-    prob_b = reverse_pass_probs(model, anchor, secondary, pose)
+    (N, 2S, 2S) maps on ``canvas_grid(grid)``. ``stage``: the first pass's pose stage (see
+    ``reverse_pass_probs``)."""
+    prob_b = reverse_pass_probs(model, anchor, secondary, pose, stage)
     pose_np = pose.detach().double().cpu().numpy()
     return np.stack([fuse_two_way(prob_a[k], prob_b[k], pose_np[k], grid) for k in range(len(prob_a))])

@@ -168,6 +168,39 @@ class PSMNet(nn.Module):
         proj_b = [self._warp(m[n:], g, warp_pose) for m, g in zip(stage.equi_features, self.grids)]
         return self.topdown_decoder([stage.anchor_topdown_features, tb], [proj_a, proj_b], [stage.anchor_topdown, td_b])
 
+    def layout_given_pose(self, anchor: torch.Tensor, secondary: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        """Top-down floor logits through a pose that is given, not refined (test-time passes: the mirror):
+        ``layout_stage(pose_stage(anchor, secondary, pose), secondary, pose)`` without SP2, and with each
+        top-down view encoded once (the two stages encode the secondary's twice when the poses differ)."""
+        both = torch.cat([anchor, secondary], 0)
+        _, multi = self.equi_decoder(self.encoder(both), both)
+        return self._layout_from(multi, anchor, secondary, pose.to(anchor.dtype))
+
+    def reverse_layout(self, stage: PoseStageOutput, anchor: torch.Tensor, secondary: torch.Tensor,
+                       pose: torch.Tensor) -> torch.Tensor:
+        """Top-down floor logits in B's grid with B as the anchor through the inverse of ``pose`` (two-way
+        fusion), reusing ``stage``'s equirect features (``stage`` from ``pose_stage(anchor, secondary, .)``):
+        ``layout_stage(pose_stage(secondary, anchor, inv), anchor, inv)`` without running the panoramas
+        through the encoder again."""
+        n = anchor.shape[0]
+        inv = pose2d.invert(pose.detach().to(torch.float64)).to(anchor.dtype)
+        swapped = [torch.cat([m[n:], m[:n]], 0) for m in stage.equi_features]
+        return self._layout_from(swapped, secondary, anchor, inv)
+
+    def _layout_from(self, multi: List[torch.Tensor], anchor: torch.Tensor, secondary: torch.Tensor,
+                     pose: torch.Tensor) -> torch.Tensor:
+        """The layout branch from the equirect decoder's features ``multi`` (anchor then secondary along the
+        batch) through ``pose``, both top-down views encoded in one call."""
+        n = anchor.shape[0]
+        full = self.grids[-1]
+        warp_pose = pose if self.cfg.use_cp2 else None
+        td_a, td_b = e2p(anchor, full), self._warp(secondary, full, warp_pose)
+        feats = self.encoder(torch.cat([td_a, td_b], 0))
+        ta, tb = [f[:n] for f in feats], [f[n:] for f in feats]
+        proj_a = [e2p(m[:n], g) for m, g in zip(multi, self.grids)]
+        proj_b = [self._warp(m[n:], g, warp_pose) for m, g in zip(multi, self.grids)]
+        return self.topdown_decoder([ta, tb], [proj_a, proj_b], [td_a, td_b])
+
     def _forward_single(self, anchor: torch.Tensor) -> Dict[str, torch.Tensor]:
         full = self.grids[-1]
         equi_logits, multi = self.equi_decoder(self.encoder(anchor), anchor)
