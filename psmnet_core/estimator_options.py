@@ -39,7 +39,7 @@ class EstimatorOptions:
     onnx_dir: str = ""  # empty: the checkpoint exported once into a cache folder
     pose_refinement: str = DEFAULT_POSE_REFINEMENT
     yaw_from_lines: bool = True
-    two_way: bool = False
+    two_way: bool = True
     single_view_blend: float = 0.5  # psmnet_core.layout.view_fusion; 0: PSMNet's map alone
     single_view_checkpoint: str = ""  # empty: the shipped single-view model
     mirror_tta: bool = True  # psmnet_core.layout.mirror
@@ -84,8 +84,9 @@ SPECS: Dict[str, OptionSpec] = {
                                   "(docs/pose_align.md); none: the pose guess is exact", choices=POSE_REFINEMENTS),
     "yaw_from_lines": OptionSpec("fix the yaw's remainder modulo 90 deg from both images' wall lines and keep the "
                                  "multiple of 90 deg nearest the guess (psmnet_core.pose.manhattan; docs/pose_align.md)"),
-    "two_way": OptionSpec("a second network pass with B as the anchor; the layout comes from a top-down view twice "
-                          "as wide, so big rooms are not cut at its edge (twice the network time)"),
+    "two_way": OptionSpec("a second network pass with B as the anchor (on the first pass's panorama features); the "
+                          "layout comes from a top-down view twice as wide, so big rooms are not cut at its edge "
+                          "(docs/results.md, \"Two-way fusion\")"),
     "single_view_blend": OptionSpec("share of the single-view model's two floors (merged through the refined pose) "
                                     "in the floor map the layout is read from; 0: PSMNet's map alone "
                                     "(docs/results.md, \"Blending in the single views\")", range=(0.0, 1.0)),

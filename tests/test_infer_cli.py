@@ -99,10 +99,10 @@ def test_two_way_runs_the_second_pass_and_keeps_the_pose(workdir, monkeypatch):
     pairs = workdir / "pairs.jsonl"
     pairs.write_text(_line("p1") + "\n")
     res = {}
-    for flag in ([], ["--two-way"]):
-        out = workdir / f"out{len(flag)}.jsonl"
+    for flag in (["--no-two-way"], []):
+        out = workdir / f"out{len(flag)}.jsonl"  # out1: --no-two-way, out0: the default (two-way)
         assert main([str(pairs), "--out", str(out), "--checkpoint", str(workdir / "tiny.pt"), "--no-progress",
                      "--pose-refinement", "none", *flag]) == 0
         res[len(flag)] = json.loads(out.read_text().splitlines()[0])
-    assert calls == [1]  # only the --two-way run made the second pass
+    assert calls == [1]  # only the default (two-way) run made the second pass
     assert res[1]["pose"] == res[0]["pose"]

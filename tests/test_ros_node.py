@@ -382,11 +382,11 @@ def test_parameters_are_validated(ros_context):
 def test_two_way_parameter_reaches_the_estimator(ros_context):
     made = []
     node = PsmnetNode(namespace="/tw", context=ros_context[0],
-                      parameter_overrides=[Parameter("autostart", value=False), Parameter("two_way", value=True)],
+                      parameter_overrides=[Parameter("autostart", value=False), Parameter("two_way", value=False)],
                       estimator_factory=lambda c, d, o: made.append(o) or GuessPlusDelta())
     try:
         node.trigger_configure()
-        assert made == [{"two_way": True}]  # the options that differ from the estimator's defaults
+        assert made == [{"two_way": False}]  # the options that differ from the estimator's defaults
         assert node.describe_parameter("two_way").read_only
     finally:
         node.destroy_node()

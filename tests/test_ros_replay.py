@@ -228,5 +228,5 @@ def test_only_the_node_imports_rclpy():
 def test_replay_estimator_options_from_the_command_line():
     parse = replay.build_parser().parse_args
     assert replay.estimator_options(parse(["bag", "--out", "o"])) == {}
-    assert replay.estimator_options(parse(["bag", "--out", "o", "--two-way", "--pose-refinement", "sp2"])) == {
-        "pose_refinement": "sp2", "two_way": True}
+    assert replay.estimator_options(parse(["bag", "--out", "o", "--no-two-way", "--pose-refinement", "sp2"])) == {
+        "pose_refinement": "sp2", "two_way": False}

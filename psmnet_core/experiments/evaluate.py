@@ -15,8 +15,9 @@ pose refinement when the pose is known (``--true-pose-refinement`` changes this)
 the pose table's true-pose row still reports what refinement does to a true pose,
 and the sweep refines at every level, its first included. ``--two-way on`` also runs
 PSMNet with B as the anchor, through the pose its layout uses, and takes its layouts from a
-top-down canvas twice as wide as A's view (psmnet_core.layout.two_way; off by default, as in the
-estimator); the union is then merged on the same canvas, so that both rows see as far.
+top-down canvas twice as wide as A's view (psmnet_core.layout.two_way; on by default, as in the
+estimator; ``--two-way off`` for A's view alone); the union is then merged on the same canvas, so that
+both rows see as far.
 Columns: Overall, Overlap-High (> 0.9), Medium (0.5-0.9), Low (< 0.5); figures:
 2D IoU (%) and delta_1 (psmnet_core.layout.metrics). The noisy pose draws per pair a
 translation of uniform length in [0, 1 m] in a uniform direction and a rotation
@@ -633,10 +634,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"PSMNet's pose with the noisy guess: sp2 (the network), sp2+align (then the boundary registration; default {DEFAULT_POSE_REFINEMENT}) or none")
     p.add_argument("--true-pose-refinement", choices=POSE_REFINEMENTS, default="none",
                    help="PSMNet's pose in the true-pose rows (default none: the paper removes refinement when the pose is known)")
-    p.add_argument("--two-way", nargs="?", const="on", choices=("on", "off"), default="off",
+    p.add_argument("--two-way", nargs="?", const="on", choices=("on", "off"),
+                   default="on" if EstimatorOptions().two_way else "off",
                    help="a flag, as on psmnet-infer and psmnet-replay (on/off also accepted): PSMNet also run with B "
                         "as the anchor, layouts from a canvas twice as wide as A's view, the union merged on it too "
-                        "(psmnet_core.layout.two_way; default off, as in the estimator)")
+                        "(psmnet_core.layout.two_way; default on, as in the estimator)")
     p.add_argument("--yaw-from-lines", nargs="?", const="on", choices=("on", "off"),
                    default="on" if EstimatorOptions().yaw_from_lines else "off",
                    help="the yaw from both images' wall lines before the refinement, as the estimator's option "
