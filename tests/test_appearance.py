@@ -127,7 +127,9 @@ def test_one_step_on_leaves_the_others_draws(record):
 
 
 @pytest.mark.parametrize("lever, baseline", [("psmnet_appearance", "psmnet_edges_off"),
-                                             ("single_view_appearance", "single_view_appearance_off")])
+                                             ("single_view_appearance", "single_view_appearance_off"),
+                                             ("psmnet_appearance_v2", "psmnet_appearance_v2_off"),
+                                             ("single_view_appearance_v2", "single_view_appearance_v2_off")])
 def test_the_lever_configs_differ_from_their_baseline_only_in_the_appearance(lever, baseline):
     from pathlib import Path
 
