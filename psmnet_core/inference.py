@@ -122,7 +122,8 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
     (N, 1, H, W) of the anchors and of the secondaries; with "sp2+align" the registration then aligns the
     boundaries of (1 - ``single_view_share``) x PSMNet's logits + ``single_view_share`` x the single view's
     (psmnet_core.layout.view_fusion; docs/results.md). Returns the output dict
-    (``pose`` is the pose the layout used, ``line_yaw`` per pair whether the line yaw was used) and, for
+    (``pose`` is the pose the layout used, ``line_yaw`` per pair whether the line yaw was used, ``stage`` the
+    pose stage, whose features two-way's reverse pass reuses) and, for
     "sp2+align", the (AlignResult, milliseconds) of each pair."""
     if pose_refinement not in POSE_REFINEMENTS:
         raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")

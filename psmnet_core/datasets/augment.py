@@ -251,24 +251,25 @@ def appearance_on(cfg: AugmentConfig) -> bool:
 _LOOK_STEPS = ("sun_patch", "highlight", "camera_tone", "seam", "sensor")
 
 
+_LOOK = {
+    "sun_patch": lambda img, floor, g: appearance.sun_patches(img, floor, g),
+    "highlight": lambda img, floor, g: appearance.blown_highlights(img, g),
+    "camera_tone": lambda img, floor, g: appearance.camera_tone(img, g),
+    "seam": lambda img, floor, g: appearance.stitch_seam(img, g),
+    "sensor": lambda img, floor, g: appearance.sensor(img, g),
+}
+
+
 def _look(image: np.ndarray, floor: np.ndarray, steps: tuple, seeds: np.ndarray, cfg: AugmentConfig) -> np.ndarray:
+    """The appearance ``steps`` (a subset of _LOOK_STEPS, in that order) on one uint8 image, each step with
+    its own seed and probability; ``floor`` is the image's visible layout (its camera's frame)."""
     img = image.astype(np.float32) / 255.0
     for name, seed in zip(_LOOK_STEPS, seeds):
         if name not in steps:
             continue
         g = np.random.default_rng(int(seed))
-        if g.uniform() >= getattr(cfg, f"{name}_probability"):
-            continue
-        if name == "sun_patch":
-            img = appearance.sun_patches(img, floor, g)
-        elif name == "highlight":
-            img = appearance.blown_highlights(img, g)
-        elif name == "camera_tone":
-            img = appearance.camera_tone(img, g)
-        elif name == "seam":
-            img = appearance.stitch_seam(img, g)
-        else:
-            img = appearance.sensor(img, g)
+        if g.uniform() < getattr(cfg, f"{name}_probability"):
+            img = _LOOK[name](img, floor, g)
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 

@@ -9,9 +9,10 @@ most of what they lose (on the ZInD sample tour, 12 of 83 pairs reach past it an
 against 72 % for the rest). A second pass with B as the anchor (and the inverse pose) predicts
 the joint layout in B's view. The fused map lives on a canvas twice as wide as A's grid, with
 the same pixels: A's own map inside A's grid, B's pass warped in beyond it, where B's grid
-reaches. The layout polygon is taken from the canvas, so it can reach past A's view. It needs a
-pose that is already right and doubles the network time, so it is off by default
-(``two_way=True``); docs/results.md has its figures.
+reaches. The layout polygon is taken from the canvas, so it can reach past A's view. It runs
+through the pose the first pass's layout used, and with the PyTorch model on the first pass's
+panorama features (``PSMNet.reverse_layout``), so it costs only the top-down half of the network.
+On by default (``two_way=False`` turns it off); docs/results.md has its figures.
 """
 from __future__ import annotations
 
