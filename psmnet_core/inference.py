@@ -298,6 +298,11 @@ class PreparedPair:
     line_ms: float = 0.0  # the time those took
 
 
+# the estimator's defaults are the entry points' (one spec: psmnet_core.estimator_options), so a
+# PSMNetEstimator made in Python and one an entry point makes from its changed options agree
+_DEFAULTS = EstimatorOptions()
+
+
 class PSMNetEstimator:
     """Loads a PSMNet checkpoint onto a device and estimates pairs (single or batched).
 
@@ -321,8 +326,8 @@ class PSMNetEstimator:
                   a corrupt message, not a pair of one room).
     two_way:      also run the network with the secondary view as the anchor and take the layout from a
                   top-down canvas twice as wide as A's view, B's pass filling it beyond A's grid
-                  (psmnet_core.layout.two_way), so that big rooms are not cut at the view's edge; twice the
-                  network time, off by default. ``topdown_prob`` stays A's own (S, S) map.
+                  (psmnet_core.layout.two_way), so that big rooms are not cut at the view's edge; on by
+                  default, on the first pass's panorama features. ``topdown_prob`` stays A's own (S, S) map.
     single_view_blend: share of the single-view model's two floor maps, merged through the refined pose, in
                   the map the layout is read from (psmnet_core.layout.view_fusion; 0.5 by default, 0: PSMNet's
                   map alone). The single-view model is ``single_view_checkpoint`` (None: the shipped
@@ -338,21 +343,21 @@ class PSMNetEstimator:
     def __init__(
         self,
         checkpoint: Union[str, os.PathLike, Checkpoint, None] = None,
-        device: Union[str, torch.device] = "cpu",
-        manhattan_threshold_deg: float = 10.0,
-        mask_threshold: float = 0.5,
-        polygon_method: str = "mostly_manhattan",
+        device: Union[str, torch.device] = _DEFAULTS.device,
+        manhattan_threshold_deg: float = _DEFAULTS.manhattan_threshold_deg,
+        mask_threshold: float = _DEFAULTS.mask_threshold,
+        polygon_method: str = _DEFAULTS.polygon_method,
         num_threads: Optional[int] = None,
         model: Optional[torch.nn.Module] = None,
-        pose_refinement: str = DEFAULT_POSE_REFINEMENT,
+        pose_refinement: str = _DEFAULTS.pose_refinement,
         align_config: Optional[Any] = None,
-        two_way: bool = False,
-        yaw_from_lines: bool = True,
-        max_pose_translation_m: float = MAX_POSE_TRANSLATION_M,
-        backend: str = "torch",
+        two_way: bool = _DEFAULTS.two_way,
+        yaw_from_lines: bool = _DEFAULTS.yaw_from_lines,
+        max_pose_translation_m: float = _DEFAULTS.max_pose_translation_m,
+        backend: str = _DEFAULTS.backend,
         onnx_dir: Union[str, os.PathLike, None] = None,
-        single_view_blend: float = 0.5,
-        mirror_tta: bool = True,
+        single_view_blend: float = _DEFAULTS.single_view_blend,
+        mirror_tta: bool = _DEFAULTS.mirror_tta,
         single_view_checkpoint: Union[str, os.PathLike, Checkpoint, None] = None,
         single_view_model: Optional[torch.nn.Module] = None,
     ) -> None:

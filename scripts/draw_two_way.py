@@ -30,7 +30,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    one = PSMNetEstimator(pose_refinement="none")
+    one = PSMNetEstimator(pose_refinement="none", two_way=False)
     two = PSMNetEstimator(pose_refinement="none", two_way=True)
     ds = ZindPairDataset(args.data, one.cfg.equi_height, one.grid)
     e = one.grid.half_extent

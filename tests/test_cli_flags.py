@@ -39,3 +39,17 @@ def test_every_estimator_option_is_offered_alike_by_the_cli_tools_and_the_node()
     assert a == b and a.changed_kwargs() == {"pose_refinement": "sp2", "mask_threshold": 0.7,
                                              "polygon_method": "douglas_peucker", "backend": "onnxruntime",
                                              "max_pose_translation_m": 20.0, "two_way": False}
+
+
+def test_the_estimator_made_in_python_has_the_entry_points_defaults():
+    """Entry points pass only the options a user changed (changed_kwargs), so the estimator's own defaults
+    must be EstimatorOptions' or the node and psmnet-replay would run other settings than psmnet-infer."""
+    import inspect
+
+    from psmnet_core.estimator_options import EstimatorOptions
+    from psmnet_core.inference import PSMNetEstimator
+
+    params = inspect.signature(PSMNetEstimator.__init__).parameters
+    for name, value in EstimatorOptions().estimator_kwargs().items():
+        assert params[name].default == value, name
+    assert params["device"].default == EstimatorOptions().device

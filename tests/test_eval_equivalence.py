@@ -16,7 +16,8 @@ from psmnet_core.synth import make_pair
 
 @pytest.mark.parametrize("refinement", ["none", "sp2", "sp2+align"])
 def test_evaluation_and_estimator_agree_on_the_same_pairs(tiny_ckpt, refinement):
-    est = PSMNetEstimator(tiny_ckpt, pose_refinement=refinement)
+    # one way (the predictor's default) and the threshold a barely trained model's output clears
+    est = PSMNetEstimator(tiny_ckpt, pose_refinement=refinement, two_way=False, mask_threshold=0.5)
     cfg = est.cfg
     pairs = [make_pair(seed, width=2 * cfg.equi_height) for seed in (3, 4)]
     records, guesses = [], []

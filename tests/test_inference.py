@@ -58,8 +58,9 @@ def test_estimate_converts_to_metres(ckpt_path):
 
 
 def test_layout_polygon_is_in_metres(ckpt_path):
-    """A model whose top-down output is all floor gives the whole view: a square of side 2 tan(FoV/2) h."""
-    est = PSMNetEstimator(ckpt_path)
+    """A model whose top-down output is all floor gives the whole view: a square of side 2 tan(FoV/2) h
+    (A's view alone: two-way would take the layout from a canvas twice as wide)."""
+    est = PSMNetEstimator(ckpt_path, two_way=False)
     head = est.model.topdown_decoder.head
     with torch.no_grad():
         head.weight.zero_()

@@ -104,9 +104,9 @@ def test_reverse_pass_swaps_the_views_and_keeps_the_inverse_pose():
 def test_estimator_fuses_two_ways_when_asked(tiny_ckpt):
     pair = make_pair(7, width=128)
     args = (pair.anchor_rgb, pair.secondary_rgb, (0.8, -0.4, 0.3), pair.camera_height)
-    auto = PSMNetEstimator(tiny_ckpt, pose_refinement="none", two_way=True)
-    assert not any(PSMNetEstimator(tiny_ckpt, pose_refinement=m).two_way for m in ("none", "sp2"))  # off by default
-    one = PSMNetEstimator(tiny_ckpt, pose_refinement="none").estimate(*args)
+    auto = PSMNetEstimator(tiny_ckpt, pose_refinement="none", two_way=True, mask_threshold=0.5)
+    assert all(PSMNetEstimator(tiny_ckpt, pose_refinement=m).two_way for m in ("none", "sp2"))  # on by default
+    one = PSMNetEstimator(tiny_ckpt, pose_refinement="none", two_way=False, mask_threshold=0.5).estimate(*args)
     two = auto.estimate(*args)
     assert two.pose == pytest.approx(one.pose)
     assert np.allclose(one.topdown_prob, two.topdown_prob, atol=1e-6)  # A's own map, as before
