@@ -18,8 +18,8 @@ batch ``--train-batch``, the training configs' 6) on one fixed batch of syntheti
 pairs after a warm-up step, so data loading is not in it; peak memory then
 includes training.
 With ``--checkpoint`` the estimator is built from it as an entry point builds it, so the shipped
-single-view model is blended in (``single_view_blend``) and timed as ``single_views``; ``--two-way``
-turns on the second pass. Without ``--checkpoint`` the weights are random; post-processing is then also
+single-view model is blended in (``single_view_blend``) and timed as ``single_views``; two-way fusion
+runs as in the estimator (on by default; ``--no-two-way`` for one way). Without ``--checkpoint`` the weights are random; post-processing is then also
 timed on the ground-truth mask of a synthetic pair, which is what a trained
 model's output resembles.
 """
@@ -174,7 +174,8 @@ def main(argv=None) -> int:
     ap.add_argument("--train-batch", type=int, default=6, help="batch size of the timed training steps")
     ap.add_argument("--devices", nargs="+", default=None, help="default: cpu, plus cuda when available")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
-    ap.add_argument("--two-way", action="store_true", help="the estimator with two_way=True")
+    ap.add_argument("--two-way", action=argparse.BooleanOptionalAction, default=True,
+                    help="the estimator with two-way fusion (default: on, as the estimator; --no-two-way: one way)")
     ap.add_argument("--no-mirror-tta", dest="mirror_tta", action="store_false", help="the estimator with mirror_tta=False")
     ap.add_argument("--single-view-blend", type=float, default=0.5, help="the estimator's single_view_blend (default 0.5)")
     ap.add_argument("--worker", nargs=2, metavar=("SETTING", "DEVICE"), help=argparse.SUPPRESS)
@@ -195,8 +196,7 @@ def main(argv=None) -> int:
                    "--train-steps", str(args.train_steps), "--train-batch", str(args.train_batch)]
             if args.checkpoint:
                 cmd += ["--checkpoint", args.checkpoint]
-            if args.two_way:
-                cmd += ["--two-way"]
+            cmd += ["--two-way" if args.two_way else "--no-two-way"]
             if not args.mirror_tta:
                 cmd += ["--no-mirror-tta"]
             cmd += ["--single-view-blend", str(args.single_view_blend)]
