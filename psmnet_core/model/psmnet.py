@@ -134,15 +134,10 @@ class PSMNet(nn.Module):
         if pose_guess.shape != (n, 3):
             raise ValueError(f"pose_guess must have shape ({n}, 3), got {tuple(pose_guess.shape)}")
         pose_guess = pose_guess.to(anchor.dtype)
-        full = self.grids[-1]
 
         both = torch.cat([anchor, secondary], 0)
         equi_logits, multi = self.equi_decoder(self.encoder(both), both)
-        td_a = e2p(anchor, full)
-        td_b_guess = self._warp(secondary, full, pose_guess if cfg.use_cp2 else None)
-        td_feats = self.encoder(torch.cat([td_a, td_b_guess], 0))
-        ta = [f[:n] for f in td_feats]
-        tb = [f[n:] for f in td_feats]
+        td_a, td_b_guess, ta, tb = self._topdown_views(anchor, secondary, pose_guess)
         if self.pose_head is not None:
             delta, log_scale = self.pose_head(ta[cfg.sp2_layer], tb[cfg.sp2_layer])
             pose = pose2d.add_delta(pose_guess, delta)
@@ -155,18 +150,13 @@ class PSMNet(nn.Module):
     def layout_stage(self, stage: PoseStageOutput, secondary: torch.Tensor, layout_pose: torch.Tensor) -> torch.Tensor:
         """Top-down floor logits (N, 1, S, S): the secondary's image and features warped through
         ``layout_pose`` (N, 3) and fused with the anchor's."""
-        cfg = self.cfg
-        n = secondary.shape[0]
-        full = self.grids[-1]
         td_b, tb = stage.secondary_topdown_guess, stage.secondary_topdown_guess_features
-        if cfg.use_cp2 and self.pose_head is not None:
+        if self.cfg.use_cp2 and self.pose_head is not None:
             # re-render the secondary view through the layout's pose
-            td_b = cp2(secondary, layout_pose, full)
+            td_b = cp2(secondary, layout_pose, self.grids[-1])
             tb = self.encoder(td_b)
-        warp_pose = layout_pose if cfg.use_cp2 else None
-        proj_a = [e2p(m[:n], g) for m, g in zip(stage.equi_features, self.grids)]
-        proj_b = [self._warp(m[n:], g, warp_pose) for m, g in zip(stage.equi_features, self.grids)]
-        return self.topdown_decoder([stage.anchor_topdown_features, tb], [proj_a, proj_b], [stage.anchor_topdown, td_b])
+        return self._decode_layout(stage.equi_features, stage.anchor_topdown, td_b, stage.anchor_topdown_features, tb,
+                                   layout_pose)
 
     def layout_given_pose(self, anchor: torch.Tensor, secondary: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         """Top-down floor logits through a pose that is given, not refined (test-time passes: the mirror):
@@ -174,7 +164,8 @@ class PSMNet(nn.Module):
         top-down view encoded once (the two stages encode the secondary's twice when the poses differ)."""
         both = torch.cat([anchor, secondary], 0)
         _, multi = self.equi_decoder(self.encoder(both), both)
-        return self._layout_from(multi, anchor, secondary, pose.to(anchor.dtype))
+        pose = pose.to(anchor.dtype)
+        return self._decode_layout(multi, *self._topdown_views(anchor, secondary, pose), pose)
 
     def reverse_layout(self, stage: PoseStageOutput, anchor: torch.Tensor, secondary: torch.Tensor,
                        pose: torch.Tensor) -> torch.Tensor:
@@ -185,18 +176,24 @@ class PSMNet(nn.Module):
         n = anchor.shape[0]
         inv = pose2d.invert(pose.detach().to(torch.float64)).to(anchor.dtype)
         swapped = [torch.cat([m[n:], m[:n]], 0) for m in stage.equi_features]
-        return self._layout_from(swapped, secondary, anchor, inv)
+        return self._decode_layout(swapped, *self._topdown_views(secondary, anchor, inv), inv)
 
-    def _layout_from(self, multi: List[torch.Tensor], anchor: torch.Tensor, secondary: torch.Tensor,
-                     pose: torch.Tensor) -> torch.Tensor:
-        """The layout branch from the equirect decoder's features ``multi`` (anchor then secondary along the
-        batch) through ``pose``, both top-down views encoded in one call."""
+    def _topdown_views(self, anchor: torch.Tensor, secondary: torch.Tensor, pose: torch.Tensor):
+        """The anchor's E2P view and the secondary's view through ``pose`` (CP2; E2P without ``use_cp2``),
+        encoded in one call: (td_a, td_b, features_a, features_b)."""
         n = anchor.shape[0]
         full = self.grids[-1]
-        warp_pose = pose if self.cfg.use_cp2 else None
-        td_a, td_b = e2p(anchor, full), self._warp(secondary, full, warp_pose)
+        td_a, td_b = e2p(anchor, full), self._warp(secondary, full, pose if self.cfg.use_cp2 else None)
         feats = self.encoder(torch.cat([td_a, td_b], 0))
-        ta, tb = [f[:n] for f in feats], [f[n:] for f in feats]
+        return td_a, td_b, [f[:n] for f in feats], [f[n:] for f in feats]
+
+    def _decode_layout(self, multi: List[torch.Tensor], td_a: torch.Tensor, td_b: torch.Tensor,
+                       ta: List[torch.Tensor], tb: List[torch.Tensor], pose: torch.Tensor) -> torch.Tensor:
+        """Top-down floor logits from the equirect decoder's features ``multi`` (anchor then secondary along
+        the batch), projected into the top-down grids (the secondary's through ``pose`` with ``use_cp2``),
+        and both top-down views with their features."""
+        n = td_a.shape[0]
+        warp_pose = pose if self.cfg.use_cp2 else None
         proj_a = [e2p(m[:n], g) for m, g in zip(multi, self.grids)]
         proj_b = [self._warp(m[n:], g, warp_pose) for m, g in zip(multi, self.grids)]
         return self.topdown_decoder([ta, tb], [proj_a, proj_b], [td_a, td_b])
