@@ -10,6 +10,7 @@ with probability 1 here, with the seed of its column, so the picture is the same
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -22,8 +23,10 @@ from psmnet_core.atomic_io import atomic_write_bytes  # noqa: E402
 from psmnet_core.datasets import appearance as L  # noqa: E402
 from psmnet_core.datasets import augment as A  # noqa: E402
 from psmnet_core.datasets.synthetic import synth_pair_to_record  # noqa: E402
+from psmnet_core.experiments.train import load_config  # noqa: E402
 from psmnet_core.synth import make_pair  # noqa: E402
 
+LEVER_CONFIG = Path(__file__).resolve().parents[1] / "psmnet_core" / "configs" / "psmnet_appearance.yaml"
 COLUMNS = ("render", "sun patches", "highlights", "camera tone", "seam", "sensor", "all (the lever's config)")
 
 
@@ -40,9 +43,10 @@ def row(seed: int, width: int) -> np.ndarray:
     g = lambda k: np.random.default_rng([seed, k])  # noqa: E731
     steps = [img, L.sun_patches(img, rec.layout_anchor, g(1)), L.blown_highlights(img, g(2)),
              L.camera_tone(img, g(3)), L.stitch_seam(img, g(4)), L.sensor(img, g(5))]
-    cfg = A.AugmentConfig(photometric=True, sun_patch_probability=0.3, highlight_probability=0.3,
-                          camera_tone_probability=0.8, seam_probability=0.3, sensor_probability=0.5,
-                          swap_probability=0.0, mirror_probability=0.0, roll_anchor=False, roll_secondary=False)
+    # the lever's own augmentations, without the geometric ones so that the column shows the same view
+    lever = A.AugmentConfig.from_dict(load_config(LEVER_CONFIG)["augment"])
+    cfg = dataclasses.replace(lever, swap_probability=0.0, mirror_probability=0.0, roll_anchor=False,
+                              roll_secondary=False)
     tiles = [(np.clip(s, 0, 1) * 255 + 0.5).astype(np.uint8) for s in steps]
     tiles.append(A.augment_record(rec, cfg, g(6)).anchor_rgb)
     return np.concatenate([_label(t, c) for t, c in zip(tiles, COLUMNS)], 1)
