@@ -165,3 +165,19 @@ def test_quaternion_round_trip_and_tilt():
 def test_heading():
     v = np.array([[1.0, 0.0], [0.0, 2.0], [-1.0, 0.0], [0.0, -3.0]])
     np.testing.assert_allclose(P.heading(v), [0.0, math.pi / 2, math.pi, -math.pi / 2])
+
+
+def test_mirror_y_reflects_both_frames():
+    """A point p_B maps to p_A through the pose; mirrored (y -> -y in both frames), the mirrored point maps
+    to the mirrored p_A through the mirrored pose."""
+    rng = np.random.default_rng(3)
+    poses = np.column_stack([rng.uniform(-2, 2, 5), rng.uniform(-2, 2, 5), rng.uniform(-3, 3, 5)])
+    pts = rng.uniform(-3, 3, (5, 7, 2))
+    flip = np.array([1.0, -1.0])
+    m = P.mirror_y(poses)
+    np.testing.assert_allclose(P.apply(m, pts * flip), P.apply(poses, pts) * flip, atol=1e-12)
+    np.testing.assert_array_equal(P.mirror_y(m), poses)
+    t = P.mirror_y(torch.as_tensor(poses))
+    assert isinstance(t, torch.Tensor)
+    np.testing.assert_array_equal(t.numpy(), m)
+    np.testing.assert_array_equal(P.mirror_y([1.0, 2.0, 0.5]), [1.0, -2.0, -0.5])

@@ -141,7 +141,8 @@ def _mirror_poly(poly: np.ndarray) -> np.ndarray:
 
 
 def _mirror_pose(p: np.ndarray) -> np.ndarray:
-    return np.array([float(p[0]), -float(p[1]), pose2d.wrap_angle(-float(p[2]))])
+    m = pose2d.mirror_y(np.asarray(p, dtype=np.float64).reshape(3))
+    return np.array([float(m[0]), float(m[1]), pose2d.wrap_angle(float(m[2]))])
 
 
 def mirror(rec: PairRecord) -> PairRecord:

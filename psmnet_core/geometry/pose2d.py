@@ -68,6 +68,14 @@ def invert(a_b: Array) -> Array:
     return xp.concatenate([t, wrap_angle(-a_b[..., 2:3])], -1)
 
 
+def mirror_y(pose: Array) -> Array:
+    """The pose of B in A (..., 3) with both frames mirrored left-right (y -> -y in each, as a panorama whose
+    columns are flipped): (x, -y, -yaw). The yaw is not wrapped (-pi stays -pi)."""
+    xp = _lib(pose)
+    pose = xp.asarray(pose) if xp is np else pose
+    return xp.stack([pose[..., 0], -pose[..., 1], -pose[..., 2]], -1)
+
+
 def add_delta(guess: Array, delta: Array) -> Array:
     """Refined pose = guess + (dx, dy, dyaw), yaw wrapped (CONVENTIONS section 3)."""
     xp = _lib(guess)

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..geometry import pose2d
+
 
 def mirror_panoramas(images: torch.Tensor) -> torch.Tensor:
     """(N, C, H, W) panoramas mirrored left-right."""
@@ -19,8 +21,9 @@ def mirror_panoramas(images: torch.Tensor) -> torch.Tensor:
 
 
 def mirror_pose(pose: torch.Tensor) -> torch.Tensor:
-    """(N, 3) poses of B in A (x, y, yaw) in the mirrored frames: (x, -y, -yaw)."""
-    return torch.stack([pose[:, 0], -pose[:, 1], -pose[:, 2]], 1)
+    """(N, 3) poses of B in A (x, y, yaw) in the mirrored frames: (x, -y, -yaw) (``pose2d.mirror_y``, the
+    formula training's mirror uses too)."""
+    return pose2d.mirror_y(pose)
 
 
 def unmirror_topdown(prob: np.ndarray) -> np.ndarray:
