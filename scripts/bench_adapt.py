@@ -1,10 +1,15 @@
 """Measure psmnet-adapt: 2D IoU and pose error before and after adapting, with psmnet-eval.
 
     python scripts/bench_adapt.py synthetic --out runs/bench_adapt [--steps 100] [--pairs 50]
+    python scripts/bench_adapt.py building --out runs/bench_adapt [--steps 100]
     python scripts/bench_adapt.py zind --out runs/bench_adapt [--steps 100] [--tour ../shared/data/zind_sample_000]
 
 ``synthetic``: adapt the shipped model on the unlabeled pairs 50..99 of the synthetic test set (their noisy
 guesses, no labels) and evaluate on its pairs 0..49 (held out), before and after.
+``building``: the same on a copy of the test set in one fixed look that neither the generator nor the
+training produces (psmnet_core/synth/building_look.py: hues turned, tungsten light, a flat tone curve, strong
+JPEG), a synthetic "building" whose truth is known; the adapted model is also evaluated on the original
+test pairs 0..49 (it must stay within a point).
 ``zind``: the real tour's two fixed halves (psmnet_core/datasets/zind_split.py): adapt on the pairs of one
 half (same room), evaluate on the other half, and the other way round; the adapted models are also
 evaluated on the synthetic test set (it must stay within a point). Adapted models go under ``--out``
@@ -109,6 +114,23 @@ def synthetic(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
     return {"adapt": ad, "before": before, "after": after}
 
 
+def building(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
+    """The synthetic protocol on a copy of the test set in one fixed look the training never saw
+    (psmnet_core/synth/building_look.py), plus the adapted model on the original test pairs."""
+    from psmnet_core.synth.building_look import BuildingLook, write_building
+
+    look_set = out / "building_set"
+    if not (look_set / "look.json").is_file():
+        write_building(args.test_set, look_set, BuildingLook())
+        commands.append(f"python -c 'from psmnet_core.synth.building_look import write_building; "
+                        f"write_building(\"{args.test_set}\", \"{look_set}\")'")
+    res = synthetic(argparse.Namespace(**{**vars(args), "test_set": str(look_set)}), out, commands)
+    held = ["--max-pairs", str(args.pairs)]
+    res["original_before"] = evaluate("original_before", args.test_set, out, None, held, commands)
+    res["original_after"] = evaluate("original_after", args.test_set, out, res["adapt"]["checkpoint"], held, commands)
+    return res
+
+
 def zind(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
     res = {}
     synth_held = ["--max-pairs", str(args.pairs)]
@@ -139,8 +161,13 @@ def table(res: Dict) -> str:
 
     if "before" in res:
         sps = f"{res['adapt']['seconds_per_step']:.2f}"
-        row("synthetic 50..", "synthetic 0..", "shipped", res["before"])
-        row("synthetic 50..", "synthetic 0..", "adapted", res["after"], sps)
+        where = "building 50.." if "original_before" in res else "synthetic 50.."
+        held = "building 0.." if "original_before" in res else "synthetic 0.."
+        row(where, held, "shipped", res["before"])
+        row(where, held, "adapted", res["after"], sps)
+    if "original_before" in res:
+        row("building 50..", "synthetic 0.. (original look)", "shipped", res["original_before"])
+        row("building 50..", "synthetic 0.. (original look)", "adapted", res["original_after"], sps)
     for k, v in res.items():
         if not k.startswith("adapt_on_"):
             continue
@@ -158,7 +185,7 @@ def table(res: Dict) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("mode", choices=("synthetic", "zind"))
+    ap.add_argument("mode", choices=("synthetic", "building", "zind"))
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_adapt")
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--pairs", type=int, default=50, help="held-out synthetic test pairs (the first N)")
@@ -173,7 +200,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     commands: List[str] = []
     t0 = time.time()
-    res = synthetic(args, out, commands) if args.mode == "synthetic" else zind(args, out, commands)
+    res = {"synthetic": synthetic, "building": building, "zind": zind}[args.mode](args, out, commands)
     load = os.getloadavg()
     summary = {"mode": args.mode, "steps": args.steps, "results": res, "commands": commands,
                "wall_s": time.time() - t0, "load_average": load}
