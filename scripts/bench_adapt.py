@@ -114,6 +114,18 @@ def synthetic(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
     return {"adapt": ad, "before": before, "after": after}
 
 
+def sheet(original: Path, look_set: Path, path: Path, pairs=("synth_02000003", "synth_02000010")) -> None:
+    """Two anchors of the test set beside the same panoramas in the building's look (docs/img/building_look.jpg)."""
+    import cv2
+    import numpy as np
+
+    rows = []
+    for p in pairs:
+        ims = [cv2.imread(str(f / "images" / f"{p}_anchor.jpg")) for f in (original, look_set)]
+        rows.append(np.hstack([cv2.resize(im, (768, 384), interpolation=cv2.INTER_CUBIC) for im in ims]))
+    cv2.imwrite(str(path), np.vstack(rows), [cv2.IMWRITE_JPEG_QUALITY, 85])
+
+
 def building(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
     """The synthetic protocol on a copy of the test set in one fixed look the training never saw
     (psmnet_core/synth/building_look.py), plus the adapted model on the original test pairs."""
@@ -124,6 +136,7 @@ def building(args: argparse.Namespace, out: Path, commands: List[str]) -> Dict:
         write_building(args.test_set, look_set, BuildingLook())
         commands.append(f"python -c 'from psmnet_core.synth.building_look import write_building; "
                         f"write_building(\"{args.test_set}\", \"{look_set}\")'")
+    sheet(Path(args.test_set), look_set, out / "building_look.jpg")
     res = synthetic(argparse.Namespace(**{**vars(args), "test_set": str(look_set)}), out, commands)
     held = ["--max-pairs", str(args.pairs)]
     res["original_before"] = evaluate("original_before", args.test_set, out, None, held, commands)
