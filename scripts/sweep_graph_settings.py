@@ -1,0 +1,77 @@
+"""The pose graph's settings swept over the floor-plan benchmark's cached estimates (no network run).
+
+    python scripts/sweep_graph_settings.py --bench runs/bench_floorplan_now --tours 20-39 \
+        --floor-m 0,0.05 --floor-deg 1 --robust-k 1.345,2,3,5,8 [--zind ../shared/data/zind_sample_000]
+
+Reads the pair estimates and single views that ``scripts/bench_floorplan.py --out BENCH`` cached for the
+synthetic tours (seeds as given; the tours must be under BENCH/tours) and, with ``--zind``, for the ZInD tour,
+and prints for each setting (Huber's k, the floor added to the pair covariances) the mean trajectory error
+after the graph, its ratio to the odometry's, and the mean floor-plan IoU, as psmnet-floorplan scores them.
+Measured in docs/floorplan.md ("The graph's settings").
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_floorplan as bf  # noqa: E402
+from psmnet_core.floorplan.graph import GraphConfig  # noqa: E402
+from psmnet_core.floorplan.pairs import PairingConfig  # noqa: E402
+from psmnet_core.floorplan.tour import DriftModel, read_zind_tour  # noqa: E402
+
+
+def _floats(text: str) -> list:
+    return [float(x) for x in text.split(",")]
+
+
+def cached(bench: Path, stem: str):
+    c = bench / stem
+    ms = bf._from_json(json.loads(c.with_name(c.name + "_psmnet.json").read_text())["pairs"])
+    sv = bf._from_json(json.loads(c.with_name(c.name + "_single_view_estimator.json").read_text())["layouts"])
+    return ms, sv
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--bench", type=Path, required=True)
+    ap.add_argument("--tours", default="0-19", help="synthetic tour seeds, FIRST-LAST")
+    ap.add_argument("--width", type=int, default=512)
+    ap.add_argument("--floor-m", type=_floats, default=[0.05])
+    ap.add_argument("--floor-deg", type=_floats, default=[1.0])
+    ap.add_argument("--robust-k", type=_floats, default=[1.345])
+    ap.add_argument("--zind", type=Path, default=None)
+    args = ap.parse_args()
+    tag = f"{PairingConfig().max_distance_m:g}_sp2+align"
+    lo, hi = (int(x) for x in args.tours.split("-"))
+    tours = []
+    for k in range(lo, hi + 1):
+        name = f"seed_{k:02d}"
+        tours.append((bf.synthetic_tour(k, args.bench / "tours" / name, args.width),
+                      *cached(args.bench, f"{name}_{args.width}_{tag}")))
+    zind = None
+    if args.zind:
+        zind = (read_zind_tour(args.zind, DriftModel(), 0), *cached(args.bench, f"zind_seed0_{tag}"))
+    odo = np.mean([bf._ate(t.guesses, t)["ate_m"] for t, _, _ in tours])
+    print(f"| floor (m / deg) | Huber k | synthetic ATE (m) | ratio | plan IoU |" + (" ZInD ATE (m) | ZInD plan |" if zind else ""))
+    print("|---|---|---|---|---|" + ("---|---|" if zind else ""))
+    for fm, fd, k in itertools.product(args.floor_m, args.floor_deg, args.robust_k):
+        cfg = GraphConfig(robust_k=k, pair_sigma_floor_m=fm, pair_sigma_floor_deg=fd)
+        rows = [bf._graph_row(t, ms, sv, cfg, [False] * len(ms)) for t, ms, sv in tours]
+        ate, iou = np.mean([r["ate_m"] for r in rows]), np.mean([r["iou"] for r in rows])
+        line = f"| {fm:g} / {fd:g} | {k:g} | {ate:.3f} | {ate / odo:.2f} | {iou:.3f} |"
+        if zind:
+            z = bf._graph_row(zind[0], zind[1], zind[2], cfg, [False] * len(zind[1]))
+            line += f" {z['ate_m']:.3f} | {z['iou']:.3f} |"
+        print(line, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
