@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import sys
 from pathlib import Path
 
@@ -31,11 +30,14 @@ def _floats(text: str) -> list:
     return [float(x) for x in text.split(",")]
 
 
-def cached(bench: Path, stem: str):
-    c = bench / stem
-    ms = bf._from_json(json.loads(c.with_name(c.name + "_psmnet.json").read_text())["pairs"])
-    sv = bf._from_json(json.loads(c.with_name(c.name + "_single_view_estimator.json").read_text())["layouts"])
-    return ms, sv
+def cached(cache: Path, make_tour):
+    """The tour ``make_tour()`` and the pair estimates and single views bench_floorplan.py cached for it (its
+    own reader, no network); checked before the tour is made, so a missing cache renders nothing."""
+    if not cache.with_name(cache.name + "_psmnet.json").is_file():
+        raise SystemExit(f"{cache}_psmnet.json: no cached estimates; run scripts/bench_floorplan.py first")
+    tour = make_tour()
+    ms, sv, _ = bf.measure_tour(tour, cache, None, None, None)
+    return tour, ms, sv
 
 
 def main() -> int:
@@ -53,11 +55,11 @@ def main() -> int:
     tours = []
     for k in range(lo, hi + 1):
         name = f"seed_{k:02d}"
-        tours.append((bf.synthetic_tour(k, args.bench / "tours" / name, args.width),
-                      *cached(args.bench, f"{name}_{args.width}_{tag}")))
+        tours.append(cached(args.bench / f"{name}_{args.width}_{tag}",
+                            lambda: bf.synthetic_tour(k, args.bench / "tours" / name, args.width)))
     zind = None
     if args.zind:
-        zind = (read_zind_tour(args.zind, DriftModel(), 0), *cached(args.bench, f"zind_seed0_{tag}"))
+        zind = cached(args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0))
     odo = np.mean([bf._ate(t.guesses, t)["ate_m"] for t, _, _ in tours])
     print(f"| floor (m / deg) | Huber k | synthetic ATE (m) | ratio | plan IoU |" + (" ZInD ATE (m) | ZInD plan |" if zind else ""))
     print("|---|---|---|---|---|" + ("---|---|" if zind else ""))
