@@ -121,7 +121,11 @@ def sheet(original: Path, look_set: Path, path: Path, pairs=("synth_02000003", "
 
     rows = []
     for p in pairs:
-        ims = [cv2.imread(str(f / "images" / f"{p}_anchor.jpg")) for f in (original, look_set)]
+        files = [f / "images" / f"{p}_anchor.jpg" for f in (original, look_set)]
+        ims = [cv2.imread(str(f)) for f in files]
+        if any(im is None for im in ims):  # another test set than runs/test_synth_v6: no picture, the rest goes on
+            print(f"no picture of the look: {files[0]} is not in the set", file=sys.stderr)
+            return
         rows.append(np.hstack([cv2.resize(im, (768, 384), interpolation=cv2.INTER_CUBIC) for im in ims]))
     cv2.imwrite(str(path), np.vstack(rows), [cv2.IMWRITE_JPEG_QUALITY, 85])
 

@@ -72,18 +72,16 @@ def apply_building_look(rgb: np.ndarray, look: BuildingLook = BuildingLook()) ->
         x = np.power(x, 1.0 / look.gamma)
     out = np.round(x * 255.0).astype(np.uint8)
     if look.jpeg_quality:
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, look.jpeg_quality])
-        if not ok:
-            raise RuntimeError("apply_building_look: JPEG encoding failed")
-        out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        buf = np.frombuffer(encode_jpeg(out, look.jpeg_quality), np.uint8)
+        out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
     return out
 
 
 def write_building(src: Path | str, dst: Path | str, look: BuildingLook = BuildingLook(),
                    jpeg_quality: int = 95) -> int:
     """A copy of a synthetic pair set (``psmnet-synth``'s pairs.jsonl, ground_truth.jsonl and images/) in
-    ``dst`` with every image in the look (JPEG files at ``jpeg_quality``, others in their own format); the truth files are copied as they are, and ``look.json`` records
-    the look. Each file is written atomically. Returns the number of images."""
+    ``dst`` with every image in the look (JPEG files at ``jpeg_quality``, others in their own format); the
+    truth files are copied as they are, and ``look.json`` records the look. Each file is written atomically. Returns the number of images."""
     src, dst = Path(src), Path(dst)
     pairs = src / "pairs.jsonl"
     if not pairs.is_file():
