@@ -78,5 +78,7 @@ def test_write_building_names_a_missing_field(tmp_path):
     (tmp_path / "pairs.jsonl").write_text('{"id": "p0", "anchor_image": "a.png"}\n')
     with pytest.raises(ValueError, match="pairs.jsonl:1: no secondary_image"):
         write_building(tmp_path, tmp_path / "out")
+    with pytest.raises(ValueError, match="would overwrite its source"):
+        write_building(tmp_path, tmp_path / ".")
     with pytest.raises(FileNotFoundError, match="no pairs.jsonl"):
         write_building(tmp_path / "nothing", tmp_path / "out")

@@ -83,6 +83,8 @@ def write_building(src: Path | str, dst: Path | str, look: BuildingLook = Buildi
     ``dst`` with every image in the look (JPEG files at ``jpeg_quality``, others in their own format); the
     truth files are copied as they are, and ``look.json`` records the look. Each file is written atomically. Returns the number of images."""
     src, dst = Path(src), Path(dst)
+    if dst.resolve() == src.resolve():
+        raise ValueError(f"write_building: the copy {dst} would overwrite its source; give another folder")
     pairs = src / "pairs.jsonl"
     if not pairs.is_file():
         raise FileNotFoundError(f"{src}: no pairs.jsonl (expected a psmnet-synth pair set)")
