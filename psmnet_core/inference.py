@@ -41,9 +41,10 @@ DEFAULT_SINGLE_VIEW_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "
 # boundaries (psmnet_core.pose.pose_align), starting from the network's pose, keeping it when the registration is
 # unreliable. The option names, defaults and ranges live in estimator_options.
 
-# with the yaw set from the wall lines (median error under 1 deg on the real tour), the registration keeps
-# to a few degrees around it instead of searching +-40 deg, where low-overlap pairs find wrong fits
-LINE_YAW_ALIGN = {"yaw_offsets_deg": (-3.0, 0.0, 3.0), "max_change_yaw_deg": 6.0}
+# with the yaw set from the wall lines (median error under 1 deg on the real tour), the registration holds it
+# and fits the translation only: searching the yaw too (+-40 deg, or even +-3), low-overlap pairs find wrong
+# fits (docs/pose_align.md, "Translation only")
+LINE_YAW_ALIGN = {"fix_yaw": True}
 # the line yaw's error on the real tour: median 0.44 deg, 90th percentile 1.4, worst 1.65 (docs/pose_align.md)
 LINE_YAW_SIGMA_RAD = math.radians(1.5)
 LINE_YAW_MAX_HEIGHT = 256  # rows of the images the line yaw is computed from (manhattan works at 256 x 512)
@@ -566,8 +567,10 @@ class PSMNetEstimator:
                 refinement = dict(refinement or {"method": "sp2"})
                 refinement["line_yaw"] = bool(out["line_yaw"][k])
                 timing["line_yaw"] = p.line_ms + line_ms
-                if out["line_yaw"][k] and not (align and align[k][0].reliable):
-                    cov = cov.copy()  # the yaw came from the lines, not from the network's yaw head
+                if out["line_yaw"][k]:
+                    # the yaw came from the lines, not from the network's yaw head, and the registration
+                    # held it (LINE_YAW_ALIGN)
+                    cov = cov.copy()
                     cov[2, :] = cov[:, 2] = 0.0
                     cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
             timing["total_ms"] = (p.preprocess_ms + model_ms + post_ms + timing.get("align", 0.0)

@@ -95,10 +95,10 @@ def test_the_estimator_takes_the_line_yaw(tiny_ckpt, pairs):
         assert np.array_equal(prep.line_candidates, cand)
         start = snap_yaw(guess[2], cand)
         assert abs(pose2d.wrap_angle(start - p.pose[2])) < math.radians(4.0)
-        moved = abs(pose2d.wrap_angle(res.pose[2] - start))
-        assert moved <= (1e-6 if refinement == "sp2" else math.radians(6.0) + 1e-6)
-        if refinement == "sp2" or not res.refinement["reliable"]:
-            assert res.covariance[2, 2] == pytest.approx(math.radians(1.5) ** 2)
+        # the registration holds the line yaw and fits the translation only
+        assert abs(pose2d.wrap_angle(res.pose[2] - start)) <= 1e-6
+        assert res.covariance[2, 2] == pytest.approx(math.radians(1.5) ** 2)
+        assert res.covariance[0, 2] == res.covariance[1, 2] == 0.0
     off = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2", yaw_from_lines=False)
     res = off.estimate(p.anchor_rgb, p.secondary_rgb, guess, h)
     assert res.refinement is None and "line_yaw" not in res.timing_ms

@@ -56,6 +56,28 @@ def test_recovers_true_pose_from_gt_masks(gt_pairs):
     assert better == len(gt_pairs)
 
 
+def test_fixed_yaw_recovers_the_translation_and_keeps_the_yaw(gt_pairs):
+    """With the yaw known (the wall lines), the registration moves only the translation."""
+    cfg = AlignConfig(fix_yaw=True)
+    within = 0
+    for pair in gt_pairs:
+        h = pair.camera_height
+        true = np.array([pair.pose[0] / h, pair.pose[1] / h, pair.pose[2]])
+        init = true + _perturbation(pair.seed, h) * np.array([1.0, 1.0, 0.0]) + np.array([0.0, 0.0, 0.01])
+        res = align_pose(pair.floor_mask_anchor.astype(np.float32), pair.floor_mask_secondary.astype(np.float32), init, cfg)
+        assert res.reliable, f"seed {pair.seed}: {res.reason}"
+        assert res.pose[2] == init[2]  # held exactly, even 0.01 rad off
+        t, _ = pose2d.pose_error(res.pose, true)
+        t0, _ = pose2d.pose_error(init, true)
+        assert t < t0
+        within += t * h <= TOL_M
+        # the registration says nothing of the yaw: only the translation block is filled
+        assert np.all(res.covariance[2] == 0.0) and np.all(res.covariance[:, 2] == 0.0)
+        assert np.all(np.linalg.eigvalsh(res.covariance[:2, :2]) > 0)
+    # measured: 6 of 8 within 0.10 m (the other two 0.19 and 0.28 m), all 8 better
+    assert within >= 6
+
+
 def test_boundary_points_lie_on_the_walls():
     """A square room 2 x 2 camera heights around the camera: boundary ranges match the walls."""
     sq = np.array([[2, 2], [-2, 2], [-2, -2], [2, -2]], float)

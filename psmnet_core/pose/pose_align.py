@@ -60,6 +60,10 @@ class AlignConfig:
     covariance_inflation: float = 60.0
     max_change_translation: float = 1.0  # registrations farther than this from the start are not considered
     max_change_yaw_deg: float = 50.0
+    # hold the start's yaw and register the translation only: for a yaw known better than the boundaries
+    # give it (the wall lines, psmnet_core.pose.manhattan); with three degrees of freedom low-overlap real
+    # pairs turn into wrong fits (docs/pose_align.md, "Translation only")
+    fix_yaw: bool = False
 
 
 @dataclass
@@ -287,8 +291,14 @@ def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestG
         jac2 = np.stack([-rn[..., 0], -rn[..., 1], rn[..., 0] * at[..., 1] - rn[..., 1] * at[..., 0]], -1)
         hess = hess + np.matmul(jac2.transpose(0, 2, 1) * w2[:, None, :], jac2)
         grad = grad + np.matmul(jac2.transpose(0, 2, 1), (w2 * res2)[..., None])[..., 0]
-        damp = (1e-6 + 1e-3 * np.trace(hess, axis1=1, axis2=2))[:, None, None] * np.eye(3)
-        step = -np.linalg.solve(hess + damp, grad[..., None])[..., 0]
+        if cfg.fix_yaw:  # the translation block alone: the yaw stays where it started
+            h2 = hess[:, :2, :2]
+            damp = (1e-6 + 1e-3 * np.trace(h2, axis1=1, axis2=2))[:, None, None] * np.eye(2)
+            step = np.zeros_like(grad)
+            step[:, :2] = -np.linalg.solve(h2 + damp, grad[:, :2, None])[..., 0]
+        else:
+            damp = (1e-6 + 1e-3 * np.trace(hess, axis1=1, axis2=2))[:, None, None] * np.eye(3)
+            step = -np.linalg.solve(hess + damp, grad[..., None])[..., 0]
         step[:, 2] = np.clip(step[:, 2], -0.2, 0.2)
         step[:, :2] = np.clip(step[:, :2], -0.5, 0.5)
         poses = np.concatenate([poses[:, :2] + step[:, :2], pose2d.wrap_angle(poses[:, 2:] + step[:, 2:])], 1)
@@ -330,7 +340,7 @@ def _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg):
 
 
 def _starts(pose_init: np.ndarray, cfg: AlignConfig) -> np.ndarray:
-    yaws = np.radians(np.asarray(cfg.yaw_offsets_deg, dtype=np.float64))
+    yaws = np.radians(np.asarray(cfg.yaw_offsets_deg if not cfg.fix_yaw else (0.0,), dtype=np.float64))
     if not np.any(np.isclose(yaws, 0.0)):
         yaws = np.concatenate([[0.0], yaws])
     d = cfg.translation_offsets
@@ -416,7 +426,11 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     if reason is not None:
         return _unreliable(pose_init, reason, n, float(score[k]), best.copy(), **stats)
     try:
-        cov = cfg.covariance_inflation * s2 * np.linalg.inv(h)
+        if cfg.fix_yaw:  # the registration says nothing of the yaw: its variance is the caller's (0 here)
+            cov = np.zeros((3, 3))
+            cov[:2, :2] = cfg.covariance_inflation * s2 * np.linalg.inv(h[:2, :2])
+        else:
+            cov = cfg.covariance_inflation * s2 * np.linalg.inv(h)
     except np.linalg.LinAlgError:
         return _unreliable(pose_init, "singular normal equations", n, float(score[k]), best.copy(), **stats)
     cov = 0.5 * (cov + cov.T)
