@@ -106,6 +106,18 @@ def _snap_to_lines(pose: torch.Tensor, guess: torch.Tensor, candidates: Sequence
     return out
 
 
+def registration_logits(stage: Any, single_view_equi: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+                        single_view_share: float = 0.0) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The equirect floor logits (anchors', secondaries') whose boundaries the registration aligns: PSMNet's
+    pose stage's, blended ``(1 - share) x`` with ``share x`` the single-view model's (``single_view_equi``)."""
+    logits_a, logits_b = stage.equi_logits_anchor, stage.equi_logits_secondary
+    if single_view_equi is not None and single_view_share > 0.0:
+        s = float(single_view_share)
+        logits_a = (1.0 - s) * logits_a + s * single_view_equi[0].to(logits_a)
+        logits_b = (1.0 - s) * logits_b + s * single_view_equi[1].to(logits_b)
+    return logits_a, logits_b
+
+
 def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose_guess: torch.Tensor,
                pose_refinement: str, align_config: Optional[Any] = None, yaw_from_lines: bool = False,
                line_candidates: Optional[Sequence[Optional[np.ndarray]]] = None,
@@ -149,11 +161,7 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
             base = align_config or AlignConfig()
             narrow = dataclasses.replace(base, **LINE_YAW_ALIGN)
             refiner = BoundaryPoseRefiner(base)
-            logits_a, logits_b = stage.equi_logits_anchor, stage.equi_logits_secondary
-            if single_view_equi is not None and single_view_share > 0.0:
-                s = float(single_view_share)
-                logits_a = (1.0 - s) * logits_a + s * single_view_equi[0].to(logits_a)
-                logits_b = (1.0 - s) * logits_b + s * single_view_equi[1].to(logits_b)
+            logits_a, logits_b = registration_logits(stage, single_view_equi, single_view_share)
             pose = refiner(pose.detach(), logits_a, logits_b, configs=[narrow if u else base for u in use_lines])
             align = refiner.results
     out = {
