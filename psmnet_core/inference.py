@@ -77,19 +77,23 @@ def line_yaw_candidates(anchor: torch.Tensor, secondary: torch.Tensor) -> List[O
     return [line_yaw_from_images(rgb(a), rgb(b)) for a, b in zip(anchor, secondary)]
 
 
+def wall_direction(rgb: np.ndarray, max_height: int = LINE_YAW_MAX_HEIGHT) -> Any:
+    """The wall direction (``pose.manhattan.ManhattanYaw``) of one RGB uint8 panorama of any size, larger ones
+    first reduced to ``max_height`` rows, the line detector's working size."""
+    from .pose.manhattan import manhattan_yaw
+
+    if rgb.shape[0] > max_height:
+        rgb = cv2.resize(rgb, (2 * max_height, max_height), interpolation=cv2.INTER_AREA)
+    return manhattan_yaw(rgb)
+
+
 def line_yaw_from_images(anchor_rgb: np.ndarray, secondary_rgb: np.ndarray,
                          max_height: int = LINE_YAW_MAX_HEIGHT) -> Optional[np.ndarray]:
     """Per pair, the four yaws of B in A that line up the wall lines of both images (psmnet_core.pose.manhattan),
-    or None where either image has no clear wall direction. RGB uint8 panoramas of any size (larger ones are
-    first reduced to ``max_height`` rows, the line detector's working size)."""
-    from .pose.manhattan import manhattan_yaw, relative_yaw_candidates
+    or None where either image has no clear wall direction. RGB uint8 panoramas of any size (``wall_direction``)."""
+    from .pose.manhattan import relative_yaw_candidates
 
-    def fit(img: np.ndarray) -> np.ndarray:
-        if img.shape[0] <= max_height:
-            return img
-        return cv2.resize(img, (2 * max_height, max_height), interpolation=cv2.INTER_AREA)
-
-    return relative_yaw_candidates(manhattan_yaw(fit(anchor_rgb)), manhattan_yaw(fit(secondary_rgb)))
+    return relative_yaw_candidates(wall_direction(anchor_rgb, max_height), wall_direction(secondary_rgb, max_height))
 
 
 def _snap_to_lines(pose: torch.Tensor, guess: torch.Tensor, candidates: Sequence[Optional[np.ndarray]]) -> torch.Tensor:

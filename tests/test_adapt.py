@@ -22,7 +22,7 @@ from psmnet_core.datasets.synthetic import synth_pair_to_record
 from psmnet_core.datasets.toy import toy_pair
 from psmnet_core.geometry import pose2d
 from psmnet_core.geometry.topdown import TopDownGrid
-from psmnet_core.inference import PSMNetEstimator
+from psmnet_core.inference import PSMNetEstimator, line_yaw_from_images
 
 GRID = TopDownGrid(64, 160.0)
 H = 64
@@ -143,7 +143,9 @@ def _toy_set(n: int = 4) -> UnlabeledSet:
         rec = toy_pair(3_000_000 + s, H)
         img = lambda x: torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))  # noqa: E731
         guess = pose2d.add_delta(rec.pose, np.array([0.1, -0.05, 0.08]))
-        pairs.append(UnlabeledPair(rec.id, img(rec.anchor_rgb), img(rec.secondary_rgb), guess, rec.camera_height, rec.pose))
+        lines = line_yaw_from_images(rec.anchor_rgb, rec.secondary_rgb)  # as the readers keep them
+        pairs.append(UnlabeledPair(rec.id, img(rec.anchor_rgb), img(rec.secondary_rgb), guess, rec.camera_height, rec.pose,
+                                   lines))
     return UnlabeledSet(pairs, "toy", "pairs")
 
 
@@ -287,3 +289,83 @@ def test_bag_input_gives_the_replays_pairs():
         assert r.stamp_ns == int(t["stamp_ns"])
         g = t["pose_guess"]  # the guess the bag's PoseStamped carries, as the bag's writer recorded it
         assert np.allclose(r.guess, [g["x"], g["y"], g["yaw"]], atol=1e-6)
+
+
+# ---- pseudo-labels (the teacher) ----------------------------------------------------------------------
+
+
+def test_teacher_layout_loss_is_least_for_the_teachers_decision_and_grows(pair):
+    td = pair["td_a"]
+    teacher = 0.05 + 0.9 * td[:, 0]  # a confident teacher: 0.95 on its floor, 0.05 elsewhere
+    perfect = float(losses.teacher_layout_loss(_logits(td), teacher, 0.6))
+    assert perfect < 1e-6
+    wrong = td.clone()
+    wrong[..., 20:30, 20:30] = 1.0 - wrong[..., 20:30, 20:30]
+    worse = float(losses.teacher_layout_loss(_logits(wrong), teacher, 0.6))
+    assert worse > 0.1
+    # cells where the teacher sits at the threshold teach nothing
+    unsure = torch.full_like(teacher, 0.6)
+    assert float(losses.teacher_layout_loss(_logits(wrong), unsure, 0.6)) == 0.0
+
+
+def test_teacher_pose_loss_is_zero_for_the_teachers_pose_and_only_where_registered(pair):
+    pose = pair["pose"]
+    yes, no = torch.tensor([True]), torch.tensor([False])
+    assert float(losses.teacher_pose_loss(pose, pose, yes)) == 0.0
+    a = float(losses.teacher_pose_loss(_perturbed(pose, 1.0), pose, yes))
+    b = float(losses.teacher_pose_loss(_perturbed(pose, 3.0), pose, yes))
+    assert 0.0 < a < b
+    assert float(losses.teacher_pose_loss(_perturbed(pose, 3.0), pose, no)) == 0.0
+    # a yaw just across +-pi is a small difference, not a full turn
+    p1 = torch.tensor([[0.0, 0.0, np.pi - 0.01]])
+    p2 = torch.tensor([[0.0, 0.0, -np.pi + 0.01]])
+    assert float(losses.teacher_pose_loss(p1, p2, yes)) == pytest.approx(0.5 * 0.02, abs=1e-5)
+
+
+def test_teacher_targets_are_the_estimators_answer_in_both_orders(tiny_ckpt):
+    from psmnet_core.adapt.teacher import teacher_targets
+
+    data = _toy_set(3)
+    t = teacher_targets(data, load_checkpoint(tiny_ckpt))
+    s = GRID.size
+    assert t.prob.shape == (3, 2, s, s) and t.pose.shape == (3, 2, 3) and t.registered.shape == (3, 2)
+    assert float(t.prob.min()) >= 0.0 and float(t.prob.max()) <= 1.0
+    est = PSMNetEstimator(tiny_ckpt)
+    p = data.pairs[1]
+    img = lambda x: x.permute(1, 2, 0).numpy()  # noqa: E731
+    e = est.estimate(img(p.anchor), img(p.secondary), p.pose_guess * np.array([p.camera_height, p.camera_height, 1.0]),
+                     p.camera_height)
+    np.testing.assert_allclose(t.prob[1, 0].numpy(), e.topdown_prob, atol=1e-5)
+    np.testing.assert_allclose(t.pose[1, 0].numpy() * np.array([p.camera_height, p.camera_height, 1.0]), e.pose, atol=1e-4)
+    # the same targets again (a resumed run makes them anew)
+    u = teacher_targets(data, load_checkpoint(tiny_ckpt))
+    assert torch.equal(t.prob, u.prob) and torch.equal(t.pose, u.pose)
+
+
+def test_a_run_with_the_teacher_logs_its_terms(tmp_path, tiny_ckpt):
+    p = AdaptPaths.beside(tmp_path / "m.pt", pictures=False)
+    res = adapt(_toy_set(2), tiny_ckpt, p, _options(2, cross_view=0.0, cycle=0.0, photometric=0.0, teacher=1.0,
+                                                   teacher_pose=1.0, synthetic_ratio=0.0), progress=False)
+    assert res.done == 2
+    rec = json.loads(p.log.read_text().splitlines()[-1])
+    assert "teacher" in rec and "teacher_pose" in rec and "cross_view" not in rec
+    assert np.isfinite(rec["teacher"]) and rec["teacher"] > 0.0
+
+
+def test_the_readers_keep_the_line_yaw_of_the_images_as_read(tmp_path):
+    from psmnet_core.inference import line_yaw_from_images
+    from psmnet_core.synth import make_pair
+
+    sp = make_pair(2_000_004, width=512)
+    d = tmp_path / "imgs"
+    d.mkdir()
+    cv2.imwrite(str(d / "a.png"), cv2.cvtColor(sp.anchor_rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(d / "b.png"), cv2.cvtColor(sp.secondary_rgb, cv2.COLOR_RGB2BGR))
+    line = {"id": "p0", "anchor_image": "imgs/a.png", "secondary_image": "imgs/b.png",
+            "pose_guess": {"x": float(sp.pose[0]), "y": float(sp.pose[1]), "yaw": float(sp.pose[2])},
+            "camera_height": float(sp.camera_height)}
+    (tmp_path / "pairs.jsonl").write_text(json.dumps(line) + "\n")
+    data = read_input(tmp_path / "pairs.jsonl", H)
+    want = line_yaw_from_images(sp.anchor_rgb, sp.secondary_rgb)
+    assert want is not None  # a synthetic room has clear walls
+    np.testing.assert_allclose(data.pairs[0].line_candidates, want, atol=1e-9)

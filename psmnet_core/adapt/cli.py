@@ -45,6 +45,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"weight of the pose cycle consistency A->B->A (default {D.cycle:g})")
     g.add_argument("--photometric", type=float_in(0), default=D.photometric,
                    help=f"weight of the photometric agreement of the floor (default {D.photometric:g})")
+    g.add_argument("--teacher", type=float_in(0), default=D.teacher,
+                   help="pseudo-labels: the layout learns the map the starting model gives through the estimator "
+                        f"(the line yaw, the registration, the single views, the mirror) (default {D.teacher:g})")
+    g.add_argument("--teacher-pose", type=float_in(0), default=D.teacher_pose,
+                   help="pseudo-labels: SP2 learns the estimator's pose where the boundary registration gave it "
+                        f"(default {D.teacher_pose:g})")
     g.add_argument("--min-confidence", type=float_in(0, 1), default=D.min_confidence,
                    help="cross-view: leave out cells where the two maps' confidence product is below this (default 0)")
     g.add_argument("--gate-translation", type=float_in(0), default=D.gate_translation,
@@ -95,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
 def options_from_args(args: argparse.Namespace) -> AdaptOptions:
     return AdaptOptions(
         steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, cross_view=args.cross_view,
-        cycle=args.cycle, photometric=args.photometric, synthetic_ratio=args.synthetic_ratio,
+        cycle=args.cycle, photometric=args.photometric, teacher=args.teacher, teacher_pose=args.teacher_pose,
+        synthetic_ratio=args.synthetic_ratio,
         synthetic_weight=args.synthetic_weight, weight_pull=args.weight_pull, min_confidence=args.min_confidence,
         gate_translation=args.gate_translation, gate_yaw_deg=args.gate_yaw_deg,
         photometric_max_distance=args.photometric_max_distance, max_area_change=args.max_area_change,

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -23,7 +23,8 @@ from ..cli_io import decode_line, loads_line, split_jsonl
 from ..floorplan.pairs import PairingConfig, select_pairs
 from ..floorplan.tour import read_tour, relative_guess
 from ..image_decode import DEFAULT_MAX_PIXELS, ImageDecodeError, read_image_file
-from ..inference import MAX_POSE_TRANSLATION_M, prepare_panorama, validate_pose
+from ..inference import MAX_POSE_TRANSLATION_M, prepare_panorama, validate_pose, wall_direction
+from ..pose.manhattan import relative_yaw_candidates
 from ..infer_cli import LineError, parse_line
 
 BAG_MESSAGE = ("{path}: reading a rosbag2 needs the ROS side of the package (psmnet_ros and rosbags: "
@@ -46,6 +47,9 @@ class UnlabeledPair:
     pose_guess: np.ndarray
     camera_height: float
     pose_true: Optional[np.ndarray] = None
+    # the yaws that line up the wall lines of both images (inference.line_yaw_from_images), from the images as
+    # read, before resizing, as the estimator takes them; None: an image without a clear wall direction
+    line_candidates: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -73,9 +77,15 @@ def is_bag(path: Path) -> bool:
     return (path.is_dir() and (path / "metadata.yaml").is_file()) or path.suffix in (".mcap", ".db3")
 
 
-def _image(path: Path, height: int, what: str, max_pixels: int) -> torch.Tensor:
-    t = prepare_panorama(read_image_file(path, max_pixels, what), height, what)
-    return t.mul(255.0).round_().to(torch.uint8)  # prepare_panorama divided a uint8 image by 255: exact
+def _prepared(rgb: np.ndarray, height: int, what: str) -> Tuple[torch.Tensor, Any]:
+    """The model-size uint8 image (3, H, 2H) and the wall direction of the image as given."""
+    t = prepare_panorama(rgb, height, what)
+    # prepare_panorama divided a uint8 image by 255: exact
+    return t.mul(255.0).round_().to(torch.uint8), wall_direction(np.asarray(rgb))
+
+
+def _image(path: Path, height: int, what: str, max_pixels: int) -> Tuple[torch.Tensor, Any]:
+    return _prepared(read_image_file(path, max_pixels, what), height, what)
 
 
 def read_pairs_jsonl(path: Path, height: int, max_pixels: int = DEFAULT_MAX_PIXELS,
@@ -91,12 +101,13 @@ def read_pairs_jsonl(path: Path, height: int, max_pixels: int = DEFAULT_MAX_PIXE
                 raise LineError("empty line")
             pid, rec = parse_line(text, base)
             pose, h = validate_pose(rec["pose"], rec["camera_height"], max_translation_m)
-            a = _image(rec["paths"]["anchor_image"], height, "anchor_image", max_pixels)
-            b = _image(rec["paths"]["secondary_image"], height, "secondary_image", max_pixels)
+            a, da = _image(rec["paths"]["anchor_image"], height, "anchor_image", max_pixels)
+            b, db = _image(rec["paths"]["secondary_image"], height, "secondary_image", max_pixels)
         except (LineError, ImageDecodeError, ValueError, OSError) as exc:
             out.skipped.append(f"{where} skipped: {exc}")
             continue
-        out.pairs.append(UnlabeledPair(str(pid), a, b, np.array([pose[0] / h, pose[1] / h, pose[2]]), h))
+        out.pairs.append(UnlabeledPair(str(pid), a, b, np.array([pose[0] / h, pose[1] / h, pose[2]]), h,
+                                       line_candidates=relative_yaw_candidates(da, db)))
     return out
 
 
@@ -117,12 +128,13 @@ def read_bag_pairs(path: Path, height: int, max_pixels: int = DEFAULT_MAX_PIXELS
                 big = max(bp.anchor_rgb.shape[0] * bp.anchor_rgb.shape[1], bp.secondary_rgb.shape[0] * bp.secondary_rgb.shape[1])
                 if big > max_pixels:
                     raise ValueError(f"image of {big} pixels exceeds the limit of {max_pixels}")
-                a = prepare_panorama(bp.anchor_rgb, height, "anchor image").mul(255.0).round_().to(torch.uint8)
-                b = prepare_panorama(bp.secondary_rgb, height, "secondary image").mul(255.0).round_().to(torch.uint8)
+                a, da = _prepared(bp.anchor_rgb, height, "anchor image")
+                b, db = _prepared(bp.secondary_rgb, height, "secondary image")
             except ValueError as exc:
                 out.skipped.append(f"{path.name} {bp.pair_id} skipped: {exc}")
                 continue
-            out.pairs.append(UnlabeledPair(bp.pair_id, a, b, np.array([pose[0] / h, pose[1] / h, pose[2]]), h))
+            out.pairs.append(UnlabeledPair(bp.pair_id, a, b, np.array([pose[0] / h, pose[1] / h, pose[2]]), h,
+                                           line_candidates=relative_yaw_candidates(da, db)))
     except ReplayError as exc:
         raise AdaptInputError(str(exc)) from None
     out.skipped.extend(f"{path.name}: {n} message(s) or triple(s) skipped ({kind})" for kind, n in counts.items())
@@ -152,9 +164,9 @@ def read_tour_pairs(path: Path, height: int, pairing: PairingConfig = PairingCon
         if not path.is_dir():
             raise AdaptInputError(f"{path}: --zind-half needs a ZInD tour folder")
         keep = _zind_half_stems(path, zind_half)
-    images: Dict[int, Optional[torch.Tensor]] = {}
+    images: Dict[int, Optional[Tuple[torch.Tensor, Any]]] = {}
 
-    def image(i: int) -> Optional[torch.Tensor]:
+    def image(i: int) -> Optional[Tuple[torch.Tensor, Any]]:
         if i not in images:
             p = tour.panos[i]
             try:
@@ -171,6 +183,7 @@ def read_tour_pairs(path: Path, height: int, pairing: PairingConfig = PairingCon
         ia, ib = image(a), image(b)
         if ia is None or ib is None:
             continue
+        (ia, da), (ib, db) = ia, ib
         h = float(pa.camera_height)
         g = relative_guess(tour, a, b)
         true = None
@@ -179,7 +192,8 @@ def read_tour_pairs(path: Path, height: int, pairing: PairingConfig = PairingCon
 
             t = pose2d.compose(pose2d.invert(pa.pose_true), pb.pose_true)
             true = np.array([t[0] / h, t[1] / h, t[2]])
-        out.pairs.append(UnlabeledPair(f"{pa.id}/{pb.id}", ia, ib, np.array([g[0] / h, g[1] / h, g[2]]), h, true))
+        out.pairs.append(UnlabeledPair(f"{pa.id}/{pb.id}", ia, ib, np.array([g[0] / h, g[1] / h, g[2]]), h, true,
+                                       relative_yaw_candidates(da, db)))
     return out
 
 

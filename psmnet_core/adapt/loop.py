@@ -15,7 +15,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import torch
 
@@ -26,8 +26,10 @@ from ..datasets.sampling import sample_key
 from ..geometry import pose2d
 from ..model import PSMNet, PSMNetConfig, psmnet_loss
 from ..experiments.train import _atomic_torch_save, _StopOnSignal, step_seed
+from ..estimator_options import EstimatorOptions
 from .data import UnlabeledSet
-from .losses import floor_area, unlabeled_losses, weight_pull_loss, weighted_total
+from .losses import floor_area, teacher_losses, unlabeled_losses, weight_pull_loss, weighted_total
+from .teacher import teacher_targets
 
 log = logging.getLogger("psmnet.adapt")
 
@@ -51,6 +53,10 @@ class AdaptOptions:
     cross_view: float = 1.0
     cycle: float = 1.0
     photometric: float = 0.5
+    # pseudo-labels: the start checkpoint run through the estimator (adapt/teacher.py); its top-down map
+    # teaches the layout, its registered pose SP2's pose (0: off)
+    teacher: float = 0.0
+    teacher_pose: float = 0.0
     synthetic_ratio: float = 0.5  # labelled synthetic pairs per unlabeled pair in each step (0: none)
     synthetic_weight: float = 1.0  # weight of their supervised loss (model.losses.psmnet_loss)
     weight_pull: float = 1e-2  # L2 pull towards the starting weights
@@ -74,7 +80,7 @@ class AdaptOptions:
             v = getattr(self, k)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"adapt option {k} must be an integer >= 1, got {v!r}")
-        for k in ("lr", "cross_view", "cycle", "photometric", "synthetic_ratio", "synthetic_weight", "weight_pull",
+        for k in ("lr", "cross_view", "cycle", "photometric", "teacher", "teacher_pose", "synthetic_ratio", "synthetic_weight", "weight_pull",
                   "min_confidence", "photometric_max_distance", "max_area_change", "grad_clip", "gate_translation",
                   "gate_yaw_deg"):
             v = getattr(self, k)
@@ -84,12 +90,14 @@ class AdaptOptions:
             raise ValueError(f"adapt option lr must be > 0, got {self.lr}")
         if self.bn not in BN_MODES:
             raise ValueError(f"adapt option bn must be one of {BN_MODES}, got {self.bn!r}")
-        if not (self.cross_view or self.cycle or self.photometric):
-            raise ValueError("every label-free loss is off (cross_view, cycle, photometric all 0): nothing to adapt to")
+        if not (self.cross_view or self.cycle or self.photometric or self.teacher or self.teacher_pose):
+            raise ValueError("every label-free loss is off (cross_view, cycle, photometric, teacher, teacher_pose "
+                             "all 0): nothing to adapt to")
 
     @property
     def weights(self) -> Dict[str, float]:
         return {"cross_view": self.cross_view, "cycle": self.cycle, "photometric": self.photometric,
+                "teacher": self.teacher, "teacher_pose": self.teacher_pose,
                 "synthetic": self.synthetic_weight if self.synthetic_ratio > 0 else 0.0,
                 "weight_pull": self.weight_pull}
 
@@ -140,12 +148,14 @@ def set_bn_mode(model: torch.nn.Module, bn: str) -> None:
                 m.eval()
 
 
-def both_ways(model: PSMNet, anchor: torch.Tensor, secondary: torch.Tensor, guess: torch.Tensor
-              ) -> Dict[str, Dict[str, torch.Tensor]]:
-    """PSMNet's output A-anchored (``ab``) and B-anchored (``ba``, the guess inverted), in one network run."""
+def both_ways(model: PSMNet, anchor: torch.Tensor, secondary: torch.Tensor, guess: torch.Tensor,
+              layout_pose: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Dict[str, Dict[str, torch.Tensor]]:
+    """PSMNet's output A-anchored (``ab``) and B-anchored (``ba``, the guess inverted), in one network run;
+    ``layout_pose`` (A-anchored, B-anchored): the poses the layout branch uses instead of SP2's (the teacher's)."""
     n = anchor.shape[0]
     out = model(torch.cat([anchor, secondary]), torch.cat([secondary, anchor]),
-                torch.cat([guess, pose2d.invert(guess)]))
+                torch.cat([guess, pose2d.invert(guess)]),
+                layout_pose=None if layout_pose is None else torch.cat(list(layout_pose)))
     return {"ab": {k: v[:n] for k, v in out.items()}, "ba": {k: v[n:] for k, v in out.items()}}
 
 
@@ -236,6 +246,11 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
         if len(synth_ds) == 0:
             raise ValueError(f"synthetic data {synthetic}: no pairs")
     weights = opt_.weights
+    targets = None
+    if opt_.teacher or opt_.teacher_pose:
+        # made from the start checkpoint, so a resumed run makes the same ones
+        targets = teacher_targets(data, ck, progress=progress)
+    threshold = EstimatorOptions().mask_threshold
 
     paths.out.parent.mkdir(parents=True, exist_ok=True)
     if step0 and paths.log.is_file():  # drop lines logged after the state resumed from
@@ -281,10 +296,14 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
             set_bn_mode(model, opt_.bn)
             idx = [sample_key(step * opt_.batch_size + i, len(data), opt_.seed)[0] for i in range(opt_.batch_size)]
             b = data.batch(idx)
-            both = both_ways(model, b["anchor"], b["secondary"], b["pose_guess"])
+            tb = targets.take(idx) if targets is not None else None
+            both = both_ways(model, b["anchor"], b["secondary"], b["pose_guess"],
+                             (tb.pose[:, 0], tb.pose[:, 1]) if tb is not None and opt_.teacher else None)
             parts = unlabeled_losses(both, b["anchor"], b["secondary"], cfg.grid, weights, opt_.min_confidence,
                                      opt_.photometric_max_distance, cfg.loss_mu, opt_.gate_translation,
                                      opt_.gate_yaw_deg)
+            if tb is not None:
+                parts.update(teacher_losses(both, tb, weights, threshold, cfg.loss_mu))
             if synth_ds is not None:
                 keys = [sample_key(step * n_synth + i, len(synth_ds), opt_.seed + 1) for i in range(n_synth)]
                 sb = collate_pairs([synth_ds[k] for k in keys])

@@ -20,7 +20,7 @@ and grows with a wrong pose or a wrong mask (tests/test_adapt.py).
 from __future__ import annotations
 
 import math
-from typing import Dict, Mapping, Optional
+from typing import Any, Dict, Mapping, Optional
 
 import torch
 import torch.nn.functional as F
@@ -137,6 +137,29 @@ def photometric_loss(anchor: torch.Tensor, secondary: torch.Tensor, equi_logits_
     return ((w * diff).flatten(1).sum(1) / w.flatten(1).sum(1).clamp_min(1.0)).mean()
 
 
+def teacher_layout_loss(logits: torch.Tensor, teacher_prob: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Binary cross entropy of top-down floor logits (N, 1, S, S) against the teacher's decision
+    (``teacher_prob`` (N, S, S) above ``threshold``, the estimator's mask threshold), each cell weighted by how
+    far the teacher's probability is from the threshold, scaled to [0, 1] on each side: the cells the teacher
+    is unsure of teach little."""
+    p = teacher_prob.to(logits)
+    target = (p > threshold).to(logits)
+    w = torch.where(p > threshold, (p - threshold) / (1.0 - threshold), (threshold - p) / threshold).clamp(0.0, 1.0)
+    bce = F.binary_cross_entropy_with_logits(logits[:, 0], target, reduction="none")
+    return (w * bce).sum() / w.sum().clamp_min(1e-6)
+
+
+def teacher_pose_loss(pose: torch.Tensor, teacher_pose: torch.Tensor, use: torch.Tensor, mu: float = 0.5) -> torch.Tensor:
+    """SP2's pose (N, 3) against the teacher's (camera heights, radians) on the pairs ``use`` (N,) marks (those
+    the boundary registration refined): ``mu |dyaw| + (1 - mu) mean(|dx|, |dy|)``, as the cycle term; zero
+    when no pair is marked."""
+    d = pose - teacher_pose.to(pose)
+    dyaw = torch.atan2(torch.sin(d[:, 2]), torch.cos(d[:, 2]))
+    per = mu * dyaw.abs() + (1.0 - mu) * d[:, :2].abs().mean(1)
+    m = use.to(pose)
+    return (per * m).sum() / m.sum().clamp_min(1.0)
+
+
 def weight_pull_loss(model: torch.nn.Module, start: Mapping[str, torch.Tensor]) -> torch.Tensor:
     """Sum of squared differences of the trainable weights from ``start`` (name -> tensor), L2-SP style."""
     terms = [((p - start[name]) ** 2).sum() for name, p in model.named_parameters() if p.requires_grad]
@@ -148,7 +171,7 @@ def floor_area(logits: torch.Tensor, grid: TopDownGrid) -> torch.Tensor:
     return torch.sigmoid(logits).flatten(1).sum(1) * grid.pixel_size ** 2
 
 
-LOSS_NAMES = ("cross_view", "cycle", "photometric", "synthetic", "weight_pull")
+LOSS_NAMES = ("cross_view", "cycle", "photometric", "teacher", "teacher_pose", "synthetic", "weight_pull")
 
 
 def unlabeled_losses(both: Mapping[str, Dict[str, torch.Tensor]], anchor: torch.Tensor, secondary: torch.Tensor,
@@ -174,6 +197,22 @@ def unlabeled_losses(both: Mapping[str, Dict[str, torch.Tensor]], anchor: torch.
                              photometric_max_distance)
             + photometric_loss(secondary, anchor, ba["equi_logits_anchor"], ba["equi_logits_secondary"], ba["pose"],
                                grid, photometric_max_distance))
+    return out
+
+
+def teacher_losses(both: Mapping[str, Dict[str, torch.Tensor]], targets: Any, weights: Mapping[str, float],
+                   threshold: float, mu: float = 0.5) -> Dict[str, torch.Tensor]:
+    """The pseudo-label terms with a non-zero weight, both orders averaged: the layout against the teacher's
+    map (``teacher``; the layout ran through the teacher's pose), SP2's pose against the teacher's
+    registered pose (``teacher_pose``). ``targets``: ``adapt.teacher.TeacherTargets`` of the batch."""
+    out: Dict[str, torch.Tensor] = {}
+    orders = (("ab", 0), ("ba", 1))
+    if weights.get("teacher", 0.0):
+        out["teacher"] = 0.5 * sum(teacher_layout_loss(both[o]["topdown_logits"], targets.prob[:, k], threshold)
+                                   for o, k in orders)
+    if weights.get("teacher_pose", 0.0):
+        out["teacher_pose"] = 0.5 * sum(teacher_pose_loss(both[o]["pose"], targets.pose[:, k], targets.registered[:, k], mu)
+                                        for o, k in orders)
     return out
 
 
