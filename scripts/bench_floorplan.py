@@ -80,17 +80,24 @@ PAIR_ROOMS = RoomConfig(layouts="pairs")
 
 def _to_json(ms):
     return [{"a": m.a, "b": m.b, "pose": m.pose.tolist(), "covariance": np.asarray(m.covariance).tolist(),
-             "layout": np.asarray(m.layout).tolist()} for m in ms]
+             "layout": np.asarray(m.layout).tolist(), "translation_registered": bool(m.translation_registered)}
+            for m in ms]
 
 
 def _from_json(rows):
     return [PairMeasurement(r["a"], r["b"], np.array(r["pose"]), np.array(r["covariance"]),
-                            np.array(r["layout"], np.float64).reshape(-1, 2)) for r in rows]
+                            np.array(r["layout"], np.float64).reshape(-1, 2),
+                            bool(r.get("translation_registered", True)))  # single views: no translation
+            for r in rows]
 
 
 def _cached(path: Path, make):
     if path.is_file():
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
+        if all("translation_registered" in r for r in data.get("pairs", [])):
+            return data
+        # written before the measurements said whether the registration gave the translation
+        print(f"{path}: an older cache (no translation_registered); estimated again", flush=True)
     t0 = time.time()
     data = make()
     data["seconds"] = time.time() - t0
@@ -167,6 +174,10 @@ def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], sv: List[PairMe
 
 def measure_tour(tour: Tour, cache: Path, pairs, psmnet, args) -> tuple:
     """PSMNet's pair measurements and every panorama's single view, each cached."""
+    if psmnet is None:  # a reader of the cache only (sweep_graph_settings.py): never estimate
+        def psmnet():
+            raise SystemExit(f"{cache}: no current cached estimates; run scripts/bench_floorplan.py for them first")
+
     def pairs_only():
         est = psmnet()
         return {"pairs": _to_json([est(tour, a, b, relative_guess(tour, a, b)) for a, b in pairs])}

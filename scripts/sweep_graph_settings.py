@@ -1,11 +1,13 @@
 """The pose graph's settings swept over the floor-plan benchmark's cached estimates (no network run).
 
     python scripts/sweep_graph_settings.py --bench runs/bench_floorplan_now --tours 20-39 \
-        --floor-m 0,0.05 --floor-deg 1 --robust-k 1.345,2,3,5,8 [--zind ../shared/data/zind_sample_000]
+        --floor-m 0,0.05 --floor-deg 1 --robust-k 1.345,2,3,5,8 [--unregistered-sigma-m 0,1,3,10,100]
+        [--zind ../shared/data/zind_sample_000]
 
 Reads the pair estimates and single views that ``scripts/bench_floorplan.py --out BENCH`` cached for the
 synthetic tours (seeds as given; the tours must be under BENCH/tours) and, with ``--zind``, for the ZInD tour,
-and prints for each setting (Huber's k, the floor added to the pair covariances) the mean trajectory error
+and prints for each setting (Huber's k, the floor added to the pair covariances, the translation sigma of
+the pairs whose registration failed) the mean trajectory error
 after the graph, its ratio to the odometry's, and the mean floor-plan IoU, as psmnet-floorplan scores them.
 Measured in docs/floorplan.md ("The graph's settings").
 """
@@ -48,6 +50,8 @@ def main() -> int:
     ap.add_argument("--floor-m", type=_floats, default=[0.05])
     ap.add_argument("--floor-deg", type=_floats, default=[1.0])
     ap.add_argument("--robust-k", type=_floats, default=[1.345])
+    ap.add_argument("--unregistered-sigma-m", type=_floats, default=[GraphConfig().unregistered_translation_sigma_m],
+                    help="translation sigmas of the pairs without a registered translation (0: as measured)")
     ap.add_argument("--zind", type=Path, default=None)
     args = ap.parse_args()
     tag = f"{PairingConfig().max_distance_m:g}_sp2+align"
@@ -61,13 +65,15 @@ def main() -> int:
     if args.zind:
         zind = cached(args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0))
     odo = np.mean([bf._ate(t.guesses, t)["ate_m"] for t, _, _ in tours])
-    print(f"| floor (m / deg) | Huber k | synthetic ATE (m) | ratio | plan IoU |" + (" ZInD ATE (m) | ZInD plan |" if zind else ""))
-    print("|---|---|---|---|---|" + ("---|---|" if zind else ""))
-    for fm, fd, k in itertools.product(args.floor_m, args.floor_deg, args.robust_k):
-        cfg = GraphConfig(robust_k=k, pair_sigma_floor_m=fm, pair_sigma_floor_deg=fd)
+    print(f"| floor (m / deg) | Huber k | unregistered sigma (m) | synthetic ATE (m) | ratio | plan IoU |"
+          + (" ZInD ATE (m) | ZInD plan |" if zind else ""))
+    print("|---|---|---|---|---|---|" + ("---|---|" if zind else ""))
+    for fm, fd, k, us in itertools.product(args.floor_m, args.floor_deg, args.robust_k, args.unregistered_sigma_m):
+        cfg = GraphConfig(robust_k=k, pair_sigma_floor_m=fm, pair_sigma_floor_deg=fd,
+                          unregistered_translation_sigma_m=us)
         rows = [bf._graph_row(t, ms, sv, cfg, [False] * len(ms)) for t, ms, sv in tours]
         ate, iou = np.mean([r["ate_m"] for r in rows]), np.mean([r["iou"] for r in rows])
-        line = f"| {fm:g} / {fd:g} | {k:g} | {ate:.3f} | {ate / odo:.2f} | {iou:.3f} |"
+        line = f"| {fm:g} / {fd:g} | {k:g} | {us:g} | {ate:.3f} | {ate / odo:.2f} | {iou:.3f} |"
         if zind:
             z = bf._graph_row(zind[0], zind[1], zind[2], cfg, [False] * len(zind[1]))
             line += f" {z['ate_m']:.3f} | {z['iou']:.3f} |"

@@ -106,6 +106,36 @@ def test_robust_kernel_down_weights_a_pair_wrong_by_two_metres():
     assert pose2d.pose_error(plain.poses, tour.true_poses)[0].max() > 0.05
 
 
+def test_a_pair_without_a_registered_translation_gives_its_yaw_alone():
+    """SP2's translation where the registration failed is about the guess's: taken at its confidence it would
+    hold the odometry's drift in place; the graph takes the pair's (right) yaw and leaves its translation."""
+    import dataclasses
+
+    tour = _loop_tour()
+    pairs = select_pairs(tour, PairingConfig(max_distance_m=4.5))
+    true, guess = tour.true_poses, tour.guesses
+    ms = []
+    for a, b in pairs:
+        m = measurement_from_truth(true, a, b)
+        drifted = relative_guess(tour, a, b)  # the guess's translation, the right yaw
+        ms.append(dataclasses.replace(m, pose=np.array([drifted[0], drifted[1], m.pose[2]]),
+                                      translation_registered=False))
+    before_t, before_r = pose2d.pose_error(guess, true)
+    yaw_only = optimise_tour(guess, ms, DriftModel(0.1, 3.0), EXACT)
+    t, r = pose2d.pose_error(yaw_only.poses, true)
+    # measured: the worst yaw 8.4 deg -> 0.0005 deg; translation RMS 0.68 m -> 0.50 (yaw-only) / 0.69 m (held)
+    assert r.max() < 0.1 < before_r.max()  # the yaw drift is gone
+    # taken as registered, the same measurements keep the guess's translations and their drift
+    held = optimise_tour(guess, [dataclasses.replace(m, translation_registered=True) for m in ms],
+                         DriftModel(0.1, 3.0), EXACT)
+    th, _ = pose2d.pose_error(held.poses, true)
+    assert np.sqrt(np.mean(th ** 2)) > 0.5 * np.sqrt(np.mean(before_t ** 2))
+    assert np.sqrt(np.mean(t ** 2)) < np.sqrt(np.mean(th ** 2))
+    # 0 keeps the covariance as measured
+    same = optimise_tour(guess, ms, DriftModel(0.1, 3.0), dataclasses.replace(EXACT, unregistered_translation_sigma_m=0.0))
+    np.testing.assert_allclose(same.poses, held.poses, atol=1e-9)
+
+
 def test_graph_refuses_a_bad_pair():
     with pytest.raises(ValueError, match="does not name two panoramas"):
         optimise_tour(np.zeros((2, 3)), [PairMeasurement(0, 5, np.zeros(3), np.eye(3))])

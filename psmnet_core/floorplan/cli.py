@@ -81,7 +81,16 @@ def estimator_measurement(estimator: Any, a: int, b: int, rgb_a: np.ndarray, rgb
         check(est)
     return PairMeasurement(a, b, np.asarray(est.pose, np.float64).reshape(3),
                            np.asarray(est.covariance, np.float64).reshape(3, 3),
-                           np.asarray(est.layout, np.float64).reshape(-1, 2))
+                           np.asarray(est.layout, np.float64).reshape(-1, 2), translation_registered(est))
+
+
+def translation_registered(est: Any) -> bool:
+    """Whether an estimate's translation comes from the boundary registration (or from a guess taken as exact,
+    ``pose_refinement="none"``), not from SP2 alone."""
+    ref = est.refinement
+    if ref is None:
+        return True  # no refinement ran: the guess is the pose
+    return bool(ref.get("reliable", False))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -163,7 +172,8 @@ def _pair_factor_rows(tour: Tour, measurements: Sequence[PairMeasurement], resul
     true = tour.true_poses
     for m, r in zip(measurements, result.pairs):
         row = {"a": tour.panos[m.a].id, "b": tour.panos[m.b].id, "weight": r.weight,
-               "whitened_error": r.whitened_error, "down_weighted": r.down_weighted}
+               "whitened_error": r.whitened_error, "down_weighted": r.down_weighted,
+               "translation_registered": bool(m.translation_registered)}
         if true is not None:
             rel = pose2d.compose(pose2d.invert(true[m.a]), true[m.b])
             t_err, r_err = pose2d.pose_error(np.asarray(m.pose), rel)
@@ -272,7 +282,8 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
     summary: Dict[str, Any] = {
         "input": str(args.input), "panoramas": len(tour), "skipped": tour.skipped,
         "pairs": {"selected": len(pairs), "estimated": len(measurements), "failed": failed,
-                  "single_views": len(singles)},
+                  "single_views": len(singles),
+                  "yaw_only": sum(not m.translation_registered for m in measurements)},
         "graph": {"robust": args.robust, "robust_k": args.robust_k, "iterations": result.iterations,
                   "error_initial": result.error_initial, "error_final": result.error_final},
         "pair_factors": factor_rows,
@@ -304,8 +315,9 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
     if "floorplan" in summary:
         print(f"floor-plan IoU: guess {summary['floorplan']['guess']['iou']:.3f} -> optimised "
               f"{summary['floorplan']['optimised']['iou']:.3f}")
-    print(f"{len(measurements)} of {len(pairs)} pairs estimated, {len(result.down_weighted)} down-weighted, "
-          f"{len(rooms)} rooms; outputs in {args.out}")
+    yaw_only = summary["pairs"]["yaw_only"]
+    print(f"{len(measurements)} of {len(pairs)} pairs estimated ({yaw_only} giving their yaw only: no registered "
+          f"translation), {len(result.down_weighted)} down-weighted, {len(rooms)} rooms; outputs in {args.out}")
     return 0 if measurements else 1
 
 

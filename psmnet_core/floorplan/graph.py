@@ -36,6 +36,9 @@ class PairMeasurement:
     pose: np.ndarray
     covariance: np.ndarray
     layout: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    # False where the estimator's boundary registration failed: the translation is then SP2's, which barely
+    # moves the guess (docs/pose_align.md), and the graph takes the pair's yaw alone (GraphConfig)
+    translation_registered: bool = True
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,11 @@ class GraphConfig:
     # variance floor added to every pair covariance: the network's Laplace scales can be over-confident
     pair_sigma_floor_m: float = 0.05
     pair_sigma_floor_deg: float = 1.0
+    # a pair whose translation the registration did not give (translation_registered False) constrains the
+    # yaw only: its translation sigma is set to this (0: its covariance as given). Its translation is about
+    # the guess's, and taken at the network's confidence it held the odometry's drift in place
+    # (docs/floorplan.md, "Yaw-only pairs")
+    unregistered_translation_sigma_m: float = 10.0
     prior_sigma: float = 1e-6  # the first pose is held at its guess
     down_weight_threshold: float = 0.5
     max_iterations: int = 100
@@ -57,7 +65,7 @@ class GraphConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"graph: {name} must be > 0, got {v}")
-        for name in ("pair_sigma_floor_m", "pair_sigma_floor_deg"):
+        for name in ("pair_sigma_floor_m", "pair_sigma_floor_deg", "unregistered_translation_sigma_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"graph: {name} must be >= 0, got {v}")
@@ -95,11 +103,15 @@ def _pose2(p: Sequence[float]) -> gtsam.Pose2:
 
 def pair_noise_covariance(m: PairMeasurement, cfg: GraphConfig) -> np.ndarray:
     """The covariance of the pair factor's error, which GTSAM takes in the measured pose's (B's) frame:
-    the estimator's covariance is over A's axes, so its x-y block is rotated by -yaw; then the floor."""
+    the estimator's covariance is over A's axes, so its x-y block is rotated by -yaw; then the floor. A pair
+    without a registered translation gets ``unregistered_translation_sigma_m`` for it."""
     cov = np.asarray(m.covariance, np.float64).reshape(3, 3)
     if not np.all(np.isfinite(cov)):
         raise ValueError(f"pair ({m.a}, {m.b}): covariance is not finite")
     cov = 0.5 * (cov + cov.T)
+    if not m.translation_registered and cfg.unregistered_translation_sigma_m > 0:
+        cov[:2, :] = cov[:, :2] = 0.0
+        cov[0, 0] = cov[1, 1] = cfg.unregistered_translation_sigma_m ** 2
     j = np.eye(3)
     j[:2, :2] = pose2d.rot2(np.float64(m.pose[2])).T
     cov = j @ cov @ j.T
