@@ -133,7 +133,7 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
     or "sp2+align" (SP2's pose registered by the floor boundaries of both views where that is reliable,
     psmnet_core.pose.pose_align). ``yaw_from_lines`` (with "sp2" or "sp2+align"): the yaw is first set from the
     wall lines of both images (psmnet_core.pose.manhattan) where both have a clear direction; the registration
-    then starts there and may move the yaw only a few degrees (``LINE_YAW_ALIGN``). ``line_candidates``: per
+    then starts there and holds that yaw, fitting the translation only (``LINE_YAW_ALIGN``). ``line_candidates``: per
     pair, the candidates from larger images than the network's (``line_yaw_from_images``); None: from
     ``anchor`` and ``secondary`` as given. ``single_view_equi``: the single-view model's equirect floor logits
     (N, 1, H, W) of the anchors and of the secondaries; with "sp2+align" the registration then aligns the

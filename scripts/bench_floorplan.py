@@ -307,9 +307,11 @@ def zind_study(args) -> int:
         pairing = f"{'room' if args.same_room else 'any'}_{args.max_pair_distance:g}"
         cache = args.out / f"measurements_seed{seed}_{pairing}_{args.pose_refinement}.json"
         t0 = time.time()
-        if cache.is_file():
-            data = json.loads(cache.read_text())
-        else:
+        data = json.loads(cache.read_text()) if cache.is_file() else None
+        if data is not None and not all("translation_registered" in r for r in data["pairs"]):
+            print(f"{cache}: an older cache (no translation_registered); estimated again", flush=True)
+            data = None
+        if data is None:
             measure = measure or cli.EstimatorMeasure(args.checkpoint, "cpu", args.num_threads,
                                                           pose_refinement=args.pose_refinement)
             ms = [measure(tour, a, b, relative_guess(tour, a, b)) for a, b in pairs]
@@ -348,7 +350,7 @@ def zind_study(args) -> int:
         for m in ms:
             rel = pose2d.compose(pose2d.invert(tour.true_poses[m.a]), tour.true_poses[m.b])
             noisy = pose2d.add_delta(rel, rng.multivariate_normal(np.zeros(3), np.asarray(m.covariance)))
-            control.append(PairMeasurement(m.a, m.b, noisy, m.covariance, m.layout))
+            control.append(PairMeasurement(m.a, m.b, noisy, m.covariance, m.layout, m.translation_registered))
         result = optimise_tour(tour.guesses, control, drift, GraphConfig())
         ctl = fp_metrics.trajectory_error(result.poses, tour.true_poses)
         print(f"seed {seed}: control (truth + claimed-covariance noise): ATE {ctl['translation_rmse_m']:.3f} m / "

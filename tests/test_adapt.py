@@ -337,6 +337,11 @@ def test_teacher_targets_are_the_estimators_answer_in_both_orders(tiny_ckpt):
                      p.camera_height)
     np.testing.assert_allclose(t.prob[1, 0].numpy(), e.topdown_prob, atol=1e-5)
     np.testing.assert_allclose(t.pose[1, 0].numpy() * np.array([p.camera_height, p.camera_height, 1.0]), e.pose, atol=1e-4)
+    # the B-anchored order: B and A swapped, the guess inverted, the line candidates of the inverted yaw
+    hs = np.array([p.camera_height, p.camera_height, 1.0])
+    back = est.estimate(img(p.secondary), img(p.anchor), pose2d.invert(p.pose_guess) * hs, p.camera_height)
+    np.testing.assert_allclose(t.prob[1, 1].numpy(), back.topdown_prob, atol=1e-5)
+    np.testing.assert_allclose(t.pose[1, 1].numpy() * hs, back.pose, atol=1e-4)
     # the same targets again (a resumed run makes them anew)
     u = teacher_targets(data, load_checkpoint(tiny_ckpt))
     assert torch.equal(t.prob, u.prob) and torch.equal(t.pose, u.pose)

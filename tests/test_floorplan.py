@@ -136,6 +136,20 @@ def test_a_pair_without_a_registered_translation_gives_its_yaw_alone():
     np.testing.assert_allclose(same.poses, held.poses, atol=1e-9)
 
 
+def test_only_a_reliable_registration_counts_as_a_measured_translation():
+    from types import SimpleNamespace as NS
+
+    reliable, failed = NS(refinement={"method": "align", "reliable": True}), NS(refinement={"method": "sp2", "reliable": False})
+    sp2_only, none = NS(refinement={"method": "sp2", "line_yaw": True}), NS(refinement=None)
+    assert cli.translation_registered(NS(pose_refinement="sp2+align"), reliable)
+    assert not cli.translation_registered(NS(pose_refinement="sp2+align"), failed)
+    assert not cli.translation_registered(NS(pose_refinement="sp2"), sp2_only)
+    assert not cli.translation_registered(NS(pose_refinement="sp2"), none)  # SP2 without the line yaw
+    assert not cli.translation_registered(NS(pose_refinement="none"), none)  # the guess itself
+    # an estimator without the option (a stub) is taken at its word
+    assert cli.translation_registered(NS(), none) and not cli.translation_registered(NS(), failed)
+
+
 def test_graph_refuses_a_bad_pair():
     with pytest.raises(ValueError, match="does not name two panoramas"):
         optimise_tour(np.zeros((2, 3)), [PairMeasurement(0, 5, np.zeros(3), np.eye(3))])

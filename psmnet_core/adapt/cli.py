@@ -171,7 +171,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                     progress=not args.no_progress, describe=describe)
     except AreaDriftError as exc:
         return fatal(str(exc), 3)
-    except (ValueError, CheckpointError) as exc:
+    except (ValueError, CheckpointError, FileNotFoundError) as exc:  # a missing shipped single view: --teacher
         return fatal(str(exc))
     summary = {"out": str(paths.out), "start_step": res.start, "done": res.done, "steps": res.steps,
                "stopped": res.stopped, "seconds_per_step": res.seconds_per_step,

@@ -13,7 +13,7 @@ import logging
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
@@ -248,8 +248,8 @@ def adapt(data: UnlabeledSet, start: Checkpoint | str | Path, paths: AdaptPaths,
     weights = opt_.weights
     targets = None
     if opt_.teacher or opt_.teacher_pose:
-        # made from the start checkpoint, so a resumed run makes the same ones
-        targets = teacher_targets(data, ck, progress=progress)
+        # made from the starting weights (the state file's on a resume), so a resumed run makes the same ones
+        targets = teacher_targets(data, replace(ck, state_dict=start_state), progress=progress)
     threshold = EstimatorOptions().mask_threshold
 
     paths.out.parent.mkdir(parents=True, exist_ok=True)

@@ -44,10 +44,11 @@ def _prepared(anchor: torch.Tensor, secondary: torch.Tensor, guess: np.ndarray, 
 
 @torch.no_grad()
 def teacher_targets(data: UnlabeledSet, start: Checkpoint, batch: int = 4, progress: bool = False) -> TeacherTargets:
-    """The estimator's answer (``start`` with its default options and the shipped single-view model) on every
-    pair of ``data`` in both orders. The B-anchored order gets the guess inverted and the line candidates of
-    the inverted yaw."""
-    est = PSMNetEstimator(start)
+    """The estimator's answer (the starting checkpoint ``start`` with the estimator's default options and the
+    shipped single-view model) on every pair of ``data`` in both orders. The B-anchored order gets the guess
+    inverted and the line candidates of the inverted yaw (yaw of A in B = psi_B - psi_A + k 90 deg)."""
+    # two-way changes neither the map in the anchor's grid nor the pose: left out, it only costs time
+    est = PSMNetEstimator(start, two_way=False)
     probs, poses, regs = [], [], []
     bar = None
     if progress:

@@ -81,16 +81,19 @@ def estimator_measurement(estimator: Any, a: int, b: int, rgb_a: np.ndarray, rgb
         check(est)
     return PairMeasurement(a, b, np.asarray(est.pose, np.float64).reshape(3),
                            np.asarray(est.covariance, np.float64).reshape(3, 3),
-                           np.asarray(est.layout, np.float64).reshape(-1, 2), translation_registered(est))
+                           np.asarray(est.layout, np.float64).reshape(-1, 2), translation_registered(estimator, est))
 
 
-def translation_registered(est: Any) -> bool:
-    """Whether an estimate's translation comes from the boundary registration (or from a guess taken as exact,
-    ``pose_refinement="none"``), not from SP2 alone."""
-    ref = est.refinement
-    if ref is None:
-        return True  # no refinement ran: the guess is the pose
-    return bool(ref.get("reliable", False))
+def translation_registered(estimator: Any, est: Any) -> bool:
+    """Whether an estimate's translation was measured by the boundary registration: only ``sp2+align`` measures
+    one, and only where the registration was reliable (SP2's translation barely moves the guess, and with
+    ``none`` the pose is the guess). An estimator without a ``pose_refinement`` is taken at its word
+    (``refinement["reliable"]`` where it gives one)."""
+    ref = est.refinement or {}
+    mode = getattr(estimator, "pose_refinement", None)
+    if mode is None:
+        return bool(ref.get("reliable", True))
+    return mode == "sp2+align" and bool(ref.get("reliable", False))
 
 
 def build_parser() -> argparse.ArgumentParser:
