@@ -92,6 +92,9 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "robust": (GraphConfig.robust, _d("Robust kernel of the pair factors", read_only=True,
                                       constraints="huber | cauchy")),
     "robust_k": (GraphConfig.robust_k, _d("Kernel width in sigmas", read_only=True, float_range=(0.001, 100.0))),
+    "unregistered_translation_sigma_m": (GraphConfig.unregistered_translation_sigma_m, _d(
+        "Translation sigma of the pairs whose translation the registration did not give: they constrain the yaw "
+        "only (0: their covariance as measured)", read_only=True, float_range=(0.0, 1000.0))),
     "room_iou": (RoomConfig.iou_threshold, _d("Layouts overlapping by at least this IoU belong to one room",
                                               read_only=True, float_range=(0.01, 1.0))),
     "room_layouts": (RoomConfig.layouts, _d("The layouts the rooms are made of: every keyframe's own single-view "
@@ -297,7 +300,8 @@ class FloorplanNode(LifecycleNode):
             m, source=f"{self.get_fully_qualified_name()} (live)",
             pairing=PairingConfig(float(self._p("max_pair_distance")), False, max_pairs),
             drift=DriftModel(float(self._p("drift_translation")), float(self._p("drift_yaw_deg"))),
-            graph_cfg=GraphConfig(robust=self._p("robust"), robust_k=float(self._p("robust_k"))),
+            graph_cfg=GraphConfig(robust=self._p("robust"), robust_k=float(self._p("robust_k")),
+                                  unregistered_translation_sigma_m=float(self._p("unregistered_translation_sigma_m"))),
             room_cfg=RoomConfig(iou_threshold=float(self._p("room_iou")), layouts=str(self._p("room_layouts"))),
             single_views=bool(self._p("single_views"))))
         self._selector = KeyframeSelector(KeyframeRule(float(self._p("keyframe_distance")),

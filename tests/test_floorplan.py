@@ -309,6 +309,10 @@ def test_cli_on_a_jsonl_tour_with_the_tiny_model(tmp_path, tiny_ckpt, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["pairs"]["selected"] == 6 and summary["pairs"]["estimated"] == 6
     assert len(summary["skipped"]) == 3 and "trajectory_error" in summary
+    # each pair factor says whether its translation was registered; the count and the sigma are recorded
+    flags = [f["translation_registered"] for f in summary["pair_factors"]]
+    assert summary["pairs"]["yaw_only"] == sum(not f for f in flags)
+    assert summary["graph"]["unregistered_translation_sigma_m"] == GraphConfig.unregistered_translation_sigma_m
     geo = json.loads((out / "floorplan.geojson").read_text())
     assert geo["type"] == "FeatureCollection"
     assert cv2.imread(str(out / "floorplan.png")) is not None

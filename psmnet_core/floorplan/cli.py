@@ -124,6 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="robust kernel of the pair factors (default %(default)s)")
     ap.add_argument("--robust-k", type=float_in(0.0, 100.0, lo_open=True), default=GraphConfig.robust_k,
                     help="kernel width in sigmas (default %(default)g)")
+    ap.add_argument("--unregistered-sigma-m", type=float_in(0.0, 1000.0),
+                    default=GraphConfig.unregistered_translation_sigma_m,
+                    help="translation sigma of the pairs whose translation the registration did not give: they "
+                         "constrain the yaw only (default %(default)g; 0: their covariance as measured)")
     ap.add_argument("--room-iou", type=float_in(0.0, 1.0, lo_open=True), default=RoomConfig.iou_threshold,
                     help="layouts overlapping by at least this IoU belong to one room (default %(default)g)")
     ap.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default="sp2+align",
@@ -251,7 +255,8 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
             return 2
     from tqdm import tqdm
 
-    graph_cfg = GraphConfig(robust=args.robust, robust_k=args.robust_k)
+    graph_cfg = GraphConfig(robust=args.robust, robust_k=args.robust_k,
+                            unregistered_translation_sigma_m=args.unregistered_sigma_m)
     measurements: List[PairMeasurement] = []
     failed: List[str] = []
     t_pairs = time.time()
@@ -287,7 +292,8 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         "pairs": {"selected": len(pairs), "estimated": len(measurements), "failed": failed,
                   "single_views": len(singles),
                   "yaw_only": sum(not m.translation_registered for m in measurements)},
-        "graph": {"robust": args.robust, "robust_k": args.robust_k, "iterations": result.iterations,
+        "graph": {"robust": args.robust, "robust_k": args.robust_k,
+                  "unregistered_translation_sigma_m": args.unregistered_sigma_m, "iterations": result.iterations,
                   "error_initial": result.error_initial, "error_final": result.error_final},
         "pair_factors": factor_rows,
         "rejected_pair_factors": [row for row in factor_rows if row["down_weighted"]],
