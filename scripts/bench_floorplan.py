@@ -91,13 +91,22 @@ def _from_json(rows):
             for r in rows]
 
 
+def _current(path: Path):
+    """A cache's data, or None when there is none or it was written before the measurements said whether the
+    registration gave the translation (it is then estimated again)."""
+    if not path.is_file():
+        return None
+    data = json.loads(path.read_text())
+    if all("translation_registered" in r for r in data.get("pairs", [])):
+        return data
+    print(f"{path}: an older cache (no translation_registered); estimated again", flush=True)
+    return None
+
+
 def _cached(path: Path, make):
-    if path.is_file():
-        data = json.loads(path.read_text())
-        if all("translation_registered" in r for r in data.get("pairs", [])):
-            return data
-        # written before the measurements said whether the registration gave the translation
-        print(f"{path}: an older cache (no translation_registered); estimated again", flush=True)
+    data = _current(path)
+    if data is not None:
+        return data
     t0 = time.time()
     data = make()
     data["seconds"] = time.time() - t0
@@ -307,10 +316,7 @@ def zind_study(args) -> int:
         pairing = f"{'room' if args.same_room else 'any'}_{args.max_pair_distance:g}"
         cache = args.out / f"measurements_seed{seed}_{pairing}_{args.pose_refinement}.json"
         t0 = time.time()
-        data = json.loads(cache.read_text()) if cache.is_file() else None
-        if data is not None and not all("translation_registered" in r for r in data["pairs"]):
-            print(f"{cache}: an older cache (no translation_registered); estimated again", flush=True)
-            data = None
+        data = _current(cache)
         if data is None:
             measure = measure or cli.EstimatorMeasure(args.checkpoint, "cpu", args.num_threads,
                                                           pose_refinement=args.pose_refinement)

@@ -291,14 +291,11 @@ def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestG
         jac2 = np.stack([-rn[..., 0], -rn[..., 1], rn[..., 0] * at[..., 1] - rn[..., 1] * at[..., 0]], -1)
         hess = hess + np.matmul(jac2.transpose(0, 2, 1) * w2[:, None, :], jac2)
         grad = grad + np.matmul(jac2.transpose(0, 2, 1), (w2 * res2)[..., None])[..., 0]
-        if cfg.fix_yaw:  # the translation block alone: the yaw stays where it started
-            h2 = hess[:, :2, :2]
-            damp = (1e-6 + 1e-3 * np.trace(h2, axis1=1, axis2=2))[:, None, None] * np.eye(2)
-            step = np.zeros_like(grad)
-            step[:, :2] = -np.linalg.solve(h2 + damp, grad[:, :2, None])[..., 0]
-        else:
-            damp = (1e-6 + 1e-3 * np.trace(hess, axis1=1, axis2=2))[:, None, None] * np.eye(3)
-            step = -np.linalg.solve(hess + damp, grad[..., None])[..., 0]
+        d = 2 if cfg.fix_yaw else 3  # fix_yaw: the translation block alone, the yaw stays where it started
+        h_d = hess[:, :d, :d]
+        damp = (1e-6 + 1e-3 * np.trace(h_d, axis1=1, axis2=2))[:, None, None] * np.eye(d)
+        step = np.zeros_like(grad)
+        step[:, :d] = -np.linalg.solve(h_d + damp, grad[:, :d, None])[..., 0]
         step[:, 2] = np.clip(step[:, 2], -0.2, 0.2)
         step[:, :2] = np.clip(step[:, :2], -0.5, 0.5)
         poses = np.concatenate([poses[:, :2] + step[:, :2], pose2d.wrap_angle(poses[:, 2:] + step[:, 2:])], 1)
