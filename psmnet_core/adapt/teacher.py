@@ -46,7 +46,7 @@ def _prepared(anchor: torch.Tensor, secondary: torch.Tensor, guess: np.ndarray, 
 def teacher_targets(data: UnlabeledSet, start: Checkpoint, batch: int = 4, progress: bool = False) -> TeacherTargets:
     """The estimator's answer (the starting checkpoint ``start`` with the estimator's default options and the
     shipped single-view model) on every pair of ``data`` in both orders. The B-anchored order gets the guess
-    inverted and the line candidates of the inverted yaw (yaw of A in B = psi_B - psi_A + k 90 deg)."""
+    inverted and the line candidates inverted with it."""
     # two-way changes neither the map in the anchor's grid nor the pose: left out, it only costs time
     est = PSMNetEstimator(start, two_way=False)
     probs, poses, regs = [], [], []
@@ -59,7 +59,10 @@ def teacher_targets(data: UnlabeledSet, start: Checkpoint, batch: int = 4, progr
         chunk = data.pairs[k:k + batch]
         prepared = []
         for p in chunk:
-            back = None if p.line_candidates is None else pose2d.wrap_angle(-np.asarray(p.line_candidates))
+            back = None  # the candidate yaws of A in B: each candidate pose of B in A inverted
+            if p.line_candidates is not None:
+                c = np.asarray(p.line_candidates, np.float64)
+                back = pose2d.invert(np.stack([np.zeros_like(c), np.zeros_like(c), c], -1))[:, 2]
             prepared += [_prepared(p.anchor, p.secondary, p.pose_guess, p.camera_height, p.line_candidates),
                          _prepared(p.secondary, p.anchor, pose2d.invert(p.pose_guess), p.camera_height, back)]
         for p, e in zip([q for q in chunk for _ in (0, 1)], est.run_prepared(prepared)):
