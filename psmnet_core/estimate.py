@@ -3,9 +3,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
+
+
+@dataclass(frozen=True)
+class TranslationCandidate:
+    """One place the wide translation search registered B at (psmnet_core.pose.pose_align.search_translation):
+    the pose (3,) in metres and radians (the yaw held at the estimate's), its (3, 3) covariance in metres^2 /
+    rad^2 (the translation block the registration's, the yaw the estimate's) and the registration score."""
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    score: float
 
 
 @dataclass
@@ -20,6 +31,8 @@ class PairEstimate:
                  fusion the layout comes from a wider canvas and can reach past this view.
     timing_ms:   per-stage wall-clock times in milliseconds.
     refinement:  when the geometric alignment ran: method used ("align" or "sp2"), reliable, score, reason.
+    translation_candidates: with ``PSMNetEstimator(translation_search_m=...)``, where the registration was not
+                 reliable: the reliable registrations of a wider search, best score first (TranslationCandidate).
     """
 
     pose: np.ndarray
@@ -30,6 +43,7 @@ class PairEstimate:
     layout_error: Optional[str] = None
     camera_height: float = 1.0
     refinement: Optional[Dict[str, Any]] = None  # how the pose was refined, when a refinement step ran
+    translation_candidates: List["TranslationCandidate"] = field(default_factory=list)
 
     def to_json(self, pair_id: str) -> dict:
         """The batch-inference output line of CONVENTIONS section 7."""

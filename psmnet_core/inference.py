@@ -27,9 +27,9 @@ from .checkpoint import Checkpoint, build_model_from_checkpoint, checkpoint_conf
 from .cli_io import short_repr
 from .estimator_options import (BACKENDS, DEFAULT_POSE_REFINEMENT, MAX_POSE_TRANSLATION_M,  # noqa: F401 - re-exported
                                 POLYGON_METHODS, POSE_REFINEMENTS, EstimatorOptions)
-from .estimate import PairEstimate
+from .estimate import PairEstimate, TranslationCandidate
 from .geometry.equirect import check_equirect_shape
-from .pose.pose_align import AlignConfig, BoundaryPoseRefiner
+from .pose.pose_align import AlignConfig, BoundaryPoseRefiner, search_translation
 from .layout.two_way import canvas_grid, two_way_probs
 from .layout.mirror import mirrored_joint_probs
 from .layout.view_fusion import blend_with_single_views, single_view_outputs
@@ -373,6 +373,8 @@ class PSMNetEstimator:
         mirror_tta: bool = _DEFAULTS.mirror_tta,
         single_view_checkpoint: Union[str, os.PathLike, Checkpoint, None] = None,
         single_view_model: Optional[torch.nn.Module] = None,
+        translation_search_m: float = 0.0,
+        translation_search_step_m: float = 0.5,
     ) -> None:
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
@@ -388,6 +390,11 @@ class PSMNetEstimator:
             raise ValueError(f"single_view_blend must be in [0, 1], got {single_view_blend}")
         if num_threads is not None and int(num_threads) < 1:
             raise ValueError(f"num_threads must be >= 1, got {num_threads}")
+        if not (0.0 <= translation_search_m <= max_pose_translation_m):  # NaN fails too
+            raise ValueError(f"translation_search_m must be in [0, max_pose_translation_m = {max_pose_translation_m:g}] "
+                             f"metres, got {translation_search_m}")
+        if not translation_search_step_m > 0.0:
+            raise ValueError(f"translation_search_step_m must be a positive number of metres, got {translation_search_step_m}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if backend == "onnxruntime" and (model is not None or single_view_model is not None):
@@ -426,6 +433,10 @@ class PSMNetEstimator:
         self.two_way = bool(two_way)
         self.yaw_from_lines = bool(yaw_from_lines)
         self.max_pose_translation_m = float(max_pose_translation_m)
+        # the wide search for pairs whose registration failed (0: off): for pose graphs, which gate its
+        # candidates against the other pairs (psmnet_core.floorplan.candidates); costs about 0.3 s a searched pair
+        self.translation_search_m = float(translation_search_m) if pose_refinement == "sp2+align" else 0.0
+        self.translation_search_step_m = float(translation_search_step_m)
         # the grid the layout is read from: A's view, or the two-way canvas (an odd size is refused here)
         self.layout_grid = canvas_grid(self.grid) if self.two_way else self.grid
         self.mirror_tta = bool(mirror_tta)
@@ -546,9 +557,11 @@ class PSMNetEstimator:
             layout_prob = prob
             if self.two_way:
                 layout_prob = two_way_probs(self.model, a, b, out["pose"], prob, self.grid, out["stage"])
+            candidates, search_ms = self._search_translations(pairs, out, align, views)
         self._sync()
         line_ms = out["line_yaw_ms"]
-        model_ms = ((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align)) / len(pairs) - line_ms - sv_ms - mirror_ms
+        model_ms = (((time.perf_counter() - t0) * 1e3 - sum(ms for _, ms in align) - sum(search_ms)) / len(pairs)
+                    - line_ms - sv_ms - mirror_ms)
         results = []
         for k, p in enumerate(pairs):
             t1 = time.perf_counter()
@@ -585,9 +598,11 @@ class PSMNetEstimator:
                     cov = cov.copy()
                     cov[2, :] = cov[:, 2] = 0.0
                     cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
+            if self.translation_search_m > 0:
+                timing["translation_search"] = search_ms[k]
             timing["total_ms"] = (p.preprocess_ms + model_ms + post_ms + timing.get("align", 0.0)
                                   + timing.get("line_yaw", 0.0) + timing.get("single_view", 0.0)
-                                  + timing.get("mirror", 0.0))
+                                  + timing.get("mirror", 0.0) + timing.get("translation_search", 0.0))
             if len(pairs) > 1:
                 timing["batch_size"] = float(len(pairs))
             results.append(
@@ -600,9 +615,40 @@ class PSMNetEstimator:
                     layout_error=None if len(layout) >= 3 else (poly.reason or "no layout polygon found"),
                     camera_height=h,
                     refinement=refinement,
+                    translation_candidates=candidates[k],
                 )
             )
         return results
+
+    def _search_translations(self, pairs: Sequence[PreparedPair], out: dict, align: list,
+                             views: Optional[dict]) -> Tuple[List[List[TranslationCandidate]], List[float]]:
+        """Per pair, the wide translation search's candidates (``translation_search_m``) and its milliseconds:
+        only where the registration was not reliable and the yaw came from the wall lines (the search holds the
+        yaw; the network's own yaw is too loose to hold)."""
+        found: List[List[TranslationCandidate]] = [[] for _ in pairs]
+        ms = [0.0] * len(pairs)
+        todo = [k for k in range(len(align)) if self.translation_search_m > 0 and not align[k][0].reliable
+                and out["line_yaw"][k]]
+        if not todo:
+            return found, ms
+        logits_a, logits_b = registration_logits(out["stage"], None if views is None else views["equi_logits"],
+                                                 self.single_view_blend)
+        prob_a = torch.sigmoid(logits_a[:, 0]).float().cpu().numpy()
+        prob_b = torch.sigmoid(logits_b[:, 0]).float().cpu().numpy()
+        start = out["pose"].double().cpu().numpy()  # an unreliable pair's pose is the registration's start
+        cfg = dataclasses.replace(self.align_config or AlignConfig(), **LINE_YAW_ALIGN)
+        for k in todo:
+            t0 = time.perf_counter()
+            h = pairs[k].camera_height
+            for res in search_translation(prob_a[k], prob_b[k], start[k], self.translation_search_m / h,
+                                          self.translation_search_step_m / h, cfg):
+                cov = np.zeros((3, 3))
+                cov[:2, :2] = res.covariance[:2, :2] * h * h
+                cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
+                found[k].append(TranslationCandidate(np.array([res.pose[0] * h, res.pose[1] * h, res.pose[2]]),
+                                                     cov, float(res.score)))
+            ms[k] = (time.perf_counter() - t0) * 1e3
+        return found, ms
 
     @staticmethod
     def _alignment_report(res: Any, cov_m: np.ndarray, h: float):

@@ -36,7 +36,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from psmnet_core.estimator_options import SPECS as OPTION_SPECS
 from psmnet_core.estimator_options import EstimatorOptions
-from psmnet_core.floorplan.cli import estimator_measurement
+from psmnet_core.floorplan.candidates import CandidateConfig
+from psmnet_core.floorplan.cli import TRANSLATION_SEARCH_M, estimator_measurement
 from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement
 from psmnet_core.floorplan.incremental import (Grid, IncrementalFloorplan, KeyframeRule, KeyframeSelector,
                                                occupancy_grid, pose_at)
@@ -95,6 +96,12 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "unregistered_translation_sigma_m": (GraphConfig.unregistered_translation_sigma_m, _d(
         "Translation sigma of the pairs whose translation the registration did not give: they constrain the yaw "
         "only (0: their covariance as measured)", read_only=True, float_range=(0.0, 1000.0))),
+    "translation_search_m": (TRANSLATION_SEARCH_M, _d(
+        "Where a pair's registration fails, search its translation this far (m) around the estimate; the graph "
+        "takes a fit that agrees with it (0: off)", read_only=True, float_range=(0.0, 20.0))),
+    "search_gate": (CandidateConfig.gate, _d(
+        "A searched fit is taken within this squared Mahalanobis distance of the graph's relative pose",
+        read_only=True, float_range=(0.001, 1e6))),
     "room_iou": (RoomConfig.iou_threshold, _d("Layouts overlapping by at least this IoU belong to one room",
                                               read_only=True, float_range=(0.01, 1.0))),
     "room_layouts": (RoomConfig.layouts, _d("The layouts the rooms are made of: every keyframe's own single-view "
@@ -286,6 +293,8 @@ class FloorplanNode(LifecycleNode):
             values = {name: self._p(name) for name in OPTION_SPECS}
             values["pose_refinement"] = values["pose_refinement"] or EstimatorOptions.pose_refinement
             options = EstimatorOptions(**values).changed_kwargs()
+            if float(self._p("translation_search_m")) > 0:  # the floor plan's own option, not a pair node's
+                options["translation_search_m"] = float(self._p("translation_search_m"))
             self._estimator = self._estimator_factory(checkpoint, device, options)
         except Exception as exc:  # noqa: BLE001 - a failed load is reported, the node stays unconfigured
             self.configure_error = f"could not load the model ({checkpoint or 'shipped default'}): {exc}"
@@ -303,7 +312,8 @@ class FloorplanNode(LifecycleNode):
             graph_cfg=GraphConfig(robust=self._p("robust"), robust_k=float(self._p("robust_k")),
                                   unregistered_translation_sigma_m=float(self._p("unregistered_translation_sigma_m"))),
             room_cfg=RoomConfig(iou_threshold=float(self._p("room_iou")), layouts=str(self._p("room_layouts"))),
-            single_views=bool(self._p("single_views"))))
+            single_views=bool(self._p("single_views")),
+            candidate_cfg=CandidateConfig(gate=float(self._p("search_gate")))))
         self._selector = KeyframeSelector(KeyframeRule(float(self._p("keyframe_distance")),
                                                        float(self._p("keyframe_turn_deg"))))
         self._worker = EstimatorWorker(self._process, on_error=self._on_worker_error, name="psmnet-floorplan")
@@ -645,6 +655,7 @@ class FloorplanNode(LifecycleNode):
             "keyframes": self.keyframe_count, "keyframes_queued": queued, "panoramas_waiting_for_odometry": pending,
             "odometry_samples": odom,
             "pairs_estimated": len(fp.graph.measurements) if fp is not None else 0, "pairs_failed": self.pairs_failed,
+            "pairs_from_search": sum(m.from_search for m in list(fp.graph.measurements)) if fp is not None else 0,
             "pairs_down_weighted": latest[4] if latest else 0, "rooms": len(latest[1]) if latest else 0,
             "graph_updates": fp.graph.updates if fp is not None else 0,
             "message_lost_supported": {None: "unknown", True: "yes", False: "no"}[self.message_lost_supported],

@@ -14,7 +14,9 @@ psmnet-floorplan measures it), and each tour is scored as psmnet-floorplan score
   merged as rooms.py does;
 - odometry + PSMNet pair layouts: the pair layouts placed through the guessed poses (cli.solve's baseline
   with --room-layouts pairs);
-- pose graph + single-view layouts: psmnet-floorplan (pair factors, Huber, the rooms of the single views);
+- pose graph + single-view layouts: psmnet-floorplan (pair factors, Huber, the rooms of the single views,
+  the wide translation search's candidates where the registration failed: --translation-search-m);
+- the same without the translation search's candidates (the graph solved once);
 - pose graph + PSMNet pair layouts: psmnet-floorplan --room-layouts pairs (without the rejected pairs);
 - pose graph variants from the same estimates: the Cauchy kernel; same-room pairs only;
 - three controls: the single views through the true poses (the layouts' own limit), the graph without
@@ -45,9 +47,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from psmnet_core.atomic_io import atomic_write_text  # noqa: E402
+from psmnet_core.estimate import TranslationCandidate  # noqa: E402
 from psmnet_core.floorplan import cli  # noqa: E402
 from psmnet_core.floorplan import metrics as fp_metrics  # noqa: E402
 from psmnet_core.floorplan import synth_tour  # noqa: E402
+from psmnet_core.floorplan.candidates import CandidateConfig  # noqa: E402
 from psmnet_core.floorplan.graph import (GraphConfig, PairMeasurement, measurement_from_truth,  # noqa: E402
                                         optimise_tour)
 from psmnet_core.floorplan.pairs import PairingConfig, select_pairs  # noqa: E402
@@ -71,23 +75,29 @@ SV, ODO, GRAPH, TRUE_POSES, EXACT = ("odometry + single-view layouts", "odometry
 CAUCHY, SAME_ROOM = "pose graph (Cauchy) + single-view layouts", "pose graph, same-room pairs only + single-view layouts"
 # what a rejection that knew the truth would give: the graph on the pairs that are not truly wrong
 RIGHT_ONLY = "control: pose graph, truly wrong pairs left out"
+# psmnet-floorplan's graph solved once, without the translation search's candidates
+NO_SEARCH = "pose graph without the translation search + single-view layouts"
 # the rooms made of the pair layouts instead (psmnet-floorplan --room-layouts pairs)
 GRAPH_PAIRS = "pose graph + PSMNet pair layouts (--room-layouts pairs)"
-METHODS = (SV, ODO, GRAPH, GRAPH_PAIRS, CAUCHY, SAME_ROOM, TRUE_POSES, RIGHT_ONLY, EXACT)
-GRAPHS = (GRAPH, GRAPH_PAIRS, CAUCHY, SAME_ROOM, RIGHT_ONLY)
+METHODS = (SV, ODO, GRAPH, NO_SEARCH, GRAPH_PAIRS, CAUCHY, SAME_ROOM, TRUE_POSES, RIGHT_ONLY, EXACT)
+GRAPHS = (GRAPH, NO_SEARCH, GRAPH_PAIRS, CAUCHY, SAME_ROOM, RIGHT_ONLY)
 PAIR_ROOMS = RoomConfig(layouts="pairs")
 
 
 def _to_json(ms):
     return [{"a": m.a, "b": m.b, "pose": m.pose.tolist(), "covariance": np.asarray(m.covariance).tolist(),
-             "layout": np.asarray(m.layout).tolist(), "translation_registered": bool(m.translation_registered)}
+             "layout": np.asarray(m.layout).tolist(), "translation_registered": bool(m.translation_registered),
+             "candidates": [{"pose": np.asarray(c.pose).tolist(), "covariance": np.asarray(c.covariance).tolist(),
+                             "score": float(c.score)} for c in m.candidates]}
             for m in ms]
 
 
 def _from_json(rows):
     return [PairMeasurement(r["a"], r["b"], np.array(r["pose"]), np.array(r["covariance"]),
                             np.array(r["layout"], np.float64).reshape(-1, 2),
-                            bool(r.get("translation_registered", True)))  # single views: no translation
+                            bool(r.get("translation_registered", True)),  # single views: no translation
+                            tuple(TranslationCandidate(np.array(c["pose"]), np.array(c["covariance"]), c["score"])
+                                  for c in r.get("candidates", ())))
             for r in rows]
 
 
@@ -129,16 +139,25 @@ def _ate(poses: np.ndarray, tour: Tour) -> Dict[str, float]:
 
 
 def _graph_row(tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasurement], cfg: GraphConfig,
-               wrong: Sequence[bool], room_cfg: RoomConfig = RoomConfig()) -> Dict[str, Any]:
+               wrong: Sequence[bool], room_cfg: RoomConfig = RoomConfig(),
+               candidate_cfg: Optional[CandidateConfig] = CandidateConfig()) -> Dict[str, Any]:
     """psmnet-floorplan's graph and rooms on these pairs: ATE, floor plan, and which factors it rejected."""
-    result, rooms, _ = cli.solve(tour, ms, singles, DriftModel(), cfg, room_cfg)
+    result, rooms, _, used = cli.solve(tour, ms, singles, DriftModel(), cfg, room_cfg, candidate_cfg)
     s = cli.score(tour, result, rooms, [])
     rejected = [r.down_weighted for r in result.pairs]
     return {"ate_m": s["trajectory_error"]["optimised"]["translation_rmse_m"],
             "ate_deg": s["trajectory_error"]["optimised"]["rotation_rmse_deg"],
             "iou": s["floorplan"]["optimised"]["iou"], "room_iou": s["floorplan"]["optimised"]["mean_room_iou"],
             "rooms": len(rooms), "pairs": len(ms), "rejected": int(sum(rejected)), "wrong": int(sum(wrong)),
-            "rejected_wrong": int(sum(x and y for x, y in zip(rejected, wrong)))}
+            "rejected_wrong": int(sum(x and y for x, y in zip(rejected, wrong))),
+            # the wide search's translations the graph took, and how many of those lie within 0.3 m of the truth
+            "chosen": int(sum(m.from_search for m in used)),
+            "chosen_right": int(sum(m.from_search and _translation_error(tour, m) <= 0.3 for m in used))}
+
+
+def _translation_error(tour: Tour, m: PairMeasurement) -> float:
+    rel = pose2d.compose(pose2d.invert(tour.true_poses[m.a]), tour.true_poses[m.b])
+    return float(np.hypot(*(np.asarray(m.pose)[:2] - rel[:2])))
 
 
 def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], sv: List[PairMeasurement], wrong_m: float,
@@ -163,6 +182,7 @@ def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], sv: List[PairMe
         SV: {**guess_ate, **_plan(tour, [r.polygon for r in build_rooms(sv, tour.guesses, h, room_cfg)], tour.guesses)},
         ODO: {**guess_ate, **_plan(tour, [r.polygon for r in odo], tour.guesses)},
         GRAPH: _graph_row(tour, ms, sv, GraphConfig(), wrong),
+        NO_SEARCH: _graph_row(tour, ms, sv, GraphConfig(), wrong, candidate_cfg=None),
         GRAPH_PAIRS: _graph_row(tour, ms, sv, GraphConfig(), wrong, PAIR_ROOMS),
         CAUCHY: _graph_row(tour, ms, sv, GraphConfig(robust="cauchy"), wrong),
         SAME_ROOM: _graph_row(tour, [m for m, k in zip(ms, same) if k], sv, GraphConfig(),
@@ -225,6 +245,10 @@ def print_tables(rows: List[Dict[str, Any]], zind: Optional[Dict[str, Any]], arg
                                                                                   "wrong"))
                 rej_s = f"{rej} of {n} ({100 * rej / max(n, 1):.1f} %)"
                 wr_s = f"{rw} of {rej} (all pairs: {wrong} of {n} wrong)"
+                chosen = sum(r["methods"][m].get("chosen", 0) for r in rs)
+                if chosen:
+                    right = sum(r["methods"][m].get("chosen_right", 0) for r in rs)
+                    wr_s += f"; {chosen} searched translations taken, {right} within 0.3 m"
             plan = ["", "", ""]
             if "iou" in rs[0]["methods"][m]:
                 plan = [f"{_mean(rs, m, 'room_iou'):.3f}", f"{_mean(rs, m, 'iou'):.3f}",
@@ -262,12 +286,15 @@ def synthetic_main(args) -> int:
     def psmnet():
         if "psmnet" not in state:
             state["psmnet"] = cli.EstimatorMeasure(args.checkpoint, "cpu", args.num_threads,
-                                                   pose_refinement=args.pose_refinement)
+                                                   pose_refinement=args.pose_refinement,
+                                                   translation_search_m=args.translation_search_m)
         return state["psmnet"]
 
 
     pairing = PairingConfig(args.max_pair_distance)
     tag = f"{args.max_pair_distance:g}_{args.pose_refinement}"
+    if args.translation_search_m > 0:  # the same estimates plus the search's candidates
+        tag += f"_search{args.translation_search_m:g}"
     rows = []
     t_start = time.time()
     for k in range(args.synthetic):
@@ -404,6 +431,8 @@ def main() -> int:
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--pose-refinement", choices=("sp2", "sp2+align"), default="sp2+align")
     ap.add_argument("--num-threads", type=int, default=1)
+    ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
+                    help="the estimator's wide translation search (psmnet-floorplan's option; 0: off)")
     args = ap.parse_args()
     if args.synthetic > 0 or args.zind is not None:
         return synthetic_main(args)

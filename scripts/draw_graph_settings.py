@@ -34,7 +34,7 @@ from psmnet_core.viz import write_png  # noqa: E402
 
 
 def panel(name: str, tour, ms, sv, cfg: GraphConfig, label: str, size: int) -> np.ndarray:
-    result, rooms, _ = cli.solve(tour, ms, sv, DriftModel(), cfg, RoomConfig())
+    result, rooms, _, _ = cli.solve(tour, ms, sv, DriftModel(), cfg, RoomConfig())
     s = cli.score(tour, result, rooms, [])
     img = draw_floorplan(tour, rooms, result.poses, ms, result.pairs, size=size, true_rooms=list(tour.rooms_true.values()))
     te = s["trajectory_error"]

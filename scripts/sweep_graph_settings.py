@@ -2,12 +2,12 @@
 
     python scripts/sweep_graph_settings.py --bench runs/bench_floorplan_now --tours 20-39 \
         --floor-m 0,0.05 --floor-deg 1 --robust-k 1.345,2,3,5,8 [--unregistered-sigma-m 0,1,3,10,100]
-        [--zind ../shared/data/zind_sample_000]
+        [--search-gate 0,4,9,16,25] [--translation-search-m 0] [--zind ../shared/data/zind_sample_000]
 
 Reads the pair estimates and single views that ``scripts/bench_floorplan.py --out BENCH`` cached for the
 synthetic tours (seeds as given; the tours must be under BENCH/tours) and, with ``--zind``, for the ZInD tour,
 and prints for each setting (Huber's k, the floor added to the pair covariances, the translation sigma of
-the pairs whose registration failed) the mean trajectory error
+the pairs whose registration failed, the gate of the translation search's candidates) the mean trajectory error
 after the graph, its ratio to the odometry's, and the mean floor-plan IoU, as psmnet-floorplan scores them.
 Measured in docs/floorplan.md ("The graph's settings").
 """
@@ -23,6 +23,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_floorplan as bf  # noqa: E402
+from psmnet_core.floorplan import cli  # noqa: E402
+from psmnet_core.floorplan.candidates import CandidateConfig  # noqa: E402
 from psmnet_core.floorplan.graph import GraphConfig  # noqa: E402
 from psmnet_core.floorplan.pairs import PairingConfig  # noqa: E402
 from psmnet_core.floorplan.tour import DriftModel, read_zind_tour  # noqa: E402
@@ -52,9 +54,19 @@ def main() -> int:
     ap.add_argument("--robust-k", type=_floats, default=[1.345])
     ap.add_argument("--unregistered-sigma-m", type=_floats, default=[GraphConfig().unregistered_translation_sigma_m],
                     help="translation sigmas of the pairs without a registered translation (0: as measured)")
+    ap.add_argument("--search-gate", type=_floats, default=[CandidateConfig().gate],
+                    help="gates of the translation search's candidates (0: the graph without them)")
+    ap.add_argument("--candidate-floor-m", type=_floats, default=[CandidateConfig().covariance_floor_m],
+                    help="sigmas added to a taken candidate's translation covariance")
+    ap.add_argument("--candidate-min-score", type=_floats, default=[CandidateConfig().min_score],
+                    help="least registration score of a taken candidate")
+    ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
+                    help="read the estimates cached with this search radius (0: those without candidates)")
     ap.add_argument("--zind", type=Path, default=None)
     args = ap.parse_args()
     tag = f"{PairingConfig().max_distance_m:g}_sp2+align"
+    if args.translation_search_m > 0:
+        tag += f"_search{args.translation_search_m:g}"
     lo, hi = (int(x) for x in args.tours.split("-"))
     tours = []
     for k in range(lo, hi + 1):
@@ -65,18 +77,23 @@ def main() -> int:
     if args.zind:
         zind = cached(args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0))
     odo = np.mean([bf._ate(t.guesses, t)["ate_m"] for t, _, _ in tours])
-    print(f"| floor (m / deg) | Huber k | unregistered sigma (m) | synthetic ATE (m) | ratio | plan IoU |"
-          + (" ZInD ATE (m) | ZInD plan |" if zind else ""))
-    print("|---|---|---|---|---|---|" + ("---|---|" if zind else ""))
-    for fm, fd, k, us in itertools.product(args.floor_m, args.floor_deg, args.robust_k, args.unregistered_sigma_m):
+    print(f"| floor (m / deg) | Huber k | unregistered sigma (m) | search gate / candidate floor (m) / min score | synthetic ATE (m) "
+          f"| ratio | plan IoU | searched taken (within 0.3 m) |"
+          + (" ZInD ATE (m) | ZInD plan | ZInD taken (within 0.3 m) |" if zind else ""))
+    print("|---|---|---|---|---|---|---|---|" + ("---|---|---|" if zind else ""))
+    for fm, fd, k, us, gate, cf, cs in itertools.product(args.floor_m, args.floor_deg, args.robust_k,
+                                                         args.unregistered_sigma_m, args.search_gate,
+                                                         args.candidate_floor_m, args.candidate_min_score):
         cfg = GraphConfig(robust_k=k, pair_sigma_floor_m=fm, pair_sigma_floor_deg=fd,
                           unregistered_translation_sigma_m=us)
-        rows = [bf._graph_row(t, ms, sv, cfg, [False] * len(ms)) for t, ms, sv in tours]
+        ccfg = CandidateConfig(gate=gate, covariance_floor_m=cf, min_score=cs) if gate > 0 else None
+        rows = [bf._graph_row(t, ms, sv, cfg, [False] * len(ms), candidate_cfg=ccfg) for t, ms, sv in tours]
         ate, iou = np.mean([r["ate_m"] for r in rows]), np.mean([r["iou"] for r in rows])
-        line = f"| {fm:g} / {fd:g} | {k:g} | {us:g} | {ate:.3f} | {ate / odo:.2f} | {iou:.3f} |"
+        taken = f"{sum(r['chosen'] for r in rows)} ({sum(r['chosen_right'] for r in rows)})"
+        line = f"| {fm:g} / {fd:g} | {k:g} | {us:g} | {gate:g} / {cf:g} / {cs:g} | {ate:.3f} | {ate / odo:.2f} | {iou:.3f} | {taken} |"
         if zind:
-            z = bf._graph_row(zind[0], zind[1], zind[2], cfg, [False] * len(zind[1]))
-            line += f" {z['ate_m']:.3f} | {z['iou']:.3f} |"
+            z = bf._graph_row(zind[0], zind[1], zind[2], cfg, [False] * len(zind[1]), candidate_cfg=ccfg)
+            line += f" {z['ate_m']:.3f} | {z['iou']:.3f} | {z['chosen']} ({z['chosen_right']}) |"
         print(line, flush=True)
     return 0
 

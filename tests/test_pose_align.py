@@ -11,7 +11,7 @@ import torch
 from psmnet_core.geometry import pose2d
 from psmnet_core.inference import PSMNetEstimator
 from psmnet_core.model import PSMNet
-from psmnet_core.pose.pose_align import AlignConfig, align_pose, extract_boundary
+from psmnet_core.pose.pose_align import AlignConfig, align_pose, extract_boundary, search_translation
 from psmnet_core.synth import make_pair
 from psmnet_core.synth.visibility import floor_mask_among_walls
 
@@ -203,3 +203,69 @@ def test_the_windowed_nearest_grid_matches_the_whole_square_within_reach():
     assert (a[outside] == -1).all() and (b[outside] == -1).all()
     # the last point of a shared cell is the one named, as before
     assert full.query(np.array([[0.5, 0.5]]))[0] == small.query(np.array([[0.5, 0.5]]))[0] == len(pts) - 1
+
+
+def test_search_translation_finds_a_pose_beyond_the_registrations_reach(gt_pairs):
+    """From 2 m off (beyond the 1-unit move one start allows), align_pose refuses and the wide search finds the
+    true translation among its candidates, with the yaw held and every candidate reliable and distinct."""
+    cfg = AlignConfig(fix_yaw=True)
+    found = 0
+    for pair in gt_pairs:
+        h = pair.camera_height
+        true = np.array([pair.pose[0] / h, pair.pose[1] / h, pair.pose[2]])
+        off = np.array([2.0 * math.cos(pair.seed + 1) / h, 2.0 * math.sin(pair.seed + 1) / h, 0.0])
+        init = true + off
+        prob_a = pair.floor_mask_anchor.astype(np.float32)
+        prob_b = pair.floor_mask_secondary.astype(np.float32)
+        single = align_pose(prob_a, prob_b, init, cfg)
+        assert not single.reliable or pose2d.pose_error(single.pose, true)[0] * h > TOL_M
+        cands = search_translation(prob_a, prob_b, init, 2.5 / h, 0.5 / h, cfg)
+        assert all(c.reliable and c.pose[2] == init[2] for c in cands)
+        assert [c.score for c in cands] == sorted((c.score for c in cands), reverse=True)
+        for i, c in enumerate(cands):
+            assert all(np.hypot(*(c.pose[:2] - d.pose[:2])) > 0.5 / h / 3 for d in cands[:i])
+        found += bool(cands) and pose2d.pose_error(cands[0].pose, true)[0] * h <= TOL_M
+    # measured: the best candidate within 0.10 m in 6 of the 8 pairs (the other two 0.17 and 0.29 m); two
+    # pairs have a second, wrong candidate 2.2 and 2.9 m away
+    assert found >= 6
+
+
+def test_search_translation_checks_its_arguments(gt_pairs):
+    pair = gt_pairs[0]
+    m = pair.floor_mask_anchor.astype(np.float32)
+    with pytest.raises(ValueError, match="radius"):
+        search_translation(m, m, np.zeros(3), -1.0, 0.5)
+    with pytest.raises(ValueError, match="step"):
+        search_translation(m, m, np.zeros(3), 1.0, 0.0)
+    with pytest.raises(ValueError, match="three finite"):
+        search_translation(m, m, np.array([0.0, np.nan, 0.0]), 1.0, 0.5)
+    # no floor boundary: nothing to register, no candidate
+    assert search_translation(np.zeros_like(m), m, np.zeros(3), 1.0, 0.5) == []
+
+
+def test_estimator_searches_wider_where_the_registration_fails(tiny_ckpt):
+    """``translation_search_m``: a guess 2 m off (beyond one registration's reach) fails the registration; the
+    estimator's wide search then returns the true translation among its candidates, the yaw held."""
+    from psmnet_core.inference import LINE_YAW_SIGMA_RAD
+
+    pair = make_pair(SEEDS[0], width=128)
+    h = pair.camera_height
+    net = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").model
+    model = _MaskModel(net, pair.floor_mask_anchor, pair.floor_mask_secondary)
+    guess = np.asarray(pair.pose, np.float64) + np.array([1.6, -1.2, 0.0])
+    res = PSMNetEstimator(model=model, pose_refinement="sp2+align", translation_search_m=2.5).estimate(
+        pair.anchor_rgb, pair.secondary_rgb, guess, h)
+    assert res.refinement["line_yaw"] and not res.refinement["reliable"]
+    assert res.translation_candidates and res.timing_ms["translation_search"] > 0
+    errors = [pose2d.pose_error(c.pose, pair.pose)[0] for c in res.translation_candidates]
+    assert min(errors) < 0.15  # measured: one candidate, 0.06 m off, score 0.98
+    for c in res.translation_candidates:
+        assert c.pose[2] == pytest.approx(res.pose[2], abs=1e-9)
+        assert c.covariance[2, 2] == pytest.approx(LINE_YAW_SIGMA_RAD ** 2)
+        assert np.all(np.linalg.eigvalsh(c.covariance[:2, :2]) > 0)
+    # off by default; refused beyond the largest pose the estimator takes
+    plain = PSMNetEstimator(model=model, pose_refinement="sp2+align").estimate(pair.anchor_rgb, pair.secondary_rgb, guess, h)
+    assert plain.translation_candidates == [] and "translation_search" not in plain.timing_ms
+    np.testing.assert_allclose(plain.pose, res.pose)
+    with pytest.raises(ValueError, match="translation_search_m"):
+        PSMNetEstimator(model=model, translation_search_m=1e4)

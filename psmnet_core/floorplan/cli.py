@@ -23,6 +23,7 @@ from .. import cli_io
 from ..cli_io import OutputPathError, float_in, int_in
 from ..geometry import pose2d
 from . import metrics as fp_metrics
+from .candidates import CandidateConfig, choose_candidates
 from .graph import GraphConfig, PairMeasurement, optimise_tour, pair_noise_covariance
 from .incremental import KeyframeRule
 from .output import write_geojson, write_json, write_picture, write_poses_jsonl
@@ -34,6 +35,9 @@ from .tour import DriftModel, Tour, read_tour, relative_guess
 Measure = Callable[[Tour, int, int, np.ndarray], PairMeasurement]
 POSE_REFINEMENTS = ("sp2", "sp2+align")  # inference.POSE_REFINEMENTS less "none"; no torch import at parse time
 OUTPUTS = ("poses.jsonl", "floorplan.geojson", "floorplan.png", "summary.json")
+# the wide translation search's radius for the pairs whose registration fails (docs/floorplan.md, "Translation
+# search"): an odometry step across a door can be off by metres
+TRANSLATION_SEARCH_M = 2.5
 
 
 class EstimatorMeasure:
@@ -42,11 +46,11 @@ class EstimatorMeasure:
     single-view layout from the estimator's single-view model (PSMNet with itself when it has none)."""
 
     def __init__(self, checkpoint: Optional[Path], device: str, num_threads: Optional[int], cache: int = 6,
-                 pose_refinement: str = "sp2+align"):
+                 pose_refinement: str = "sp2+align", translation_search_m: float = 0.0):
         from ..inference import PSMNetEstimator  # torch loads only once the outputs have been checked
 
         self.estimator = PSMNetEstimator(checkpoint=checkpoint, device=device, num_threads=num_threads,
-                                         pose_refinement=pose_refinement)
+                                         pose_refinement=pose_refinement, translation_search_m=translation_search_m)
         self._images: "OrderedDict[Path, np.ndarray]" = OrderedDict()
         self._cache = cache
 
@@ -79,9 +83,11 @@ def estimator_measurement(estimator: Any, a: int, b: int, rgb_a: np.ndarray, rgb
     est = estimator.estimate(rgb_a, rgb_b, tuple(float(v) for v in guess), camera_height)
     if check is not None:
         check(est)
+    registered = translation_registered(estimator, est)
     return PairMeasurement(a, b, np.asarray(est.pose, np.float64).reshape(3),
                            np.asarray(est.covariance, np.float64).reshape(3, 3),
-                           np.asarray(est.layout, np.float64).reshape(-1, 2), translation_registered(estimator, est))
+                           np.asarray(est.layout, np.float64).reshape(-1, 2), registered,
+                           () if registered else tuple(getattr(est, "translation_candidates", ()) or ()))
 
 
 def translation_registered(estimator: Any, est: Any) -> bool:
@@ -128,6 +134,13 @@ def build_parser() -> argparse.ArgumentParser:
                     default=GraphConfig.unregistered_translation_sigma_m,
                     help="translation sigma of the pairs whose translation the registration did not give: they "
                          "constrain the yaw only (default %(default)g; 0: their covariance as measured)")
+    ap.add_argument("--translation-search-m", type=float_in(0.0, 20.0), default=TRANSLATION_SEARCH_M,
+                    help="where a pair's registration fails, search its translation this far (metres) around the "
+                         "estimate and let the graph choose among the fits (default %(default)g; 0: off; about "
+                         "0.3 s a searched pair)")
+    ap.add_argument("--search-gate", type=float_in(0.0, 1e6, lo_open=True), default=CandidateConfig.gate,
+                    help="a searched fit is taken within this squared Mahalanobis distance of the graph's first "
+                         "solution (default %(default)g: 4 sigma)")
     ap.add_argument("--room-iou", type=float_in(0.0, 1.0, lo_open=True), default=RoomConfig.iou_threshold,
                     help="layouts overlapping by at least this IoU belong to one room (default %(default)g)")
     ap.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default="sp2+align",
@@ -180,7 +193,7 @@ def _pair_factor_rows(tour: Tour, measurements: Sequence[PairMeasurement], resul
     for m, r in zip(measurements, result.pairs):
         row = {"a": tour.panos[m.a].id, "b": tour.panos[m.b].id, "weight": r.weight,
                "whitened_error": r.whitened_error, "down_weighted": r.down_weighted,
-               "translation_registered": bool(m.translation_registered)}
+               "translation_registered": bool(m.translation_registered), "from_search": bool(m.from_search)}
         if true is not None:
             rel = pose2d.compose(pose2d.invert(true[m.a]), true[m.b])
             t_err, r_err = pose2d.pose_error(np.asarray(m.pose), rel)
@@ -190,17 +203,24 @@ def _pair_factor_rows(tour: Tour, measurements: Sequence[PairMeasurement], resul
 
 
 def solve(tour: Tour, measurements: Sequence[PairMeasurement], singles: Sequence[PairMeasurement],
-          drift: DriftModel, graph_cfg: GraphConfig, room_cfg: RoomConfig) -> tuple:
+          drift: DriftModel, graph_cfg: GraphConfig, room_cfg: RoomConfig,
+          candidate_cfg: Optional[CandidateConfig] = CandidateConfig()) -> tuple:
     """The pose graph, then the rooms twice from the layouts ``room_cfg.layouts`` names: through the optimised
     poses (with "pairs", without the layouts of the pairs the robust kernel down-weighted: their pose disagrees
     with the rest, so their layout is placed wrongly too) and, as the baseline, through the guessed poses with
-    every layout."""
+    every layout. Where pairs carry translation candidates (and ``candidate_cfg`` is not None), the graph is
+    solved a second time with the candidates it accepts (psmnet_core.floorplan.candidates). Returns the
+    result, the rooms, the baseline's rooms and the measurements of the last solution."""
     result = optimise_tour(tour.guesses, measurements, drift, graph_cfg)
+    if candidate_cfg is not None and any(m.candidates for m in measurements):
+        measurements, chosen = choose_candidates(tour.guesses, measurements, result, drift, graph_cfg, candidate_cfg)
+        if chosen:
+            result = optimise_tour(tour.guesses, measurements, drift, graph_cfg)
     h = float(np.median([p.camera_height for p in tour.panos]))
     kept = [m for m, r in zip(measurements, result.pairs) if not r.down_weighted]
     rooms = build_rooms(room_layouts(kept, singles, room_cfg), result.poses, h, room_cfg)
     rooms_guess = build_rooms(room_layouts(measurements, singles, room_cfg), tour.guesses, h, room_cfg)
-    return result, rooms, rooms_guess
+    return result, rooms, rooms_guess, list(measurements)
 
 
 def score(tour: Tour, result: Any, rooms: Sequence[Any], rooms_guess: Sequence[Any]) -> Dict[str, Any]:
@@ -249,7 +269,8 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
     if measure is None:
         try:
             measure = EstimatorMeasure(args.checkpoint, args.device, args.num_threads,
-                                       pose_refinement=args.pose_refinement)
+                                       pose_refinement=args.pose_refinement,
+                                       translation_search_m=args.translation_search_m)
         except (FileNotFoundError, ValueError, RuntimeError) as exc:  # CheckpointError is a RuntimeError
             _err(f"cannot load the model: {exc}")
             return 2
@@ -283,7 +304,9 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
                 _err(f"single view {failed[-1]}")
     t_graph = time.time()
     room_cfg = RoomConfig(iou_threshold=args.room_iou, layouts=args.room_layouts)
-    result, rooms, rooms_guess = solve(tour, measurements, singles, drift, graph_cfg, room_cfg)
+    searched = sum(bool(m.candidates) for m in measurements)
+    result, rooms, rooms_guess, measurements = solve(tour, measurements, singles, drift, graph_cfg, room_cfg,
+                                                     CandidateConfig(gate=args.search_gate))
     t_write = time.time()
 
     factor_rows = _pair_factor_rows(tour, measurements, result)
@@ -291,7 +314,10 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         "input": str(args.input), "panoramas": len(tour), "skipped": tour.skipped,
         "pairs": {"selected": len(pairs), "estimated": len(measurements), "failed": failed,
                   "single_views": len(singles),
-                  "yaw_only": sum(not m.translation_registered for m in measurements)},
+                  "yaw_only": sum(not m.translation_registered for m in measurements),
+                  "translation_search": {"radius_m": args.translation_search_m, "gate": args.search_gate,
+                                         "with_candidates": searched,
+                                         "chosen": sum(m.from_search for m in measurements)}},
         "graph": {"robust": args.robust, "robust_k": args.robust_k,
                   "unregistered_translation_sigma_m": args.unregistered_sigma_m, "iterations": result.iterations,
                   "error_initial": result.error_initial, "error_final": result.error_final},
@@ -324,9 +350,10 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
     if "floorplan" in summary:
         print(f"floor-plan IoU: guess {summary['floorplan']['guess']['iou']:.3f} -> optimised "
               f"{summary['floorplan']['optimised']['iou']:.3f}")
-    yaw_only = summary["pairs"]["yaw_only"]
+    yaw_only, chosen = summary["pairs"]["yaw_only"], summary["pairs"]["translation_search"]["chosen"]
     print(f"{len(measurements)} of {len(pairs)} pairs estimated ({yaw_only} giving their yaw only: no registered "
-          f"translation), {len(result.down_weighted)} down-weighted, {len(rooms)} rooms; outputs in {args.out}")
+          f"translation; {chosen} translations from the wide search), {len(result.down_weighted)} down-weighted, "
+          f"{len(rooms)} rooms; outputs in {args.out}")
     return 0 if measurements else 1
 
 

@@ -39,6 +39,10 @@ class PairMeasurement:
     # False where the estimator's boundary registration failed: the translation is then SP2's, which barely
     # moves the guess (docs/pose_align.md), and the graph takes the pair's yaw alone (GraphConfig)
     translation_registered: bool = True
+    # where the registration failed and the estimator searched wider: the reliable fits it found, best score
+    # first (psmnet_core.estimate.TranslationCandidate); psmnet_core.floorplan.candidates chooses among them
+    candidates: Tuple[Any, ...] = ()
+    from_search: bool = False  # the translation is a chosen candidate's
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ import gtsam
 import numpy as np
 
 from ..geometry import pose2d
+from .candidates import CandidateConfig, choose_candidate, relative_translation_covariances
 from .graph import (GraphConfig, GraphResult, PairMeasurement, odometry_factor, pair_factor, pair_noise_covariance,
                     pair_report, prior_factor, robust_kernel)
 from .pairs import PairingConfig, pair_distance
@@ -140,6 +141,7 @@ class IncrementalGraph:
         self.guesses: List[np.ndarray] = []
         self.measurements: List[PairMeasurement] = []
         self._pair_factors: List[Tuple[Any, Any]] = []
+        self._factor_index: List[int] = []  # each pair factor's index in iSAM2 (to replace it)
         self.updates = 0
         self._estimate: Optional[Any] = None
 
@@ -168,14 +170,29 @@ class IncrementalGraph:
             new.append((m, pair_factor(m, self.cfg, self.kernel)))
         for _, (factor, _) in new:
             graph.add(factor)
-        self.isam.update(graph, values)
+        indices = list(self.isam.update(graph, values).getNewFactorsIndices())
         self.updates += 1
         self.guesses.append(guess)
-        for m, fb in new:
+        for (m, fb), index in zip(new, indices[len(indices) - len(new):]):  # the pair factors come last
             self.measurements.append(m)
             self._pair_factors.append(fb)
+            self._factor_index.append(int(index))
         self._estimate = self.isam.calculateEstimate()
         return k
+
+    def replace_pair(self, i: int, m: PairMeasurement) -> None:
+        """Swap pair factor ``i`` for one measuring ``m`` (the same two keyframes), in one iSAM2 update."""
+        old = self.measurements[i]
+        if (m.a, m.b) != (old.a, old.b):
+            raise ValueError(f"incremental graph: pair {i} joins ({old.a}, {old.b}), not ({m.a}, {m.b})")
+        fb = pair_factor(m, self.cfg, self.kernel)
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(fb[0])
+        res = self.isam.update(graph, gtsam.Values(), [self._factor_index[i]])
+        self.updates += 1
+        self.measurements[i], self._pair_factors[i] = m, fb
+        self._factor_index[i] = int(list(res.getNewFactorsIndices())[-1])
+        self._estimate = self.isam.calculateEstimate()
 
     def pose(self, k: int) -> np.ndarray:
         return _xyyaw(self._estimate, k)
@@ -229,6 +246,7 @@ class KeyframeReport:
     pairs: List[Tuple[int, int]] = field(default_factory=list)
     failed: List[str] = field(default_factory=list)
     single_view: bool = False
+    from_search: int = 0  # pairs whose translation is a translation-search candidate the graph took
 
 
 class IncrementalFloorplan:
@@ -247,8 +265,10 @@ class IncrementalFloorplan:
     def __init__(self, measure: Measure, source: str = "live", pairing: PairingConfig = PairingConfig(),
                  drift: DriftModel = DriftModel(), graph_cfg: GraphConfig = GraphConfig(),
                  room_cfg: RoomConfig = RoomConfig(), single_views: bool = True,
-                 inc: IncrementalConfig = IncrementalConfig()) -> None:
+                 inc: IncrementalConfig = IncrementalConfig(),
+                 candidate_cfg: Optional[CandidateConfig] = CandidateConfig()) -> None:
         self.measure = measure
+        self.candidate_cfg = candidate_cfg
         self.tour = Tour([], source)
         self.pairing, self.graph_cfg, self.room_cfg = pairing, graph_cfg, room_cfg
         self.single_views = single_views
@@ -287,6 +307,7 @@ class IncrementalFloorplan:
         except Exception:
             self.tour.panos.pop()  # the graph refused it: the keyframe is not kept
             raise
+        report.from_search = self._take_candidates(len(measurements))
         # every keyframe's own layout when the rooms are made of single views, else only where no pair gave one
         wanted = self.room_cfg.layouts == "single_views" or not any(len(m.layout) >= 3 for m in measurements)
         if self.single_views and wanted:
@@ -297,6 +318,27 @@ class IncrementalFloorplan:
                 report.failed.append(f"{pano.id} (single view): {type(exc).__name__}: {exc}")
         self.failed.extend(report.failed)
         return report
+
+    def _take_candidates(self, n_new: int) -> int:
+        """The new keyframe's pairs with translation candidates (the estimator's wide search) checked against the
+        graph as it now stands, as psmnet-floorplan checks them against its first solution; how many it took."""
+        if self.candidate_cfg is None:
+            return 0
+        ms = self.graph.measurements
+        todo = [i for i in range(len(ms) - n_new, len(ms)) if ms[i].candidates and not ms[i].translation_registered]
+        if not todo:
+            return 0
+        poses = self.graph.poses
+        covs = relative_translation_covariances(np.array(self.graph.guesses), ms, poses,
+                                                [(ms[i].a, ms[i].b) for i in todo], self.graph.drift, self.graph_cfg)
+        taken = 0
+        for i, cov in zip(todo, covs):
+            m = ms[i]
+            chosen = choose_candidate(m, pose2d.compose(pose2d.invert(poses[m.a]), poses[m.b]), cov, self.candidate_cfg)
+            if chosen is not None:
+                self.graph.replace_pair(i, chosen)
+                taken += 1
+        return taken
 
     def solve(self) -> Tuple[GraphResult, List[Room]]:
         """The graph refined to convergence, and the rooms through its poses (without the layouts of the pairs

@@ -16,8 +16,9 @@ Poses are CONVENTIONS section 3 (B's pano frame in A's), x and y in camera heigh
 from __future__ import annotations
 
 import math
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Optional, Tuple
+from typing import List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -348,16 +349,110 @@ def _starts(pose_init: np.ndarray, cfg: AlignConfig) -> np.ndarray:
     return out
 
 
-def _plausible(poses: np.ndarray, pose_init: np.ndarray, cfg: AlignConfig) -> np.ndarray:
-    """The start is trusted to within the pose noise: symmetric rooms have equally good far-away fits."""
-    move_t = np.hypot(poses[:, 0] - pose_init[0], poses[:, 1] - pose_init[1])
-    move_r = np.abs(pose2d.wrap_angle(poses[:, 2] - pose_init[2]))
+def _plausible(poses: np.ndarray, origin: np.ndarray, cfg: AlignConfig) -> np.ndarray:
+    """The start is trusted to within the pose noise: symmetric rooms have equally good far-away fits.
+    ``origin``: the pose each registration is measured from, (3,) or one per pose (K, 3)."""
+    move_t = np.hypot(poses[:, 0] - origin[..., 0], poses[:, 1] - origin[..., 1])
+    move_r = np.abs(pose2d.wrap_angle(poses[:, 2] - origin[..., 2]))
     return (move_t <= cfg.max_change_translation) & (move_r <= math.radians(cfg.max_change_yaw_deg))
 
 
 def _unreliable(pose_init, reason, n=(0, 0), score=float("nan"), pose_unchecked=None, **kw) -> AlignResult:
     return AlignResult(np.asarray(pose_init, dtype=np.float64).copy(), score, np.full((3, 3), np.nan), False, reason,
                        n_points=n, pose_unchecked=pose_unchecked, **kw)
+
+
+@dataclass
+class _Views:
+    """Both views' boundaries, their lookup grids and the thinned sets of the coarse pass."""
+
+    a: Boundary
+    b: Boundary
+    grid_a: "_NearestGrid"
+    grid_b: "_NearestGrid"
+    sub_a: Boundary
+    sub_b: Boundary
+
+    @property
+    def n(self) -> Tuple[int, int]:
+        return len(self.a.points), len(self.b.points)
+
+
+def _views(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, cfg: AlignConfig):
+    """(_Views, None), or (None, the reason) when a view has too short a boundary, and the point counts."""
+    bnd_a = extract_boundary(anchor_floor_prob, cfg)
+    bnd_b = extract_boundary(secondary_floor_prob, cfg)
+    n = (len(bnd_a.points), len(bnd_b.points))
+    if min(n) < cfg.min_points:
+        which = "anchor" if n[0] < cfg.min_points else "secondary"
+        return None, f"{which} view has only {min(n)} floor-boundary points (need {cfg.min_points})", n
+    extent = cfg.max_distance + 1.0
+    # no match is ever accepted farther than the widest gate or inlier_sigmas combined sigmas
+    reach = max(max(cfg.gates), cfg.inlier_sigmas * math.hypot(bnd_a.sigma.max(), bnd_b.sigma.max()))
+    grid_a = _NearestGrid(bnd_a.points, cfg.grid_cell, extent, reach)
+    grid_b = _NearestGrid(bnd_b.points, cfg.grid_cell, extent, reach)
+    sub_a = bnd_a.subset(slice(None, None, max(1, len(bnd_a.points) // cfg.coarse_points)))
+    sub_b = bnd_b.subset(slice(None, None, max(1, len(bnd_b.points) // cfg.coarse_points)))
+    return _Views(bnd_a, bnd_b, grid_a, grid_b, sub_a, sub_b), None, n
+
+
+def _fit(v: _Views, starts: np.ndarray, origins: np.ndarray, cfg: AlignConfig, keep: int) -> dict:
+    """Coarse pass of every start on the thinned points, then the ``keep`` best plausible ones with all
+    points; their poses, normal equations, scores and plausibility (each against its own origin)."""
+    nc = cfg.coarse_iterations
+    poses, _ = _icp(starts, v.a, v.b, v.grid_a, v.grid_b, cfg.gates[:nc], cfg, v.sub_a, v.sub_b)
+    inl, con, *_ = _score(poses, v.a, v.b, v.grid_a, v.grid_b, cfg)
+    coarse = np.where(_plausible(poses, origins, cfg), inl - cfg.contradiction_weight * con, -np.inf)
+    idx = np.argsort(-coarse, kind="stable")[:keep]
+    poses, hess = _icp(poses[idx], v.a, v.b, v.grid_a, v.grid_b, cfg.gates[nc:], cfg)
+    inl, con, in_b, res_b, sig_b = _score(poses, v.a, v.b, v.grid_a, v.grid_b, cfg)
+    origin = origins if origins.ndim == 1 else origins[idx]
+    return dict(poses=poses, hess=hess, inl=inl, con=con, in_b=in_b, res_b=res_b, sig_b=sig_b,
+                score=inl - cfg.contradiction_weight * con, plausible=_plausible(poses, origin, cfg))
+
+
+def _checked(f: dict, k: int, pose_init: np.ndarray, n: Tuple[int, int], cfg: AlignConfig) -> AlignResult:
+    """Registration ``k`` of a fit, checked (inliers, score, conditioning) and with its covariance."""
+    best = f["poses"][k]
+    inl, con, in_b, res_b, sig_b, score = (f[key][k] for key in ("inl", "con", "in_b", "res_b", "sig_b", "score"))
+    stats = dict(inlier_fraction=float(inl), contradiction_fraction=float(con))
+    ninl = int(in_b.sum())
+    stats["residual_rms"] = float(np.sqrt(np.mean(res_b[in_b] ** 2))) if ninl else float("nan")
+    # covariance: inverse Hessian of the weighted point-to-line problem, scaled by the residual variance
+    h = f["hess"][k]
+    e2 = (res_b[in_b] / sig_b[in_b]) ** 2
+    s2 = float(e2.sum() / max(ninl - 3, 1)) if ninl else float("nan")
+    ev_t = np.linalg.eigvalsh(h[:2, :2])
+    cond = float(ev_t[-1] / max(ev_t[0], 1e-12))
+    stats["conditioning"] = cond
+    reason = None
+    if ninl < cfg.min_inliers:
+        reason = f"only {ninl} inlier boundary points (need {cfg.min_inliers})"
+    elif inl < cfg.min_inlier_fraction:
+        reason = f"inlier fraction {inl:.2f} below {cfg.min_inlier_fraction:.2f}"
+    elif score < cfg.min_score:
+        reason = f"registration score {score:.2f} below {cfg.min_score:.2f} (little overlap or inconsistent free space)"
+    elif cond > cfg.max_condition:
+        reason = f"degenerate geometry (translation conditioning {cond:.0f} > {cfg.max_condition:.0f}, e.g. a corridor)"
+    if reason is not None:
+        return _unreliable(pose_init, reason, n, float(score), best.copy(), **stats)
+    try:
+        if cfg.fix_yaw:  # the registration says nothing of the yaw: its variance is the caller's (0 here)
+            cov = np.zeros((3, 3))
+            cov[:2, :2] = cfg.covariance_inflation * s2 * np.linalg.inv(h[:2, :2])
+        else:
+            cov = cfg.covariance_inflation * s2 * np.linalg.inv(h)
+    except np.linalg.LinAlgError:
+        return _unreliable(pose_init, "singular normal equations", n, float(score), best.copy(), **stats)
+    cov = 0.5 * (cov + cov.T)
+    return AlignResult(best.copy(), float(score), cov, True, None, n_points=n, pose_unchecked=best.copy(), **stats)
+
+
+def _pose_init(pose_init_units) -> np.ndarray:
+    pose_init = np.asarray(pose_init_units, dtype=np.float64).reshape(-1)
+    if pose_init.shape != (3,) or not np.isfinite(pose_init).all():
+        raise ValueError(f"pose_init_units must be three finite numbers (x, y, yaw), got {np.array2string(pose_init, precision=4)}")
+    return pose_init
 
 
 def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, pose_init_units,
@@ -369,70 +464,47 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     axis) or moves implausibly far from the start.
     """
     cfg = config or AlignConfig()
-    pose_init = np.asarray(pose_init_units, dtype=np.float64).reshape(-1)
-    if pose_init.shape != (3,) or not np.isfinite(pose_init).all():
-        raise ValueError(f"pose_init_units must be three finite numbers (x, y, yaw), got {np.array2string(pose_init, precision=4)}")
-    bnd_a = extract_boundary(anchor_floor_prob, cfg)
-    bnd_b = extract_boundary(secondary_floor_prob, cfg)
-    n = (len(bnd_a.points), len(bnd_b.points))
-    if min(n) < cfg.min_points:
-        which = "anchor" if n[0] < cfg.min_points else "secondary"
-        return _unreliable(pose_init, f"{which} view has only {min(n)} floor-boundary points (need {cfg.min_points})", n)
-    extent = cfg.max_distance + 1.0
-    # no match is ever accepted farther than the widest gate or inlier_sigmas combined sigmas
-    reach = max(max(cfg.gates), cfg.inlier_sigmas * math.hypot(bnd_a.sigma.max(), bnd_b.sigma.max()))
-    grid_a = _NearestGrid(bnd_a.points, cfg.grid_cell, extent, reach)
-    grid_b = _NearestGrid(bnd_b.points, cfg.grid_cell, extent, reach)
-    # coarse pass: every start with a thinned point set; fine pass: the best few with all points
-    sub_a = bnd_a.subset(slice(None, None, max(1, len(bnd_a.points) // cfg.coarse_points)))
-    sub_b = bnd_b.subset(slice(None, None, max(1, len(bnd_b.points) // cfg.coarse_points)))
-    nc = cfg.coarse_iterations
-    poses, _ = _icp(_starts(pose_init, cfg), bnd_a, bnd_b, grid_a, grid_b, cfg.gates[:nc], cfg, sub_a, sub_b)
-    inl, con, *_ = _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg)
-    coarse = np.where(_plausible(poses, pose_init, cfg), inl - cfg.contradiction_weight * con, -np.inf)
-    keep = np.argsort(-coarse, kind="stable")[: cfg.fine_starts]
-    poses, hess = _icp(poses[keep], bnd_a, bnd_b, grid_a, grid_b, cfg.gates[nc:], cfg)
-    inl, con, in_b, res_b, sig_b = _score(poses, bnd_a, bnd_b, grid_a, grid_b, cfg)
-    score = inl - cfg.contradiction_weight * con
-    plausible = _plausible(poses, pose_init, cfg)
-    if not plausible.any():
+    pose_init = _pose_init(pose_init_units)
+    v, reason, n = _views(anchor_floor_prob, secondary_floor_prob, cfg)
+    if v is None:
+        return _unreliable(pose_init, reason, n)
+    f = _fit(v, _starts(pose_init, cfg), pose_init, cfg, cfg.fine_starts)
+    if not f["plausible"].any():
         return _unreliable(pose_init, f"every registration moved more than {cfg.max_change_translation:.2f} units / "
                            f"{cfg.max_change_yaw_deg:.0f} deg from the start", n)
-    k = int(np.argmax(np.where(plausible, score, -np.inf)))
-    best = poses[k]
-    stats = dict(inlier_fraction=float(inl[k]), contradiction_fraction=float(con[k]))
-    ninl = int(in_b[k].sum())
-    rms = float(np.sqrt(np.mean(res_b[k][in_b[k]] ** 2))) if ninl else float("nan")
-    stats["residual_rms"] = rms
-    # covariance: inverse Hessian of the weighted point-to-line problem, scaled by the residual variance
-    h = hess[k]
-    e2 = (res_b[k][in_b[k]] / sig_b[k][in_b[k]]) ** 2
-    s2 = float(e2.sum() / max(ninl - 3, 1)) if ninl else float("nan")
-    ev_t = np.linalg.eigvalsh(h[:2, :2])
-    cond = float(ev_t[-1] / max(ev_t[0], 1e-12))
-    stats["conditioning"] = cond
-    reason = None
-    if ninl < cfg.min_inliers:
-        reason = f"only {ninl} inlier boundary points (need {cfg.min_inliers})"
-    elif inl[k] < cfg.min_inlier_fraction:
-        reason = f"inlier fraction {inl[k]:.2f} below {cfg.min_inlier_fraction:.2f}"
-    elif score[k] < cfg.min_score:
-        reason = f"registration score {score[k]:.2f} below {cfg.min_score:.2f} (little overlap or inconsistent free space)"
-    elif cond > cfg.max_condition:
-        reason = f"degenerate geometry (translation conditioning {cond:.0f} > {cfg.max_condition:.0f}, e.g. a corridor)"
-    if reason is not None:
-        return _unreliable(pose_init, reason, n, float(score[k]), best.copy(), **stats)
-    try:
-        if cfg.fix_yaw:  # the registration says nothing of the yaw: its variance is the caller's (0 here)
-            cov = np.zeros((3, 3))
-            cov[:2, :2] = cfg.covariance_inflation * s2 * np.linalg.inv(h[:2, :2])
-        else:
-            cov = cfg.covariance_inflation * s2 * np.linalg.inv(h)
-    except np.linalg.LinAlgError:
-        return _unreliable(pose_init, "singular normal equations", n, float(score[k]), best.copy(), **stats)
-    cov = 0.5 * (cov + cov.T)
-    return AlignResult(best.copy(), float(score[k]), cov, True, None, n_points=n, pose_unchecked=best.copy(), **stats)
+    k = int(np.argmax(np.where(f["plausible"], f["score"], -np.inf)))
+    return _checked(f, k, pose_init, n, cfg)
 
+
+def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, pose_init_units,
+                       radius: float, step: float, config: Optional[AlignConfig] = None) -> List[AlignResult]:
+    """Every reliable registration within ``radius`` of the initial translation (camera heights), the yaw
+    held: started from a square grid of translations ``step`` apart, each start allowed to move ``step``
+    at most, so that the grid covers the square once. For pairs whose initial translation may be off by
+    more than the registration reaches from one start (a pose graph's weakly held pairs; docs/floorplan.md,
+    "Translation search"). Returns the reliable registrations, best score first, one per place (fits
+    within ``step`` / 3 of a better one are dropped); empty when none passes the checks of ``config``."""
+    if not (math.isfinite(radius) and math.isfinite(step) and radius >= 0 and step > 0):
+        raise ValueError(f"search_translation: radius must be >= 0 and step > 0, got {radius} and {step}")
+    cfg = dataclasses.replace(config or AlignConfig(), fix_yaw=True, max_change_translation=step)
+    pose_init = _pose_init(pose_init_units)
+    v, _, n = _views(anchor_floor_prob, secondary_floor_prob, cfg)
+    if v is None:
+        return []
+    offsets = np.arange(-math.floor(radius / step), math.floor(radius / step) + 1) * step
+    dx, dy = np.meshgrid(offsets, offsets, indexing="ij")
+    starts = np.repeat(pose_init[None], dx.size, 0)
+    starts[:, 0] += dx.ravel()
+    starts[:, 1] += dy.ravel()
+    f = _fit(v, starts, starts, cfg, len(starts))
+    found: List[AlignResult] = []
+    for k in np.argsort(-np.where(f["plausible"], f["score"], -np.inf), kind="stable"):
+        if not f["plausible"][k]:
+            break
+        res = _checked(f, int(k), pose_init, n, cfg)
+        if res.reliable and all(math.hypot(*(res.pose[:2] - r.pose[:2])) > step / 3 for r in found):
+            found.append(res)
+    return found
 
 
 class BoundaryPoseRefiner:

@@ -1,0 +1,171 @@
+"""The wide translation search's candidates checked against the pose graph (psmnet_core.floorplan.candidates)."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from psmnet_core.estimate import TranslationCandidate
+from psmnet_core.floorplan import cli
+from psmnet_core.floorplan.candidates import CandidateConfig, choose_candidates, relative_translation_covariances
+from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement, measurement_from_truth, optimise_tour
+from psmnet_core.floorplan.rooms import RoomConfig
+from psmnet_core.floorplan.tour import DriftModel, Tour, TourPano, drift_poses, relative_guess
+from psmnet_core.geometry import pose2d
+
+DRIFT = DriftModel(0.15, 2.0)
+TRUE_SIGMA = 0.02  # the exact pairs' stated sigma (m); the candidates' too
+
+
+def _two_rooms() -> Tour:
+    """Four panoramas in one room, four in the next (4 m on), the step between the rooms drifted by 2 m."""
+    xs = np.array([0.0, 1.0, 1.0, 0.0, 4.0, 5.0, 5.0, 4.0])
+    ys = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0])
+    true = np.stack([xs, ys, np.linspace(0.0, 0.7, 8)], -1)
+    steps = [pose2d.compose(pose2d.invert(true[k]), true[k + 1]) for k in range(7)]
+    steps[3] = steps[3] + np.array([1.2, -1.6, 0.0])  # 2 m off across the door
+    guess = [true[0]]
+    for s in steps:
+        guess.append(pose2d.compose(guess[-1], s))
+    panos = [TourPano(f"p{k}", Path(f"p{k}.png"), np.asarray(guess[k]), 1.5, true[k], "A" if k < 4 else "B")
+             for k in range(8)]
+    return Tour(panos, "synthetic")
+
+
+def _measurements(tour: Tour, with_candidates: bool = True) -> list:
+    """Exact pairs in each room; across the door only the yaw (the registration failed) and two candidates: the
+    truth, and a better-scoring fit 5 m from where the graph places B."""
+    ms = []
+    for a in range(8):
+        for b in range(a + 1, 8):
+            m = measurement_from_truth(tour.true_poses, a, b, TRUE_SIGMA, 0.01)
+            if (a < 4) == (b < 4):
+                ms.append(m)
+                continue
+            guess = relative_guess(tour, a, b)
+            cov = np.diag([TRUE_SIGMA ** 2, TRUE_SIGMA ** 2, 0.01 ** 2])
+            wrong = guess.copy()
+            wrong[0] += 5.0
+            wrong[2] = m.pose[2]
+            cands = (TranslationCandidate(wrong, cov, 0.9), TranslationCandidate(m.pose.copy(), cov, 0.6))
+            ms.append(dataclasses.replace(m, pose=np.array([guess[0], guess[1], m.pose[2]]),
+                                          translation_registered=False, candidates=cands if with_candidates else ()))
+    return ms
+
+
+def test_relative_covariance_of_an_odometry_chain_is_the_step_noise():
+    """With odometry alone, B's position relative to A one step on is uncertain by exactly that step's noise."""
+    true = np.stack([np.arange(5.0), np.zeros(5), np.linspace(0, 1, 5)], -1)
+    guess = drift_poses(true, DRIFT, 1)
+    res = optimise_tour(guess, [], DRIFT)
+    covs = relative_translation_covariances(guess, [], res.poses, [(1, 2), (2, 3)], DRIFT)
+    for (a, b), cov in zip([(1, 2), (2, 3)], covs):
+        step = pose2d.compose(pose2d.invert(guess[a]), guess[b])
+        s = DRIFT.step_sigmas(step)
+        np.testing.assert_allclose(cov, np.diag([s[0] ** 2, s[1] ** 2]), rtol=1e-6, atol=1e-12)
+    # two steps on: more than either step alone (both steps' noise, the first's turned by the yaw between)
+    two = relative_translation_covariances(guess, [], res.poses, [(1, 3)], DRIFT)[0]
+    assert np.trace(two) > max(np.trace(c) for c in covs)
+
+
+def test_the_gate_takes_the_candidate_that_fits_the_graph_not_the_best_score():
+    tour = _two_rooms()
+    ms = _measurements(tour)
+    first = optimise_tour(tour.guesses, ms, DRIFT)
+    chosen_ms, changed = choose_candidates(tour.guesses, ms, first, DRIFT)
+    cross = [i for i, m in enumerate(ms) if m.candidates]
+    assert changed == cross  # every pair across the door took one
+    for i in cross:
+        m, c = ms[i], chosen_ms[i]
+        assert c.from_search and c.translation_registered and not m.from_search
+        np.testing.assert_allclose(c.pose[:2], m.candidates[1].pose[:2])  # the truth, not the 0.9 fit
+        assert c.pose[2] == m.pose[2]  # the yaw stays the pair's
+        np.testing.assert_allclose(c.covariance[:2, :2], m.candidates[1].covariance[:2, :2])
+    for i in set(range(len(ms))) - set(cross):
+        assert chosen_ms[i] is ms[i]
+    # a gate too tight for the 2 m drift takes nothing
+    _, none = choose_candidates(tour.guesses, ms, first, DRIFT, cfg=CandidateConfig(gate=0.1))
+    assert none == []
+
+
+def test_solve_with_candidates_puts_the_second_room_in_place():
+    tour = _two_rooms()
+    rooms = RoomConfig()
+    searched = cli.solve(tour, _measurements(tour), [], DRIFT, GraphConfig(), rooms)
+    once = cli.solve(tour, _measurements(tour), [], DRIFT, GraphConfig(), rooms, candidate_cfg=None)
+    plain = cli.solve(tour, _measurements(tour, with_candidates=False), [], DRIFT, GraphConfig(), rooms)
+    t_search, _ = pose2d.pose_error(searched[0].poses, tour.true_poses)
+    t_once, _ = pose2d.pose_error(once[0].poses, tour.true_poses)
+    t_plain, _ = pose2d.pose_error(plain[0].poses, tour.true_poses)
+    assert t_search.max() < 0.05  # measured 0.003 m
+    assert t_once[4:].min() > 1.0 and t_plain[4:].min() > 1.0  # the second room stays where the drift put it
+    np.testing.assert_allclose(t_once, t_plain)
+    assert sum(m.from_search for m in searched[3]) == 16 and not any(m.from_search for m in once[3])
+
+
+def test_candidate_config_checks_its_values():
+    with pytest.raises(ValueError, match="gate"):
+        CandidateConfig(gate=0.0)
+    with pytest.raises(ValueError, match="sigma_floor_m"):
+        CandidateConfig(sigma_floor_m=-1.0)
+
+
+def test_cli_reports_the_search(tmp_path):
+    """psmnet-floorplan records the search's settings and which pair factors took a searched translation."""
+    tour = _two_rooms()
+    lines = []
+    for k, p in enumerate(tour.panos):
+        lines.append(json.dumps({"id": p.id, "image": f"p{k}.png", "camera_height": 1.5,
+                                 "pose_guess": dict(zip("xy", map(float, p.pose_guess[:2])), yaw=float(p.pose_guess[2])),
+                                 "pose_true": dict(zip("xy", map(float, p.pose_true[:2])), yaw=float(p.pose_true[2]))}))
+        (tmp_path / f"p{k}.png").write_bytes(b"")  # the stub below never reads them
+    path = tmp_path / "tour.jsonl"
+    path.write_text("\n".join(lines) + "\n")
+    by_pair = {(m.a, m.b): m for m in _measurements(tour)}
+
+    def measure(t, a, b, guess):
+        return PairMeasurement(a, a, np.zeros(3), np.eye(3)) if a == b else by_pair[(a, b)]
+
+    out = tmp_path / "out"
+    rc = cli.main([str(path), "--out", str(out), "--no-progress", "--no-single-views", "--room-layouts", "pairs",
+                   "--drift-translation", "0.15", "--search-gate", "16"], measure=measure)
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    search = s["pairs"]["translation_search"]
+    cross = sum((int(f["a"][1:]) < 4) != (int(f["b"][1:]) < 4) for f in s["pair_factors"])  # within 6 m: 10
+    assert cross >= 8
+    assert search == {"radius_m": cli.TRANSLATION_SEARCH_M, "gate": 16.0, "with_candidates": cross, "chosen": cross}
+    assert sum(f["from_search"] for f in s["pair_factors"]) == cross
+    assert s["pairs"]["yaw_only"] == 0
+    assert s["trajectory_error"]["optimised"]["translation_rmse_m"] < 0.05
+
+
+def test_the_incremental_graph_takes_the_candidates_as_keyframes_arrive():
+    """The node's path: each new keyframe's candidates are checked against the graph as it stands; the second room
+    lands in place, and the converged graph is the batch graph of the measurements it holds."""
+    from psmnet_core.floorplan.incremental import IncrementalFloorplan
+
+    tour = _two_rooms()
+    by_pair = {(m.a, m.b): m for m in _measurements(tour)}
+    fp = IncrementalFloorplan(lambda t, a, b, g: by_pair[(a, b)], drift=DRIFT, single_views=False,
+                              room_cfg=RoomConfig(layouts="pairs"))
+    reports = [fp.add_keyframe(p) for p in tour.panos]
+    taken = sum(r.from_search for r in reports)
+    assert reports[4].from_search == len(reports[4].pairs) > 0  # all its pairs cross the door
+    result, _ = fp.solve()
+    t, _ = pose2d.pose_error(result.poses, tour.true_poses)
+    assert t.max() < 0.05
+    held = fp.graph.measurements
+    assert sum(m.from_search for m in held) == taken
+    batch = optimise_tour(tour.guesses, held, DRIFT)
+    np.testing.assert_allclose(result.poses, batch.poses, atol=1e-4)
+    # without the check the second room stays off
+    off = IncrementalFloorplan(lambda t, a, b, g: by_pair[(a, b)], drift=DRIFT, single_views=False,
+                               room_cfg=RoomConfig(layouts="pairs"), candidate_cfg=None)
+    for p in tour.panos:
+        assert off.add_keyframe(p).from_search == 0
+    t_off, _ = pose2d.pose_error(off.solve()[0].poses, tour.true_poses)
+    assert t_off[4:].min() > 1.0
