@@ -1,11 +1,15 @@
 """Floor plans of cached tours side by side under two graph settings (no network run).
 
     python scripts/draw_graph_settings.py --bench runs/bench_floorplan_yawonly --tours 3 13 \
-        --zind ../shared/data/zind_sample_000 --left unregistered_translation_sigma_m=0 --out docs/img/yaw_only_pairs.png
+        --zind ../shared/data/zind_sample_000 --left unregistered_translation_sigma_m=0 --translation-search-m 0 \
+        --out docs/img/yaw_only_pairs.png
+    python scripts/draw_graph_settings.py --bench runs/bench_floorplan_search --tours 4 5 --left "" \
+        --left-without-search --out docs/img/translation_search.png
 
 Reads the pair estimates and single views that ``scripts/bench_floorplan.py --out BENCH`` cached (as
 ``sweep_graph_settings.py`` does), solves each tour with ``GraphConfig(**LEFT)`` and with ``GraphConfig()``
-(the default), and writes one row per tour: the left setting's floor plan beside the default's, each drawn
+(the default; with ``--left-without-search`` the left column is solved once, without the translation search's
+candidates), and writes one row per tour: the left setting's floor plan beside the default's, each drawn
 by psmnet-floorplan's own picture (``floorplan.output.draw_floorplan``: rooms, true rooms in grey, the
 guessed path orange, the optimised one blue, the true one black, pair edges by their final weight), with
 the trajectory error and the floor-plan IoU written above it.
@@ -16,6 +20,7 @@ import argparse
 import ast
 import sys
 from pathlib import Path
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -25,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_floorplan as bf  # noqa: E402
 import sweep_graph_settings as sg  # noqa: E402
 from psmnet_core.floorplan import cli  # noqa: E402
+from psmnet_core.floorplan.candidates import CandidateConfig  # noqa: E402
 from psmnet_core.floorplan.graph import GraphConfig  # noqa: E402
 from psmnet_core.floorplan.output import draw_floorplan  # noqa: E402
 from psmnet_core.floorplan.pairs import PairingConfig  # noqa: E402
@@ -33,10 +39,11 @@ from psmnet_core.floorplan.tour import DriftModel, read_zind_tour  # noqa: E402
 from psmnet_core.viz import write_png  # noqa: E402
 
 
-def panel(name: str, tour, ms, sv, cfg: GraphConfig, label: str, size: int) -> np.ndarray:
-    result, rooms, _, _ = cli.solve(tour, ms, sv, DriftModel(), cfg, RoomConfig())
+def panel(name: str, tour, ms, sv, cfg: GraphConfig, label: str, size: int,
+          candidate_cfg: Optional[CandidateConfig] = CandidateConfig()) -> np.ndarray:
+    result, rooms, _, used = cli.solve(tour, ms, sv, DriftModel(), cfg, RoomConfig(), candidate_cfg)
     s = cli.score(tour, result, rooms, [])
-    img = draw_floorplan(tour, rooms, result.poses, ms, result.pairs, size=size, true_rooms=list(tour.rooms_true.values()))
+    img = draw_floorplan(tour, rooms, result.poses, used, result.pairs, size=size, true_rooms=list(tour.rooms_true.values()))
     te = s["trajectory_error"]
     text = (f"{name}, {label}: ATE {te['guess']['translation_rmse_m']:.2f} -> {te['optimised']['translation_rmse_m']:.2f} m, "
             f"plan IoU {s['floorplan']['optimised']['iou']:.3f}")
@@ -67,6 +74,10 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=512)
     ap.add_argument("--left", default="unregistered_translation_sigma_m=0",
                     help="GraphConfig fields of the left column, FIELD=VALUE,... (the right one is the default)")
+    ap.add_argument("--left-without-search", action="store_true",
+                    help="the left column without the translation search's candidates (the graph solved once)")
+    ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
+                    help="read the estimates cached with this search radius (0: those without candidates)")
     ap.add_argument("--size", type=int, default=700)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
@@ -75,6 +86,8 @@ def main() -> int:
     except (TypeError, ValueError, SyntaxError) as exc:
         raise SystemExit(f"--left {args.left!r}: {exc}")
     tag = f"{PairingConfig().max_distance_m:g}_sp2+align"
+    if args.translation_search_m > 0:
+        tag += f"_search{args.translation_search_m:g}"
     tours = []
     for k in args.tours:
         name = f"seed_{k:02d}"
@@ -86,7 +99,9 @@ def main() -> int:
         raise SystemExit("nothing to draw: give --tours and/or --zind")
     rows = []
     for name, tour, ms, sv in tours:
-        a = panel(name, tour, ms, sv, left, args.left, args.size)
+        label = args.left + (" without the search" if args.left_without_search else "")
+        a = panel(name, tour, ms, sv, left, label.strip(", ") or "default", args.size,
+                  None if args.left_without_search else CandidateConfig())
         b = panel(name, tour, ms, sv, GraphConfig(), "default", args.size)
         h = max(a.shape[0], b.shape[0])
         rows.append(np.hstack([_fit(a, h, a.shape[1]), np.full((h, 8, 3), 200, np.uint8), _fit(b, h, b.shape[1])]))

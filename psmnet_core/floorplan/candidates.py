@@ -34,8 +34,10 @@ class CandidateConfig:
     # added (as a variance) to a taken candidate's translation sigmas: a fit found by searching is less sure
     # than its registration's covariance says (other fits lay near)
     covariance_floor_m: float = 0.0
-    # least registration score of a candidate; the search returns only reliable fits (AlignConfig.min_score, 0.5)
-    min_score: float = 0.5
+    # least registration score of a taken candidate. The search returns the reliable fits (AlignConfig.min_score,
+    # 0.5), but a fit found among many starts is more often a wrong one that happens to score: at 0.5 the ZInD
+    # tour took three, two of them wrong (docs/floorplan.md, "Translation search")
+    min_score: float = 0.6
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.gate) and self.gate > 0):
