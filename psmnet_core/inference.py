@@ -488,17 +488,22 @@ class PSMNetEstimator:
             return f"it takes {sv_cfg.equi_height}-row panoramas, PSMNet {self.cfg.equi_height}"
         return ""
 
-    def single_view_layout(self, rgb: np.ndarray, camera_height: float) -> np.ndarray:
+    def single_view_layout(self, rgb: np.ndarray, camera_height: float,
+                           mask_threshold: Optional[float] = None) -> np.ndarray:
         """One panorama's own visible layout (N, 2), metres, its frame, from the single-view model as the blend
         runs it (the mirrored pass with ``mirror_tta``), post-processed as the pair layouts are; for floor plans
-        whose rooms are made of each panorama's own layout (psmnet_core.floorplan.rooms)."""
+        whose rooms are made of each panorama's own layout (psmnet_core.floorplan.rooms). ``mask_threshold``:
+        the floor level (None: the estimator's); a floor plan's rooms, unions of several views, take a higher one."""
         if self.single_view_model is None:
             raise ValueError("this estimator has no single-view model (single_view_blend=0 or none that fits)")
+        threshold = self.mask_threshold if mask_threshold is None else float(mask_threshold)
+        if not 0.0 < threshold < 1.0:  # NaN fails too
+            raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
         _, h = validate_pose((0.0, 0.0, 0.0), camera_height, self.max_pose_translation_m)
         x = prepare_panorama(rgb, self.cfg.equi_height, "panorama")[None].to(self.device)
         with torch.inference_mode():
             prob = single_view_outputs(self.single_view_model, x, mirror=self.mirror_tta)["topdown_prob"][0][0]
-        poly = _mask_to_polygon()(prob, self.grid, self.polygon_method, threshold=self.mask_threshold,
+        poly = _mask_to_polygon()(prob, self.grid, self.polygon_method, threshold=threshold,
                                   gamma_deg=self.manhattan_threshold_deg)
         return np.asarray(poly.polygon, dtype=np.float64).reshape(-1, 2) * h
 

@@ -37,7 +37,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from psmnet_core.estimator_options import SPECS as OPTION_SPECS
 from psmnet_core.estimator_options import EstimatorOptions
 from psmnet_core.floorplan.candidates import CandidateConfig
-from psmnet_core.floorplan.cli import TRANSLATION_SEARCH_M, estimator_measurement
+from psmnet_core.floorplan.cli import SINGLE_VIEW_THRESHOLD, TRANSLATION_SEARCH_M, estimator_measurement
 from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement
 from psmnet_core.floorplan.incremental import (Grid, IncrementalFloorplan, KeyframeRule, KeyframeSelector,
                                                occupancy_grid, pose_at)
@@ -107,6 +107,9 @@ PARAMETERS: Dict[str, Tuple[Any, ParameterDescriptor]] = {
     "room_layouts": (RoomConfig.layouts, _d("The layouts the rooms are made of: every keyframe's own single-view "
                                             "layout, or the pair layouts (docs/floorplan.md)", read_only=True,
                                             constraints="single_views | pairs")),
+    "single_view_threshold": (SINGLE_VIEW_THRESHOLD, _d(
+        "Floor level of the single-view layouts the rooms are made of (a room is the union of its views, so each is "
+        "cut tighter than a pair's layout)", read_only=True, float_range=(0.01, 0.99))),
     "single_views": (True, _d("Run a keyframe against itself for its room's layout (with room_layouts pairs: only "
                               "a keyframe no pair reached)", read_only=True)),
     "grid_resolution": (0.05, _d("Occupancy grid cell size (m)", float_range=(0.001, 10.0))),
@@ -188,8 +191,10 @@ class _Session:
     plan. A cleanup while an update runs leaves that update to finish on its old session, which then publishes
     nothing; the next configure starts a new one."""
 
-    def __init__(self, estimator: Any, max_pixels: int, make_floorplan: Callable[..., IncrementalFloorplan]) -> None:
+    def __init__(self, estimator: Any, max_pixels: int, make_floorplan: Callable[..., IncrementalFloorplan],
+                 single_view_threshold: Optional[float] = None) -> None:
         self.estimator = estimator
+        self.single_view_threshold = single_view_threshold
         self.max_pixels = max_pixels
         self.queue: Deque[_Keyframe] = deque()  # keyframes waiting for the worker (guarded by the node's lock)
         self.keyframes: List[_Keyframe] = []  # by tour index
@@ -214,7 +219,8 @@ class _Session:
 
     def measure(self, tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
         return estimator_measurement(self.estimator, a, b, self.image(a), self.image(b), guess,
-                                     tour.panos[a].camera_height, check=check_estimate)
+                                     tour.panos[a].camera_height, check=check_estimate,
+                                     single_view_threshold=self.single_view_threshold)
 
 
 class FloorplanNode(LifecycleNode):
@@ -313,7 +319,8 @@ class FloorplanNode(LifecycleNode):
                                   unregistered_translation_sigma_m=float(self._p("unregistered_translation_sigma_m"))),
             room_cfg=RoomConfig(iou_threshold=float(self._p("room_iou")), layouts=str(self._p("room_layouts"))),
             single_views=bool(self._p("single_views")),
-            candidate_cfg=CandidateConfig(gate=float(self._p("search_gate")))))
+            candidate_cfg=CandidateConfig(gate=float(self._p("search_gate")))),
+            single_view_threshold=float(self._p("single_view_threshold")))
         self._selector = KeyframeSelector(KeyframeRule(float(self._p("keyframe_distance")),
                                                        float(self._p("keyframe_turn_deg"))))
         self._worker = EstimatorWorker(self._process, on_error=self._on_worker_error, name="psmnet-floorplan")

@@ -213,7 +213,10 @@ def measure_tour(tour: Tour, cache: Path, pairs, psmnet, args) -> tuple:
 
     d = _cached(cache.with_name(cache.name + "_psmnet.json"), pairs_only)
     # the floor plan's own single views (EstimatorMeasure with a == b: the estimator's single-view model)
-    sv = _cached(cache.with_name(cache.name + "_single_view_estimator.json"),
+    th = getattr(args, "single_view_threshold", None) or cli.SINGLE_VIEW_THRESHOLD
+    # the estimator's mask threshold before the floor plan had its own (0.6): the older caches' name
+    name = "_single_view_estimator.json" if th == 0.6 else f"_single_view_t{th:g}_estimator.json"
+    sv = _cached(cache.with_name(cache.name + name),
                  lambda: {"layouts": _to_json([psmnet()(tour, i, i, np.zeros(3)) for i in range(len(tour))])})
     return _from_json(d["pairs"]), _from_json(sv["layouts"]), d["seconds"] + sv["seconds"]
 
@@ -287,7 +290,8 @@ def synthetic_main(args) -> int:
         if "psmnet" not in state:
             state["psmnet"] = cli.EstimatorMeasure(args.checkpoint, "cpu", args.num_threads,
                                                    pose_refinement=args.pose_refinement,
-                                                   translation_search_m=args.translation_search_m)
+                                                   translation_search_m=args.translation_search_m,
+                                                   single_view_threshold=args.single_view_threshold)
         return state["psmnet"]
 
 
@@ -433,6 +437,8 @@ def main() -> int:
     ap.add_argument("--num-threads", type=int, default=1)
     ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
                     help="the estimator's wide translation search (psmnet-floorplan's option; 0: off)")
+    ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
+                    help="floor level of the single views (psmnet-floorplan's option)")
     args = ap.parse_args()
     if args.synthetic > 0 or args.zind is not None:
         return synthetic_main(args)

@@ -2,9 +2,9 @@
 
     python scripts/draw_graph_settings.py --bench runs/bench_floorplan_yawonly --tours 3 13 \
         --zind ../shared/data/zind_sample_000 --left unregistered_translation_sigma_m=0 --translation-search-m 0 \
-        --out docs/img/yaw_only_pairs.png
+        --single-view-threshold 0.6 --out docs/img/yaw_only_pairs.png
     python scripts/draw_graph_settings.py --bench runs/bench_floorplan_search --tours 4 5 --left "" \
-        --left-without-search --out docs/img/translation_search.png
+        --left-without-search --single-view-threshold 0.6 --out docs/img/translation_search.png
 
 Reads the pair estimates and single views that ``scripts/bench_floorplan.py --out BENCH`` cached (as
 ``sweep_graph_settings.py`` does), solves each tour with ``GraphConfig(**LEFT)`` and with ``GraphConfig()``
@@ -78,6 +78,8 @@ def main() -> int:
                     help="the left column without the translation search's candidates (the graph solved once)")
     ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
                     help="read the estimates cached with this search radius (0: those without candidates)")
+    ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
+                    help="read the single views cached at this floor level")
     ap.add_argument("--size", type=int, default=700)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
@@ -92,9 +94,11 @@ def main() -> int:
     for k in args.tours:
         name = f"seed_{k:02d}"
         tours.append((f"synthetic tour {k}", *sg.cached(args.bench / f"{name}_{args.width}_{tag}",
-                                                        lambda k=k, name=name: bf.synthetic_tour(k, args.bench / "tours" / name, args.width))))
+                                                        lambda k=k, name=name: bf.synthetic_tour(k, args.bench / "tours" / name, args.width),
+                                                        args.single_view_threshold)))
     if args.zind:
-        tours.append(("ZInD", *sg.cached(args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0))))
+        tours.append(("ZInD", *sg.cached(args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0),
+                                         args.single_view_threshold)))
     if not tours:
         raise SystemExit("nothing to draw: give --tours and/or --zind")
     rows = []

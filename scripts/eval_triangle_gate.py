@@ -15,6 +15,7 @@ import argparse
 import itertools
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 from typing import List, Sequence, Tuple
 
 import numpy as np
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
         if not cache.with_name(cache.name + "_psmnet.json").is_file():
             raise SystemExit(f"{cache}_psmnet.json: no cached estimates; run scripts/bench_floorplan.py --synthetic first")
         tour = bench.synthetic_tour(k, args.bench / "tours" / name, args.width)
-        ms, sv, _ = bench.measure_tour(tour, cache, None, None, None)
+        ms, sv, _ = bench.measure_tour(tour, cache, None, None, SimpleNamespace(single_view_threshold=0.6))  # its bench's
         data.append((name, tour, ms, sv))
 
     def row(t, ms, sv):

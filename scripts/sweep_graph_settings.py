@@ -17,6 +17,7 @@ import argparse
 import itertools
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -34,13 +35,14 @@ def _floats(text: str) -> list:
     return [float(x) for x in text.split(",")]
 
 
-def cached(cache: Path, make_tour):
-    """The tour ``make_tour()`` and the pair estimates and single views bench_floorplan.py cached for it (its
-    own reader, no network); checked before the tour is made, so a missing cache renders nothing."""
+def cached(cache: Path, make_tour, single_view_threshold: float = cli.SINGLE_VIEW_THRESHOLD):
+    """The tour ``make_tour()`` and the pair estimates and single views (at ``single_view_threshold``)
+    bench_floorplan.py cached for it (its own reader, no network); checked before the tour is made, so a
+    missing cache renders nothing."""
     if not cache.with_name(cache.name + "_psmnet.json").is_file():
         raise SystemExit(f"{cache}_psmnet.json: no cached estimates; run scripts/bench_floorplan.py first")
     tour = make_tour()
-    ms, sv, _ = bf.measure_tour(tour, cache, None, None, None)
+    ms, sv, _ = bf.measure_tour(tour, cache, None, None, SimpleNamespace(single_view_threshold=single_view_threshold))
     return tour, ms, sv
 
 
@@ -62,6 +64,8 @@ def main() -> int:
                     help="least registration score of a taken candidate")
     ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
                     help="read the estimates cached with this search radius (0: those without candidates)")
+    ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
+                    help="read the single views cached at this floor level")
     ap.add_argument("--zind", type=Path, default=None)
     args = ap.parse_args()
     tag = f"{PairingConfig().max_distance_m:g}_sp2+align"
@@ -72,10 +76,12 @@ def main() -> int:
     for k in range(lo, hi + 1):
         name = f"seed_{k:02d}"
         tours.append(cached(args.bench / f"{name}_{args.width}_{tag}",
-                            lambda: bf.synthetic_tour(k, args.bench / "tours" / name, args.width)))
+                            lambda: bf.synthetic_tour(k, args.bench / "tours" / name, args.width),
+                            args.single_view_threshold))
     zind = None
     if args.zind:
-        zind = cached(args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0))
+        zind = cached(args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0),
+                      args.single_view_threshold)
     odo = np.mean([bf._ate(t.guesses, t)["ate_m"] for t, _, _ in tours])
     print(f"| floor (m / deg) | Huber k | unregistered sigma (m) | search gate / candidate floor (m) / min score | synthetic ATE (m) "
           f"| ratio | plan IoU | searched taken (within 0.3 m) |"

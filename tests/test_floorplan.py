@@ -314,6 +314,7 @@ def test_cli_on_a_jsonl_tour_with_the_tiny_model(tmp_path, tiny_ckpt, capsys):
     assert summary["pairs"]["yaw_only"] == sum(not f for f in flags)
     assert summary["graph"]["unregistered_translation_sigma_m"] == GraphConfig.unregistered_translation_sigma_m
     # the estimator searched wider where its registration failed; the graph took what fitted (none need to)
+    assert summary["settings"]["single_view_threshold"] == cli.SINGLE_VIEW_THRESHOLD
     search = summary["pairs"]["translation_search"]
     assert search["radius_m"] == cli.TRANSLATION_SEARCH_M and 0 <= search["chosen"] <= search["with_candidates"]
     assert all(isinstance(f["from_search"], bool) for f in summary["pair_factors"])

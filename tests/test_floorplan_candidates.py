@@ -169,3 +169,26 @@ def test_the_incremental_graph_takes_the_candidates_as_keyframes_arrive():
         assert off.add_keyframe(p).from_search == 0
     t_off, _ = pose2d.pose_error(off.solve()[0].poses, tour.true_poses)
     assert t_off[4:].min() > 1.0
+
+
+def test_single_views_are_measured_at_the_floor_plans_own_threshold():
+    """psmnet-floorplan's single views use --single-view-threshold, not the estimator's pair threshold."""
+    calls = []
+
+    class Stub:
+        single_view_model = object()
+        pose_refinement = "sp2+align"
+
+        def single_view_layout(self, rgb, h, mask_threshold=None):
+            calls.append(mask_threshold)
+            return np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+
+    m = cli.estimator_measurement(Stub(), 2, 2, np.zeros((4, 8, 3)), np.zeros((4, 8, 3)), np.zeros(3), 1.5,
+                                  single_view_threshold=0.9)
+    assert calls == [0.9] and m.a == m.b == 2 and len(m.layout) == 3
+    cli.estimator_measurement(Stub(), 2, 2, np.zeros((4, 8, 3)), np.zeros((4, 8, 3)), np.zeros(3), 1.5)
+    assert calls[-1] is None  # the estimator's own
+    args = cli.build_parser().parse_args(["t.jsonl", "--out", "o"])
+    assert args.single_view_threshold == cli.SINGLE_VIEW_THRESHOLD == 0.9
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["t.jsonl", "--out", "o", "--single-view-threshold", "1"])

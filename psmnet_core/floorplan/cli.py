@@ -38,6 +38,10 @@ OUTPUTS = ("poses.jsonl", "floorplan.geojson", "floorplan.png", "summary.json")
 # the wide translation search's radius for the pairs whose registration fails (docs/floorplan.md, "Translation
 # search"): an odometry step across a door can be off by metres
 TRANSLATION_SEARCH_M = 2.5
+# the floor level of the single views a floor plan's rooms are made of: a room is the union of its views, each
+# claiming a little floor beyond the walls, so each is cut tighter than a pair's layout (0.6; chosen on synthetic
+# tours 20-39, docs/floorplan.md "The single views' threshold")
+SINGLE_VIEW_THRESHOLD = 0.9
 
 
 class EstimatorMeasure:
@@ -46,11 +50,13 @@ class EstimatorMeasure:
     single-view layout from the estimator's single-view model (PSMNet with itself when it has none)."""
 
     def __init__(self, checkpoint: Optional[Path], device: str, num_threads: Optional[int], cache: int = 6,
-                 pose_refinement: str = "sp2+align", translation_search_m: float = 0.0):
+                 pose_refinement: str = "sp2+align", translation_search_m: float = 0.0,
+                 single_view_threshold: Optional[float] = None):
         from ..inference import PSMNetEstimator  # torch loads only once the outputs have been checked
 
         self.estimator = PSMNetEstimator(checkpoint=checkpoint, device=device, num_threads=num_threads,
                                          pose_refinement=pose_refinement, translation_search_m=translation_search_m)
+        self.single_view_threshold = single_view_threshold
         self._images: "OrderedDict[Path, np.ndarray]" = OrderedDict()
         self._cache = cache
 
@@ -69,16 +75,18 @@ class EstimatorMeasure:
     def __call__(self, tour: Tour, a: int, b: int, guess: np.ndarray) -> PairMeasurement:
         pa, pb = tour.panos[a], tour.panos[b]
         return estimator_measurement(self.estimator, a, b, self._image(pa.image), self._image(pb.image), guess,
-                                     pa.camera_height)
+                                     pa.camera_height, single_view_threshold=self.single_view_threshold)
 
 
 def estimator_measurement(estimator: Any, a: int, b: int, rgb_a: np.ndarray, rgb_b: np.ndarray, guess: np.ndarray,
-                          camera_height: float, check: Optional[Callable[[Any], None]] = None) -> PairMeasurement:
+                          camera_height: float, check: Optional[Callable[[Any], None]] = None,
+                          single_view_threshold: Optional[float] = None) -> PairMeasurement:
     """Panoramas ``a`` and ``b`` measured by a ``PSMNetEstimator`` (psmnet-floorplan's and the node's way): a
     panorama with itself (a == b) is its own single-view layout where the estimator has a single-view model
-    (PSMNet run with itself where not); ``check`` may refuse an estimate before it becomes a measurement."""
+    (PSMNet run with itself where not), at ``single_view_threshold`` (None: the estimator's mask threshold);
+    ``check`` may refuse an estimate before it becomes a measurement."""
     if a == b and getattr(estimator, "single_view_model", None) is not None:
-        layout = estimator.single_view_layout(rgb_a, camera_height)
+        layout = estimator.single_view_layout(rgb_a, camera_height, single_view_threshold)
         return PairMeasurement(a, a, np.zeros(3), np.eye(3), np.asarray(layout, np.float64).reshape(-1, 2))
     est = estimator.estimate(rgb_a, rgb_b, tuple(float(v) for v in guess), camera_height)
     if check is not None:
@@ -141,6 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--search-gate", type=float_in(0.0, 1e6, lo_open=True), default=CandidateConfig.gate,
                     help="a searched fit is taken within this squared Mahalanobis distance of the graph's first "
                          "solution (default %(default)g: 4 sigma)")
+    ap.add_argument("--single-view-threshold", type=float_in(0.0, 1.0, lo_open=True, hi_open=True),
+                    default=SINGLE_VIEW_THRESHOLD,
+                    help="floor level of the single-view layouts the rooms are made of (default %(default)g; a "
+                         "room is the union of its views, so each view is cut tighter than a pair's layout)")
     ap.add_argument("--room-iou", type=float_in(0.0, 1.0, lo_open=True), default=RoomConfig.iou_threshold,
                     help="layouts overlapping by at least this IoU belong to one room (default %(default)g)")
     ap.add_argument("--pose-refinement", choices=POSE_REFINEMENTS, default="sp2+align",
@@ -270,7 +282,8 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         try:
             measure = EstimatorMeasure(args.checkpoint, args.device, args.num_threads,
                                        pose_refinement=args.pose_refinement,
-                                       translation_search_m=args.translation_search_m)
+                                       translation_search_m=args.translation_search_m,
+                                       single_view_threshold=args.single_view_threshold)
         except (FileNotFoundError, ValueError, RuntimeError) as exc:  # CheckpointError is a RuntimeError
             _err(f"cannot load the model: {exc}")
             return 2
@@ -328,6 +341,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
                      "drift_yaw_deg": args.drift_yaw_deg, "max_pair_distance_m": args.max_pair_distance,
                      "same_room": args.same_room, "pose_refinement": args.pose_refinement,
                      "max_pairs": args.max_pairs, "room_iou": args.room_iou, "room_layouts": args.room_layouts,
+                     "single_view_threshold": args.single_view_threshold,
                      "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped"},
     }
     summary.update(score(tour, result, rooms, rooms_guess))
