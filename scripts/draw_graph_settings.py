@@ -5,6 +5,8 @@
         --single-view-threshold 0.6 --out docs/img/yaw_only_pairs.png
     python scripts/draw_graph_settings.py --bench runs/bench_floorplan_search --tours 4 5 --left "" \
         --left-without-search --single-view-threshold 0.6 --out docs/img/translation_search.png
+    python scripts/draw_graph_settings.py --bench runs/bench_floorplan_search --tours 21 --zind ../shared/data/zind_sample_000 \
+        --left "" --left-single-view-threshold 0.6 --out docs/img/single_view_threshold.png
 
 Reads the pair estimates and single views that ``scripts/bench_floorplan.py --out BENCH`` cached (as
 ``sweep_graph_settings.py`` does), solves each tour with ``GraphConfig(**LEFT)`` and with ``GraphConfig()``
@@ -20,6 +22,7 @@ import argparse
 import ast
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Optional
 
 import cv2
@@ -80,6 +83,8 @@ def main() -> int:
                     help="read the estimates cached with this search radius (0: those without candidates)")
     ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
                     help="read the single views cached at this floor level")
+    ap.add_argument("--left-single-view-threshold", type=float, default=None,
+                    help="the left column's rooms from the single views cached at this floor level instead")
     ap.add_argument("--size", type=int, default=700)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
@@ -101,10 +106,18 @@ def main() -> int:
                                          args.single_view_threshold)))
     if not tours:
         raise SystemExit("nothing to draw: give --tours and/or --zind")
+    left_sv = [None] * len(tours)
+    if args.left_single_view_threshold is not None:
+        cache = [args.bench / f"seed_{k:02d}_{args.width}_{tag}" for k in args.tours]
+        cache += [args.bench / f"zind_seed0_{tag}"] if args.zind else []
+        left_sv = [bf.measure_tour(t[1], c, None, None, SimpleNamespace(single_view_threshold=args.left_single_view_threshold))[1]
+                   for t, c in zip(tours, cache)]
     rows = []
-    for name, tour, ms, sv in tours:
+    for (name, tour, ms, sv), sv_left in zip(tours, left_sv):
         label = args.left + (" without the search" if args.left_without_search else "")
-        a = panel(name, tour, ms, sv, left, label.strip(", ") or "default", args.size,
+        if args.left_single_view_threshold is not None:
+            label += f" single views at {args.left_single_view_threshold:g}"
+        a = panel(name, tour, ms, sv if sv_left is None else sv_left, left, label.strip(", ") or "default", args.size,
                   None if args.left_without_search else CandidateConfig())
         b = panel(name, tour, ms, sv, GraphConfig(), "default", args.size)
         h = max(a.shape[0], b.shape[0])
