@@ -434,7 +434,7 @@ class PSMNetEstimator:
         self.yaw_from_lines = bool(yaw_from_lines)
         self.max_pose_translation_m = float(max_pose_translation_m)
         # the wide search for pairs whose registration failed (0: off): for pose graphs, which gate its
-        # candidates against the other pairs (psmnet_core.floorplan.candidates); costs about 0.3 s a searched pair
+        # candidates against the other pairs (psmnet_core.floorplan.candidates); about 0.1 s more a searched pair
         self.translation_search_m = float(translation_search_m) if pose_refinement == "sp2+align" else 0.0
         self.translation_search_step_m = float(translation_search_step_m)
         # the grid the layout is read from: A's view, or the two-way canvas (an odd size is refused here)

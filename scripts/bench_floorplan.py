@@ -17,6 +17,7 @@ psmnet-floorplan measures it), and each tour is scored as psmnet-floorplan score
 - pose graph + single-view layouts: psmnet-floorplan (pair factors, Huber, the rooms of the single views,
   the wide translation search's candidates where the registration failed: --translation-search-m);
 - the same without the translation search's candidates (the graph solved once);
+- the floor-plan node's path: the keyframes one by one through the incremental graph (iSAM2), the same pairs;
 - pose graph + PSMNet pair layouts: psmnet-floorplan --room-layouts pairs (without the rejected pairs);
 - pose graph variants from the same estimates: the Cauchy kernel; same-room pairs only;
 - three controls: the single views through the true poses (the layouts' own limit), the graph without
@@ -52,6 +53,7 @@ from psmnet_core.floorplan import cli  # noqa: E402
 from psmnet_core.floorplan import metrics as fp_metrics  # noqa: E402
 from psmnet_core.floorplan import synth_tour  # noqa: E402
 from psmnet_core.floorplan.candidates import CandidateConfig  # noqa: E402
+from psmnet_core.floorplan.incremental import IncrementalFloorplan  # noqa: E402
 from psmnet_core.floorplan.graph import (GraphConfig, PairMeasurement, measurement_from_truth,  # noqa: E402
                                         optimise_tour)
 from psmnet_core.floorplan.pairs import PairingConfig, select_pairs  # noqa: E402
@@ -77,9 +79,12 @@ CAUCHY, SAME_ROOM = "pose graph (Cauchy) + single-view layouts", "pose graph, sa
 RIGHT_ONLY = "control: pose graph, truly wrong pairs left out"
 # psmnet-floorplan's graph solved once, without the translation search's candidates
 NO_SEARCH = "pose graph without the translation search + single-view layouts"
+# the floor-plan node's path: the keyframes one by one through the incremental graph (iSAM2), each new keyframe's
+# translation-search fits checked against the graph as it then stands
+NODE = "the node's incremental graph + single-view layouts"
 # the rooms made of the pair layouts instead (psmnet-floorplan --room-layouts pairs)
 GRAPH_PAIRS = "pose graph + PSMNet pair layouts (--room-layouts pairs)"
-METHODS = (SV, ODO, GRAPH, NO_SEARCH, GRAPH_PAIRS, CAUCHY, SAME_ROOM, TRUE_POSES, RIGHT_ONLY, EXACT)
+METHODS = (SV, ODO, GRAPH, NO_SEARCH, NODE, GRAPH_PAIRS, CAUCHY, SAME_ROOM, TRUE_POSES, RIGHT_ONLY, EXACT)
 GRAPHS = (GRAPH, NO_SEARCH, GRAPH_PAIRS, CAUCHY, SAME_ROOM, RIGHT_ONLY)
 PAIR_ROOMS = RoomConfig(layouts="pairs")
 
@@ -155,6 +160,25 @@ def _graph_row(tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasurem
             "chosen_right": int(sum(m.from_search and _translation_error(tour, m) <= 0.3 for m in used))}
 
 
+def _node_row(tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasurement]) -> Dict[str, Any]:
+    """The floor-plan node's path on the same estimates: every keyframe added in capture order to
+    ``IncrementalFloorplan`` (the pairs that end at it, its single view), then solved to convergence."""
+    pairs = {(m.a, m.b): m for m in ms}
+    views = {m.a: m for m in singles}
+    fp = IncrementalFloorplan(lambda t, a, b, g: views[a] if a == b else pairs[(a, b)], drift=DriftModel())
+    for pano in tour.panos:
+        fp.add_keyframe(pano)
+    if fp.failed or set(pairs) != {(m.a, m.b) for m in fp.graph.measurements}:  # the same pairing rule as the bench's
+        raise RuntimeError(f"the incremental graph paired the tour otherwise: {fp.failed[:3]}")
+    result, rooms = fp.solve()
+    fp.tour.rooms_true = tour.rooms_true
+    s = cli.score(fp.tour, result, rooms, [])
+    return {"ate_m": s["trajectory_error"]["optimised"]["translation_rmse_m"],
+            "ate_deg": s["trajectory_error"]["optimised"]["rotation_rmse_deg"],
+            "iou": s["floorplan"]["optimised"]["iou"], "room_iou": s["floorplan"]["optimised"]["mean_room_iou"],
+            "rooms": len(rooms)}
+
+
 def _translation_error(tour: Tour, m: PairMeasurement) -> float:
     rel = pose2d.compose(pose2d.invert(tour.true_poses[m.a]), tour.true_poses[m.b])
     return float(np.hypot(*(np.asarray(m.pose)[:2] - rel[:2])))
@@ -183,6 +207,7 @@ def score_tour(name: str, tour: Tour, ms: List[PairMeasurement], sv: List[PairMe
         ODO: {**guess_ate, **_plan(tour, [r.polygon for r in odo], tour.guesses)},
         GRAPH: _graph_row(tour, ms, sv, GraphConfig(), wrong),
         NO_SEARCH: _graph_row(tour, ms, sv, GraphConfig(), wrong, candidate_cfg=None),
+        NODE: _node_row(tour, ms, sv),
         GRAPH_PAIRS: _graph_row(tour, ms, sv, GraphConfig(), wrong, PAIR_ROOMS),
         CAUCHY: _graph_row(tour, ms, sv, GraphConfig(robust="cauchy"), wrong),
         SAME_ROOM: _graph_row(tour, [m for m, k in zip(ms, same) if k], sv, GraphConfig(),

@@ -145,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--translation-search-m", type=float_in(0.0, 20.0), default=TRANSLATION_SEARCH_M,
                     help="where a pair's registration fails, search its translation this far (metres) around the "
                          "estimate and let the graph choose among the fits (default %(default)g; 0: off; about "
-                         "0.3 s a searched pair)")
+                         "0.1 s more a searched pair)")
     ap.add_argument("--search-gate", type=float_in(0.0, 1e6, lo_open=True), default=CandidateConfig.gate,
                     help="a searched fit is taken within this squared Mahalanobis distance of the graph's first "
                          "solution (default %(default)g: 4 sigma)")
