@@ -384,8 +384,9 @@ def zind_study(args) -> int:
         ms, singles = _from_json(data["pairs"]), _from_json(data["singles"])
         for name, (gcfg, room_iou) in VARIANTS.items():
             # the earlier study's rooms are the pair layouts' (and its single views only the unpaired panoramas')
-            result, rooms, rooms_guess = cli.solve(tour, ms, singles, drift, gcfg,
-                                                   RoomConfig(iou_threshold=room_iou, layouts="pairs"))
+            result, rooms, rooms_guess, _ = cli.solve(tour, ms, singles, drift, gcfg,
+                                                      RoomConfig(iou_threshold=room_iou, layouts="pairs"),
+                                                      candidate_cfg=None)
             s = cli.score(tour, result, rooms, rooms_guess)
             te, fp = s["trajectory_error"], s["floorplan"]
             rows.append({"seed": seed, "variant": name, "pairs": len(ms), "down_weighted": len(result.down_weighted),

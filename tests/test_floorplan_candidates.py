@@ -50,7 +50,7 @@ def _measurements(tour: Tour, with_candidates: bool = True) -> list:
             wrong = guess.copy()
             wrong[0] += 5.0
             wrong[2] = m.pose[2]
-            cands = (TranslationCandidate(wrong, cov, 0.9), TranslationCandidate(m.pose.copy(), cov, 0.6))
+            cands = (TranslationCandidate(wrong, cov, 0.9), TranslationCandidate(m.pose.copy(), cov, 0.7))
             ms.append(dataclasses.replace(m, pose=np.array([guess[0], guess[1], m.pose[2]]),
                                           translation_registered=False, candidates=cands if with_candidates else ()))
     return ms
@@ -139,7 +139,7 @@ def test_cli_reports_the_search(tmp_path):
     assert cross >= 8
     assert search == {"radius_m": cli.TRANSLATION_SEARCH_M, "gate": 16.0, "with_candidates": cross, "chosen": cross}
     assert sum(f["from_search"] for f in s["pair_factors"]) == cross
-    assert s["pairs"]["yaw_only"] == 0
+    assert s["pairs"]["yaw_only"] == 0 and s["pairs"]["registration_failed"] == cross
     assert s["trajectory_error"]["optimised"]["translation_rmse_m"] < 0.05
 
 
@@ -162,6 +162,11 @@ def test_the_incremental_graph_takes_the_candidates_as_keyframes_arrive():
     assert sum(m.from_search for m in held) == taken
     batch = optimise_tour(tour.guesses, held, DRIFT)
     np.testing.assert_allclose(result.poses, batch.poses, atol=1e-4)
+    # the swapped-out yaw-only factors are gone from iSAM2, not left beside their replacements
+    factors = fp.graph.isam.getFactorsUnsafe()
+    live = sum(factors.at(i) is not None for i in range(factors.size()))
+    assert live == 1 + (len(tour) - 1) + len(held)  # the prior, the odometry, one factor per pair
+    assert result.error_final == pytest.approx(batch.error_final, rel=1e-6)
     # without the check the second room stays off
     off = IncrementalFloorplan(lambda t, a, b, g: by_pair[(a, b)], drift=DRIFT, single_views=False,
                                room_cfg=RoomConfig(layouts="pairs"), candidate_cfg=None)
@@ -192,3 +197,41 @@ def test_single_views_are_measured_at_the_floor_plans_own_threshold():
     assert args.single_view_threshold == cli.SINGLE_VIEW_THRESHOLD == 0.9
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(["t.jsonl", "--out", "o", "--single-view-threshold", "1"])
+
+
+def test_relative_covariance_turns_into_a_s_frame():
+    """An anisotropic pair between two turned poses: the covariance of B's position in A's frame matches samples of
+    the joint marginal (GTSAM's right perturbations X * Exp(d)) pushed through the relative pose."""
+    import gtsam
+
+    true = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 1.1], [3.0, 3.0, 2.3]])
+    guess = true.copy()
+    cov = np.diag([0.3 ** 2, 0.02 ** 2, 0.01 ** 2])  # long along A's x, tight across
+    ms = [dataclasses.replace(measurement_from_truth(true, 1, 2), covariance=cov)]
+    cfg = GraphConfig(pair_sigma_floor_m=0.0, pair_sigma_floor_deg=0.0, unregistered_translation_sigma_m=0.0)
+    drift = DriftModel(0.3, 1.0)  # a small yaw noise keeps the samples in the linear range
+    res = optimise_tour(guess, ms, drift, cfg)
+    got = relative_translation_covariances(guess, ms, res.poses, [(1, 2), (2, 1)], drift, cfg)
+    # the joint marginal, sampled
+    from psmnet_core.floorplan import graph as G
+
+    g = gtsam.NonlinearFactorGraph()
+    g.add(G.prior_factor(0, guess[0], cfg))
+    for k in (1, 2):
+        g.add(G.odometry_factor(k - 1, k, guess[k - 1], guess[k], drift))
+    g.add(G.pair_factor(ms[0], cfg, G.robust_kernel(cfg))[0])
+    values = gtsam.Values()
+    for k, p in enumerate(res.poses):
+        values.insert(k, gtsam.Pose2(*p))
+    joint = gtsam.Marginals(g, values).jointMarginalCovariance(gtsam.KeyVector([1, 2])).fullMatrix()
+    rng = np.random.default_rng(0)
+    d = rng.multivariate_normal(np.zeros(6), joint, 20000)
+    xa, xb = values.atPose2(1), values.atPose2(2)
+    for (a, b), cov_ab in zip([(1, 2), (2, 1)], got):
+        pa, pb = (xa, xb) if a == 1 else (xb, xa)
+        ia, ib = (0, 3) if a == 1 else (3, 0)
+        t = np.array([(pa.compose(gtsam.Pose2.Expmap(s[ia:ia + 3]))).between(pb.compose(gtsam.Pose2.Expmap(s[ib:ib + 3]))).translation()
+                      for s in d])
+        np.testing.assert_allclose(cov_ab, np.cov(t.T), rtol=0.05, atol=2e-4)
+    # the pair is long along A's x: in A's frame the x variance dominates (not in B's, turned by 1.2 rad)
+    assert got[0][0, 0] > 5 * got[0][1, 1]

@@ -11,7 +11,7 @@ import torch
 from psmnet_core.geometry import pose2d
 from psmnet_core.inference import PSMNetEstimator
 from psmnet_core.model import PSMNet
-from psmnet_core.pose.pose_align import AlignConfig, align_pose, extract_boundary, search_translation
+from psmnet_core.pose.pose_align import AlignConfig, align_pose, extract_boundary, grid_offsets, search_translation
 from psmnet_core.synth import make_pair
 from psmnet_core.synth.visibility import floor_mask_among_walls
 
@@ -269,3 +269,12 @@ def test_estimator_searches_wider_where_the_registration_fails(tiny_ckpt):
     np.testing.assert_allclose(plain.pose, res.pose)
     with pytest.raises(ValueError, match="translation_search_m"):
         PSMNetEstimator(model=model, translation_search_m=1e4)
+
+
+def test_the_search_grid_reaches_its_edge_at_every_camera_height():
+    """2.5 m in 0.5 m steps is 11 starts a side whatever the camera height that turns metres into units."""
+    for h in np.arange(1.0, 2.0, 0.01):
+        offsets = grid_offsets(2.5 / h, 0.5 / h)
+        assert len(offsets) == 11, h
+        assert offsets[-1] * h == pytest.approx(2.5) and offsets[0] == -offsets[-1]
+    assert len(grid_offsets(0.0, 0.5)) == 1 and len(grid_offsets(0.4, 0.5)) == 1

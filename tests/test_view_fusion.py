@@ -163,9 +163,11 @@ def test_single_view_layout_is_the_blend_s_single_view_polygon_in_metres():
     expect = mask_to_polygon(prob, est.grid, threshold=est.mask_threshold).polygon * h
     got = est.single_view_layout(img, h)
     assert len(got) >= 3 and got.shape == expect.shape and np.allclose(got, expect)
-    # a floor plan's own level: the same map cut at another threshold
-    tight = mask_to_polygon(prob, est.grid, threshold=0.52).polygon * h
-    got = est.single_view_layout(img, h, mask_threshold=0.52)
+    # a floor plan's own level: the same map cut at another threshold (the random model's map lies in 0.575-0.6)
+    level = float(np.median(prob))
+    tight = mask_to_polygon(prob, est.grid, threshold=level).polygon * h
+    assert not (tight.shape == expect.shape and np.allclose(tight, expect))  # a different polygon
+    got = est.single_view_layout(img, h, mask_threshold=level)
     assert got.shape == tight.shape and np.allclose(got, tight)
     with pytest.raises(ValueError, match="mask_threshold"):
         est.single_view_layout(img, h, mask_threshold=1.0)

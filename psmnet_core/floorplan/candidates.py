@@ -28,7 +28,8 @@ from .tour import DriftModel
 @dataclass(frozen=True)
 class CandidateConfig:
     # squared Mahalanobis distance (2 dof) of a candidate's translation from the first pass's relative
-    # translation, under both covariances: 16 is 4 sigma (chosen on synthetic tours 20-39, docs/floorplan.md)
+    # translation, under both covariances: a right fit lies beyond 16 with probability 3e-4 (chosen on synthetic
+    # tours 20-39, docs/floorplan.md)
     gate: float = 16.0
     sigma_floor_m: float = 0.05  # added to the two covariances' sum in the gate
     # added (as a variance) to a taken candidate's translation sigmas: a fit found by searching is less sure

@@ -148,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "0.1 s more a searched pair)")
     ap.add_argument("--search-gate", type=float_in(0.0, 1e6, lo_open=True), default=CandidateConfig.gate,
                     help="a searched fit is taken within this squared Mahalanobis distance of the graph's first "
-                         "solution (default %(default)g: 4 sigma)")
+                         "solution (default %(default)g)")
     ap.add_argument("--single-view-threshold", type=float_in(0.0, 1.0, lo_open=True, hi_open=True),
                     default=SINGLE_VIEW_THRESHOLD,
                     help="floor level of the single-view layouts the rooms are made of (default %(default)g; a "
@@ -212,6 +212,13 @@ def _pair_factor_rows(tour: Tour, measurements: Sequence[PairMeasurement], resul
             row["measurement_error_m"], row["measurement_error_deg"] = float(t_err), float(r_err)
         rows.append(row)
     return rows
+
+
+def _search_radius(measure: Any, args: argparse.Namespace) -> float:
+    """The search radius the estimator runs with (0 where it cannot search: --pose-refinement sp2), or the
+    option's where the measure is not the estimator's."""
+    est = getattr(measure, "estimator", None)
+    return float(getattr(est, "translation_search_m", args.translation_search_m))
 
 
 def solve(tour: Tour, measurements: Sequence[PairMeasurement], singles: Sequence[PairMeasurement],
@@ -318,6 +325,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
     t_graph = time.time()
     room_cfg = RoomConfig(iou_threshold=args.room_iou, layouts=args.room_layouts)
     searched = sum(bool(m.candidates) for m in measurements)
+    failed_registrations = sum(not m.translation_registered for m in measurements)
     result, rooms, rooms_guess, measurements = solve(tour, measurements, singles, drift, graph_cfg, room_cfg,
                                                      CandidateConfig(gate=args.search_gate))
     t_write = time.time()
@@ -327,8 +335,11 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
         "input": str(args.input), "panoramas": len(tour), "skipped": tour.skipped,
         "pairs": {"selected": len(pairs), "estimated": len(measurements), "failed": failed,
                   "single_views": len(singles),
+                  # the pairs whose translation the graph did not get: the registration failed and no searched
+                  # fit was taken (registration_failed counts them before the search's fits)
                   "yaw_only": sum(not m.translation_registered for m in measurements),
-                  "translation_search": {"radius_m": args.translation_search_m, "gate": args.search_gate,
+                  "registration_failed": failed_registrations,
+                  "translation_search": {"radius_m": _search_radius(measure, args), "gate": args.search_gate,
                                          "with_candidates": searched,
                                          "chosen": sum(m.from_search for m in measurements)}},
         "graph": {"robust": args.robust, "robust_k": args.robust_k,

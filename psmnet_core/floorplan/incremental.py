@@ -307,7 +307,10 @@ class IncrementalFloorplan:
         except Exception:
             self.tour.panos.pop()  # the graph refused it: the keyframe is not kept
             raise
-        report.from_search = self._take_candidates(len(measurements))
+        try:
+            report.from_search = self._take_candidates(len(measurements))
+        except Exception as exc:  # noqa: BLE001 - the keyframe stays with its yaw-only pairs
+            report.failed.append(f"{pano.id} (translation search): {type(exc).__name__}: {exc}")
         # every keyframe's own layout when the rooms are made of single views, else only where no pair gave one
         wanted = self.room_cfg.layouts == "single_views" or not any(len(m.layout) >= 3 for m in measurements)
         if self.single_views and wanted:

@@ -476,6 +476,13 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     return _checked(f, k, pose_init, n, cfg)
 
 
+def grid_offsets(radius: float, step: float) -> np.ndarray:
+    """The search grid's offsets along one axis: multiples of ``step`` within ``radius`` (the edge included even
+    where radius / step rounds below an integer: 2.5 / 0.5 in camera heights of 1.52 m gives 4.999...)."""
+    n = math.floor(radius / step + 1e-9)
+    return np.arange(-n, n + 1) * step
+
+
 def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, pose_init_units,
                        radius: float, step: float, config: Optional[AlignConfig] = None) -> List[AlignResult]:
     """Every reliable registration within ``radius`` of the initial translation (camera heights), the yaw
@@ -491,7 +498,7 @@ def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.n
     v, _, n = _views(anchor_floor_prob, secondary_floor_prob, cfg)
     if v is None:
         return []
-    offsets = np.arange(-math.floor(radius / step), math.floor(radius / step) + 1) * step
+    offsets = grid_offsets(radius, step)
     dx, dy = np.meshgrid(offsets, offsets, indexing="ij")
     starts = np.repeat(pose_init[None], dx.size, 0)
     starts[:, 0] += dx.ravel()
