@@ -75,7 +75,7 @@ def test_the_gate_takes_the_candidate_that_fits_the_graph_not_the_best_score():
     tour = _two_rooms()
     ms = _measurements(tour)
     first = optimise_tour(tour.guesses, ms, DRIFT)
-    chosen_ms, changed = choose_candidates(tour.guesses, ms, first, DRIFT)
+    chosen_ms, changed = choose_candidates(tour.guesses, ms, first.poses, DRIFT)
     cross = [i for i, m in enumerate(ms) if m.candidates]
     assert changed == cross  # every pair across the door took one
     for i in cross:
@@ -87,7 +87,7 @@ def test_the_gate_takes_the_candidate_that_fits_the_graph_not_the_best_score():
     for i in set(range(len(ms))) - set(cross):
         assert chosen_ms[i] is ms[i]
     # a gate too tight for the 2 m drift takes nothing
-    _, none = choose_candidates(tour.guesses, ms, first, DRIFT, cfg=CandidateConfig(gate=0.1))
+    _, none = choose_candidates(tour.guesses, ms, first.poses, DRIFT, cfg=CandidateConfig(gate=0.1))
     assert none == []
 
 

@@ -20,8 +20,7 @@ import gtsam
 import numpy as np
 
 from ..geometry import pose2d
-from .graph import (GraphConfig, GraphResult, PairMeasurement, _pose2, odometry_factor, pair_factor, prior_factor,
-                    robust_kernel)
+from .graph import GraphConfig, PairMeasurement, _pose2, build_graph
 from .tour import DriftModel
 
 
@@ -57,14 +56,7 @@ def relative_translation_covariances(guesses: np.ndarray, measurements: Sequence
     """The (2, 2) covariance, in A's frame, of B's position relative to A at the graph's solution ``poses``
     (N, 3), for each (a, b) of ``pairs``: from the joint marginal of the two poses (the graph rebuilt as
     ``optimise_tour`` builds it, linearised at ``poses``)."""
-    guesses = np.asarray(guesses, np.float64).reshape(-1, 3)
-    graph = gtsam.NonlinearFactorGraph()
-    graph.add(prior_factor(0, guesses[0], cfg))
-    for k in range(1, len(guesses)):
-        graph.add(odometry_factor(k - 1, k, guesses[k - 1], guesses[k], drift))
-    kernel = robust_kernel(cfg)
-    for m in measurements:
-        graph.add(pair_factor(m, cfg, kernel)[0])
+    graph, _, _ = build_graph(np.asarray(guesses, np.float64).reshape(-1, 3), measurements, drift, cfg)
     values = gtsam.Values()
     for k, p in enumerate(np.asarray(poses, np.float64).reshape(-1, 3)):
         values.insert(k, _pose2(p))
@@ -87,7 +79,7 @@ def choose_candidate(m: PairMeasurement, relative: np.ndarray, relative_cov: np.
     """``m`` measuring its best-scoring candidate inside the gate around the graph's relative pose ``relative``
     (B in A, (3,)) with its translation covariance ``relative_cov`` (2, 2; A's frame), or None when none lies
     inside (or the pair's translation was registered, or it has no candidates). The yaw stays the pair's."""
-    if m.translation_registered or not m.candidates:
+    if not _searched(m):
         return None
     floor = np.eye(2) * cfg.sigma_floor_m ** 2
     best = None
@@ -108,22 +100,29 @@ def choose_candidate(m: PairMeasurement, relative: np.ndarray, relative_cov: np.
     return dataclasses.replace(m, pose=pose, covariance=cov, translation_registered=True, from_search=True)
 
 
-def choose_candidates(guesses: np.ndarray, measurements: Sequence[PairMeasurement], result: GraphResult,
+def _searched(m: PairMeasurement) -> bool:
+    """A pair with search fits to choose among: its registration failed and the estimator searched wider."""
+    return bool(m.candidates) and not m.translation_registered
+
+
+def choose_candidates(guesses: np.ndarray, measurements: Sequence[PairMeasurement], poses: np.ndarray,
                       drift: DriftModel = DriftModel(), graph_cfg: GraphConfig = GraphConfig(),
-                      cfg: CandidateConfig = CandidateConfig()) -> Tuple[List[PairMeasurement], List[int]]:
+                      cfg: CandidateConfig = CandidateConfig(),
+                      among: Optional[Sequence[int]] = None) -> Tuple[List[PairMeasurement], List[int]]:
     """The measurements with each candidate-bearing pair's translation replaced by its best candidate inside
-    the gate around ``result`` (the graph solved without candidates), and the indices of the pairs changed.
-    A pair whose translation was registered, or whose candidates all lie outside the gate, is kept as it is."""
-    todo = [i for i, m in enumerate(measurements) if m.candidates and not m.translation_registered]
-    if not todo:
-        return list(measurements), []
-    covs = relative_translation_covariances(guesses, measurements, result.poses,
-                                            [(measurements[i].a, measurements[i].b) for i in todo], drift, graph_cfg)
+    the gate around the graph's solution ``poses`` (N, 3; solved without those candidates), and the indices of
+    the pairs changed. ``among``: only these pairs (None: all; the node, a new keyframe's). A pair whose
+    translation was registered, or whose candidates all lie outside the gate, is kept as it is."""
+    todo = [i for i in (range(len(measurements)) if among is None else among) if _searched(measurements[i])]
     out = list(measurements)
+    if not todo:
+        return out, []
+    covs = relative_translation_covariances(guesses, measurements, poses,
+                                            [(measurements[i].a, measurements[i].b) for i in todo], drift, graph_cfg)
     changed = []
     for i, cov_rel in zip(todo, covs):
         m = measurements[i]
-        chosen = choose_candidate(m, pose2d.compose(pose2d.invert(result.poses[m.a]), result.poses[m.b]), cov_rel, cfg)
+        chosen = choose_candidate(m, pose2d.compose(pose2d.invert(poses[m.a]), poses[m.b]), cov_rel, cfg)
         if chosen is not None:
             out[i] = chosen
             changed.append(i)

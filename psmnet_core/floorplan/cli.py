@@ -232,7 +232,8 @@ def solve(tour: Tour, measurements: Sequence[PairMeasurement], singles: Sequence
     result, the rooms, the baseline's rooms and the measurements of the last solution."""
     result = optimise_tour(tour.guesses, measurements, drift, graph_cfg)
     if candidate_cfg is not None and any(m.candidates for m in measurements):
-        measurements, chosen = choose_candidates(tour.guesses, measurements, result, drift, graph_cfg, candidate_cfg)
+        measurements, chosen = choose_candidates(tour.guesses, measurements, result.poses, drift, graph_cfg,
+                                                 candidate_cfg)
         if chosen:
             result = optimise_tour(tour.guesses, measurements, drift, graph_cfg)
     h = float(np.median([p.camera_height for p in tour.panos]))

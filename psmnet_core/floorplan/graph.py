@@ -160,10 +160,10 @@ def pair_report(index: int, m: PairMeasurement, factor: Any, base: Any, kernel: 
     return PairFactorReport(index, m.a, m.b, r, w, w < cfg.down_weight_threshold)
 
 
-def optimise_tour(guesses: np.ndarray, measurements: Sequence[PairMeasurement], drift: DriftModel = DriftModel(),
-                  cfg: GraphConfig = GraphConfig()) -> GraphResult:
-    """Optimise the poses (N, 3) of a tour from its guesses (also the initial values) and pair estimates."""
-    guesses = np.asarray(guesses, np.float64).reshape(-1, 3)
+def build_graph(guesses: np.ndarray, measurements: Sequence[PairMeasurement], drift: DriftModel = DriftModel(),
+                cfg: GraphConfig = GraphConfig()) -> Tuple[Any, Any, List[Tuple[Any, Any]]]:
+    """The tour's factor graph (the prior, the odometry, one robust factor per pair), the kernel and each pair's
+    (factor, base noise): ``optimise_tour``'s graph, and the one its marginals are taken from (candidates.py)."""
     n = len(guesses)
     if n == 0:
         raise ValueError("pose graph: the tour has no panoramas")
@@ -179,6 +179,15 @@ def optimise_tour(guesses: np.ndarray, measurements: Sequence[PairMeasurement], 
         factor, base = pair_factor(m, cfg, kernel)
         graph.add(factor)
         pair_factors.append((factor, base))
+    return graph, kernel, pair_factors
+
+
+def optimise_tour(guesses: np.ndarray, measurements: Sequence[PairMeasurement], drift: DriftModel = DriftModel(),
+                  cfg: GraphConfig = GraphConfig()) -> GraphResult:
+    """Optimise the poses (N, 3) of a tour from its guesses (also the initial values) and pair estimates."""
+    guesses = np.asarray(guesses, np.float64).reshape(-1, 3)
+    n = len(guesses)
+    graph, kernel, pair_factors = build_graph(guesses, measurements, drift, cfg)
     initial = gtsam.Values()
     for k in range(n):
         initial.insert(k, _pose2(guesses[k]))

@@ -24,7 +24,7 @@ import gtsam
 import numpy as np
 
 from ..geometry import pose2d
-from .candidates import CandidateConfig, choose_candidate, relative_translation_covariances
+from .candidates import CandidateConfig, choose_candidates
 from .graph import (GraphConfig, GraphResult, PairMeasurement, odometry_factor, pair_factor, pair_noise_covariance,
                     pair_report, prior_factor, robust_kernel)
 from .pairs import PairingConfig, pair_distance
@@ -328,20 +328,11 @@ class IncrementalFloorplan:
         if self.candidate_cfg is None:
             return 0
         ms = self.graph.measurements
-        todo = [i for i in range(len(ms) - n_new, len(ms)) if ms[i].candidates and not ms[i].translation_registered]
-        if not todo:
-            return 0
-        poses = self.graph.poses
-        covs = relative_translation_covariances(np.array(self.graph.guesses), ms, poses,
-                                                [(ms[i].a, ms[i].b) for i in todo], self.graph.drift, self.graph_cfg)
-        taken = 0
-        for i, cov in zip(todo, covs):
-            m = ms[i]
-            chosen = choose_candidate(m, pose2d.compose(pose2d.invert(poses[m.a]), poses[m.b]), cov, self.candidate_cfg)
-            if chosen is not None:
-                self.graph.replace_pair(i, chosen)
-                taken += 1
-        return taken
+        chosen, changed = choose_candidates(np.array(self.graph.guesses), ms, self.graph.poses, self.graph.drift,
+                                            self.graph_cfg, self.candidate_cfg, among=range(len(ms) - n_new, len(ms)))
+        for i in changed:
+            self.graph.replace_pair(i, chosen[i])
+        return len(changed)
 
     def solve(self) -> Tuple[GraphResult, List[Room]]:
         """The graph refined to convergence, and the rooms through its poses (without the layouts of the pairs
