@@ -148,12 +148,8 @@ def _graph_row(tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasurem
                candidate_cfg: Optional[CandidateConfig] = CandidateConfig()) -> Dict[str, Any]:
     """psmnet-floorplan's graph and rooms on these pairs: ATE, floor plan, and which factors it rejected."""
     result, rooms, _, used = cli.solve(tour, ms, singles, DriftModel(), cfg, room_cfg, candidate_cfg)
-    s = cli.score(tour, result, rooms, [])
     rejected = [r.down_weighted for r in result.pairs]
-    return {"ate_m": s["trajectory_error"]["optimised"]["translation_rmse_m"],
-            "ate_deg": s["trajectory_error"]["optimised"]["rotation_rmse_deg"],
-            "iou": s["floorplan"]["optimised"]["iou"], "room_iou": s["floorplan"]["optimised"]["mean_room_iou"],
-            "rooms": len(rooms), "pairs": len(ms), "rejected": int(sum(rejected)), "wrong": int(sum(wrong)),
+    return {**_scored(tour, result, rooms), "pairs": len(ms), "rejected": int(sum(rejected)), "wrong": int(sum(wrong)),
             "rejected_wrong": int(sum(x and y for x, y in zip(rejected, wrong))),
             # the wide search's translations the graph took, and how many of those lie within 0.3 m of the truth
             "chosen": int(sum(m.from_search for m in used)),
@@ -172,7 +168,12 @@ def _node_row(tour: Tour, ms: List[PairMeasurement], singles: List[PairMeasureme
         raise RuntimeError(f"the incremental graph paired the tour otherwise: {fp.failed[:3]}")
     result, rooms = fp.solve()
     fp.tour.rooms_true = tour.rooms_true
-    s = cli.score(fp.tour, result, rooms, [])
+    return _scored(fp.tour, result, rooms)
+
+
+def _scored(tour: Tour, result: Any, rooms: Sequence[Any]) -> Dict[str, Any]:
+    """A solution's trajectory error and floor plan as psmnet-floorplan scores them (cli.score)."""
+    s = cli.score(tour, result, rooms, [])
     return {"ate_m": s["trajectory_error"]["optimised"]["translation_rmse_m"],
             "ate_deg": s["trajectory_error"]["optimised"]["rotation_rmse_deg"],
             "iou": s["floorplan"]["optimised"]["iou"], "room_iou": s["floorplan"]["optimised"]["mean_room_iou"],
@@ -254,6 +255,16 @@ def synthetic_tour(k: int, folder: Path, width: int) -> Tour:
     return read_tour_jsonl(folder / synth_tour.TOUR_FILE)
 
 
+def cache_tag(max_pair_distance: float = PairingConfig.max_distance_m, pose_refinement: str = "sp2+align",
+              translation_search_m: float = 0.0) -> str:
+    """The part of a cached tour's file names that says how its pairs were chosen and estimated (the readers of
+    the cache, sweep_graph_settings.py and draw_graph_settings.py, name it the same way)."""
+    tag = f"{max_pair_distance:g}_{pose_refinement}"
+    if translation_search_m > 0:  # the same estimates plus the search's candidates
+        tag += f"_search{translation_search_m:g}"
+    return tag
+
+
 def _mean(rows: List[Dict[str, Any]], method: str, key: str) -> float:
     return float(np.mean([r["methods"][method][key] for r in rows]))
 
@@ -321,9 +332,7 @@ def synthetic_main(args) -> int:
 
 
     pairing = PairingConfig(args.max_pair_distance)
-    tag = f"{args.max_pair_distance:g}_{args.pose_refinement}"
-    if args.translation_search_m > 0:  # the same estimates plus the search's candidates
-        tag += f"_search{args.translation_search_m:g}"
+    tag = cache_tag(args.max_pair_distance, args.pose_refinement, args.translation_search_m)
     rows = []
     t_start = time.time()
     for k in range(args.synthetic):

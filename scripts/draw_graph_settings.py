@@ -36,7 +36,6 @@ from psmnet_core.floorplan import cli  # noqa: E402
 from psmnet_core.floorplan.candidates import CandidateConfig  # noqa: E402
 from psmnet_core.floorplan.graph import GraphConfig  # noqa: E402
 from psmnet_core.floorplan.output import draw_floorplan  # noqa: E402
-from psmnet_core.floorplan.pairs import PairingConfig  # noqa: E402
 from psmnet_core.floorplan.rooms import RoomConfig  # noqa: E402
 from psmnet_core.floorplan.tour import DriftModel, read_zind_tour  # noqa: E402
 from psmnet_core.viz import write_png  # noqa: E402
@@ -92,26 +91,20 @@ def main() -> int:
         left = GraphConfig(**_setting(args.left))
     except (TypeError, ValueError, SyntaxError) as exc:
         raise SystemExit(f"--left {args.left!r}: {exc}")
-    tag = f"{PairingConfig().max_distance_m:g}_sp2+align"
-    if args.translation_search_m > 0:
-        tag += f"_search{args.translation_search_m:g}"
-    tours = []
-    for k in args.tours:
-        name = f"seed_{k:02d}"
-        tours.append((f"synthetic tour {k}", *sg.cached(args.bench / f"{name}_{args.width}_{tag}",
-                                                        lambda k=k, name=name: bf.synthetic_tour(k, args.bench / "tours" / name, args.width),
-                                                        args.single_view_threshold)))
+    tag = bf.cache_tag(translation_search_m=args.translation_search_m)
+    # (name, cache, the tour's maker) of each tour drawn
+    wanted = [(f"synthetic tour {k}", args.bench / f"seed_{k:02d}_{args.width}_{tag}",
+               lambda k=k: bf.synthetic_tour(k, args.bench / "tours" / f"seed_{k:02d}", args.width)) for k in args.tours]
     if args.zind:
-        tours.append(("ZInD", *sg.cached(args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0),
-                                         args.single_view_threshold)))
-    if not tours:
+        wanted.append(("ZInD", args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0)))
+    if not wanted:
         raise SystemExit("nothing to draw: give --tours and/or --zind")
+    tours = [(name, *sg.cached(cache, make, args.single_view_threshold)) for name, cache, make in wanted]
     left_sv = [None] * len(tours)
     if args.left_single_view_threshold is not None:
-        cache = [args.bench / f"seed_{k:02d}_{args.width}_{tag}" for k in args.tours]
-        cache += [args.bench / f"zind_seed0_{tag}"] if args.zind else []
-        left_sv = [bf.measure_tour(t[1], c, None, None, SimpleNamespace(single_view_threshold=args.left_single_view_threshold))[1]
-                   for t, c in zip(tours, cache)]
+        left_sv = [bf.measure_tour(t[1], cache, None, None,
+                                   SimpleNamespace(single_view_threshold=args.left_single_view_threshold))[1]
+                   for t, (_, cache, _) in zip(tours, wanted)]
     rows = []
     for (name, tour, ms, sv), sv_left in zip(tours, left_sv):
         label = args.left + (" without the search" if args.left_without_search else "")

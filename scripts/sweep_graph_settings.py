@@ -27,7 +27,6 @@ import bench_floorplan as bf  # noqa: E402
 from psmnet_core.floorplan import cli  # noqa: E402
 from psmnet_core.floorplan.candidates import CandidateConfig  # noqa: E402
 from psmnet_core.floorplan.graph import GraphConfig  # noqa: E402
-from psmnet_core.floorplan.pairs import PairingConfig  # noqa: E402
 from psmnet_core.floorplan.tour import DriftModel, read_zind_tour  # noqa: E402
 
 
@@ -68,9 +67,7 @@ def main() -> int:
                     help="read the single views cached at this floor level")
     ap.add_argument("--zind", type=Path, default=None)
     args = ap.parse_args()
-    tag = f"{PairingConfig().max_distance_m:g}_sp2+align"
-    if args.translation_search_m > 0:
-        tag += f"_search{args.translation_search_m:g}"
+    tag = bf.cache_tag(translation_search_m=args.translation_search_m)
     lo, hi = (int(x) for x in args.tours.split("-"))
     tours = []
     for k in range(lo, hi + 1):
