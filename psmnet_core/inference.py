@@ -110,6 +110,12 @@ def _snap_to_lines(pose: torch.Tensor, guess: torch.Tensor, candidates: Sequence
     return out
 
 
+def _in_metres(pose_units: np.ndarray, cov_units: Optional[np.ndarray], h: float) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """A pose (3,) and its (3, 3) covariance (or None) from camera-height units into metres (the yaw as it is)."""
+    s = np.array([h, h, 1.0])
+    return np.asarray(pose_units, np.float64) * s, None if cov_units is None else np.asarray(cov_units) * np.outer(s, s)
+
+
 def registration_logits(stage: Any, single_view_equi: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
                         single_view_share: float = 0.0) -> Tuple[torch.Tensor, torch.Tensor]:
     """The equirect floor logits (anchors', secondaries') whose boundaries the registration aligns: PSMNet's
@@ -612,7 +618,7 @@ class PSMNetEstimator:
                 timing["batch_size"] = float(len(pairs))
             results.append(
                 PairEstimate(
-                    pose=np.array([pose_units[0] * h, pose_units[1] * h, pose_units[2]]),
+                    pose=_in_metres(pose_units, None, h)[0],
                     covariance=cov,
                     layout=layout,
                     topdown_prob=prob[k],
@@ -647,11 +653,9 @@ class PSMNetEstimator:
             h = pairs[k].camera_height
             for res in search_translation(prob_a[k], prob_b[k], start[k], self.translation_search_m / h,
                                           self.translation_search_step_m / h, cfg):
-                cov = np.zeros((3, 3))
-                cov[:2, :2] = res.covariance[:2, :2] * h * h
+                pose, cov = _in_metres(res.pose, res.covariance, h)  # the yaw row is zero: the yaw was held
                 cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
-                found[k].append(TranslationCandidate(np.array([res.pose[0] * h, res.pose[1] * h, res.pose[2]]),
-                                                     cov, float(res.score)))
+                found[k].append(TranslationCandidate(pose, cov, float(res.score)))
             ms[k] = (time.perf_counter() - t0) * 1e3
         return found, ms
 
@@ -663,8 +667,7 @@ class PSMNetEstimator:
         if res.reason:
             info["reason"] = res.reason
         if res.reliable:
-            s = np.array([h, h, 1.0])
-            cov_m = res.covariance * np.outer(s, s)  # camera heights -> metres
+            cov_m = _in_metres(res.pose, res.covariance, h)[1]
         return cov_m, info
 
     # ------------------------------------------------------------------------------------------
