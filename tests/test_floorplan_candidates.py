@@ -213,13 +213,9 @@ def test_relative_covariance_turns_into_a_s_frame():
     res = optimise_tour(guess, ms, drift, cfg)
     got = relative_translation_covariances(guess, ms, res.poses, [(1, 2), (2, 1)], drift, cfg)
     # the joint marginal, sampled
-    from psmnet_core.floorplan import graph as G
+    from psmnet_core.floorplan.graph import build_graph
 
-    g = gtsam.NonlinearFactorGraph()
-    g.add(G.prior_factor(0, guess[0], cfg))
-    for k in (1, 2):
-        g.add(G.odometry_factor(k - 1, k, guess[k - 1], guess[k], drift))
-    g.add(G.pair_factor(ms[0], cfg, G.robust_kernel(cfg))[0])
+    g, _, _ = build_graph(guess, ms, drift, cfg)
     values = gtsam.Values()
     for k, p in enumerate(res.poses):
         values.insert(k, gtsam.Pose2(*p))
