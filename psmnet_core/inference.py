@@ -29,7 +29,7 @@ from .estimator_options import (BACKENDS, DEFAULT_POSE_REFINEMENT, MAX_POSE_TRAN
                                 POLYGON_METHODS, POSE_REFINEMENTS, EstimatorOptions)
 from .estimate import PairEstimate, TranslationCandidate
 from .geometry.equirect import check_equirect_shape
-from .pose.pose_align import AlignConfig, BoundaryPoseRefiner, search_translation
+from .pose.pose_align import AlignConfig, BoundaryPoseRefiner, member_probs, pair_spreads, search_translation
 from .layout.two_way import canvas_grid, two_way_probs
 from .layout.mirror import mirrored_joint_probs
 from .layout.view_fusion import blend_with_single_views, single_view_outputs
@@ -128,11 +128,23 @@ def registration_logits(stage: Any, single_view_equi: Optional[Tuple[torch.Tenso
     return logits_a, logits_b
 
 
+def boundary_members(stage: Any, single_view_passes: Optional[Tuple[Sequence[torch.Tensor], Sequence[torch.Tensor]]],
+                     single_view_share: float = 0.0) -> Optional[Tuple[list, list]]:
+    """The logits blended into the registration's boundaries, each on its own (anchors', secondaries'): PSMNet's
+    and every pass of the single-view model (``single_view_outputs``' ``equi_passes``); None without the single
+    views (nothing to compare)."""
+    if single_view_passes is None or single_view_share <= 0.0:
+        return None
+    return ([stage.equi_logits_anchor, *single_view_passes[0]], [stage.equi_logits_secondary, *single_view_passes[1]])
+
+
 def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Tensor, pose_guess: torch.Tensor,
                pose_refinement: str, align_config: Optional[Any] = None, yaw_from_lines: bool = False,
                line_candidates: Optional[Sequence[Optional[np.ndarray]]] = None,
                single_view_equi: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
-               single_view_share: float = 0.0) -> Tuple[dict, list]:
+               single_view_share: float = 0.0,
+               single_view_passes: Optional[Tuple[Sequence[torch.Tensor], Sequence[torch.Tensor]]] = None,
+               ) -> Tuple[dict, list]:
     """The network as the estimator and the evaluation run it: pose stage -> refinement -> layout stage.
 
     ``pose_refinement``: "none" (the layout through the guess, taken as exact), "sp2" (through SP2's pose)
@@ -172,7 +184,8 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
             narrow = dataclasses.replace(base, **LINE_YAW_ALIGN)
             refiner = BoundaryPoseRefiner(base)
             logits_a, logits_b = registration_logits(stage, single_view_equi, single_view_share)
-            pose = refiner(pose.detach(), logits_a, logits_b, configs=[narrow if u else base for u in use_lines])
+            pose = refiner(pose.detach(), logits_a, logits_b, configs=[narrow if u else base for u in use_lines],
+                           members=boundary_members(stage, single_view_passes, single_view_share))
             align = refiner.results
     out = {
         "equi_logits_anchor": stage.equi_logits_anchor,
@@ -559,7 +572,8 @@ class PSMNetEstimator:
                                     yaw_from_lines=self.yaw_from_lines,
                                     line_candidates=[p.line_candidates for p in pairs],
                                     single_view_equi=None if views is None else views["equi_logits"],
-                                    single_view_share=self.single_view_blend)
+                                    single_view_share=self.single_view_blend,
+                                    single_view_passes=None if views is None else views["equi_passes"])
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
             prob, mirror_ms = layout_probs(self.model, a, b, out, self.grid,
@@ -648,11 +662,13 @@ class PSMNetEstimator:
         prob_b = torch.sigmoid(logits_b[:, 0]).float().cpu().numpy()
         start = out["pose"].double().cpu().numpy()  # an unreliable pair's pose is the registration's start
         cfg = dataclasses.replace(self.align_config or AlignConfig(), **LINE_YAW_ALIGN)
+        members = member_probs(boundary_members(out["stage"], None if views is None else views["equi_passes"],
+                                                self.single_view_blend))
         for k in todo:
             t0 = time.perf_counter()
             h = pairs[k].camera_height
             for res in search_translation(prob_a[k], prob_b[k], start[k], self.translation_search_m / h,
-                                          self.translation_search_step_m / h, cfg):
+                                          self.translation_search_step_m / h, cfg, *pair_spreads(members, k, cfg)):
                 pose, cov = _in_metres(res.pose, res.covariance, h)  # the yaw row is zero: the yaw was held
                 cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
                 found[k].append(TranslationCandidate(pose, cov, float(res.score)))

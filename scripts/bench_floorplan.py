@@ -60,6 +60,7 @@ from psmnet_core.floorplan.pairs import PairingConfig, select_pairs  # noqa: E40
 from psmnet_core.floorplan.rooms import RoomConfig, build_rooms, room_layouts  # noqa: E402
 from psmnet_core.floorplan.tour import DriftModel, Tour, read_tour_jsonl, read_zind_tour, relative_guess  # noqa: E402
 from psmnet_core.geometry import pose2d  # noqa: E402
+from psmnet_core.pose.pose_align import AlignConfig  # noqa: E402
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "psmnet_core" / "weights"
 
@@ -256,12 +257,15 @@ def synthetic_tour(k: int, folder: Path, width: int) -> Tour:
 
 
 def cache_tag(max_pair_distance: float = PairingConfig.max_distance_m, pose_refinement: str = "sp2+align",
-              translation_search_m: float = 0.0) -> str:
+              translation_search_m: float = 0.0, spread_weight: Optional[float] = None) -> str:
     """The part of a cached tour's file names that says how its pairs were chosen and estimated (the readers of
     the cache, sweep_graph_settings.py and draw_graph_settings.py, name it the same way)."""
     tag = f"{max_pair_distance:g}_{pose_refinement}"
     if translation_search_m > 0:  # the same estimates plus the search's candidates
         tag += f"_search{translation_search_m:g}"
+    spread = AlignConfig().spread_weight if spread_weight is None else spread_weight
+    if spread > 0 and pose_refinement == "sp2+align":  # the same poses, the covariances with the boundary spread
+        tag += f"_spread{spread:g}s{AlignConfig().spread_covariance_scale:g}"
     return tag
 
 
@@ -269,7 +273,10 @@ def _mean(rows: List[Dict[str, Any]], method: str, key: str) -> float:
     return float(np.mean([r["methods"][method][key] for r in rows]))
 
 
-def print_tables(rows: List[Dict[str, Any]], zind: Optional[Dict[str, Any]], args) -> str:
+def print_tables(rows: List[Dict[str, Any]], zind: Optional[Dict[str, Any]], args,
+                 more_zind: Sequence[Dict[str, Any]] = ()) -> str:
+    """The main table (synthetic means and the first ZInD drift seed) and one row per tour; ``more_zind``: the
+    ZInD tour under further drift seeds, a row each and their mean ratio."""
     lines = []
     sets = ([(f"synthetic, mean of {len(rows)}", rows)] if rows else []) + ([("ZInD sample tour", [zind])] if zind else [])
     lines.append("| tours | method | ATE RMSE (m / deg) | pair factors rejected | of those truly wrong | "
@@ -297,7 +304,7 @@ def print_tables(rows: List[Dict[str, Any]], zind: Optional[Dict[str, Any]], arg
     lines.append("| tour | panoramas / rooms | pairs (same room) | ATE odometry -> graph (m) | ratio | floor-plan IoU "
                  "single view / odometry / graph | graph - single view (points) |")
     lines.append("|---|---|---|---|---|---|---|")
-    for r in rows + ([zind] if zind else []):
+    for r in rows + ([zind] if zind else []) + list(more_zind):
         mm = r["methods"]
         a0, a1 = mm[ODO]["ate_m"], mm[GRAPH]["ate_m"]
         i0, i1, i2 = (mm[k]["iou"] for k in (SV, ODO, GRAPH))
@@ -313,9 +320,22 @@ def print_tables(rows: List[Dict[str, Any]], zind: Optional[Dict[str, Any]], arg
                      f"per tour median {np.median(ratios):.2f} (target <= 0.33: met in {sum(x <= 1 / 3 for x in ratios)} of "
                      f"{len(rows)}). Floor-plan IoU graph - odometry+single-view: mean {np.mean(gains):+.1f} points "
                      f"(target >= +10: met in {sum(g >= 10 for g in gains)} of {len(rows)}).")
+    zs = ([zind] if zind else []) + list(more_zind)
+    if len(zs) > 1:
+        zr = [r["methods"][GRAPH]["ate_m"] / max(r["methods"][ODO]["ate_m"], 1e-9) for r in zs]
+        zg = [100 * (r["methods"][GRAPH]["iou"] - r["methods"][SV]["iou"]) for r in zs]
+        lines.append(f"ZInD over {len(zs)} drift seeds: ATE {_mean(zs, ODO, 'ate_m'):.3f} -> {_mean(zs, GRAPH, 'ate_m'):.3f} m "
+                     f"(ratio of the means {_mean(zs, GRAPH, 'ate_m') / _mean(zs, ODO, 'ate_m'):.2f}; per seed "
+                     f"{', '.join(f'{x:.2f}' for x in zr)}); floor-plan IoU graph - odometry+single-view: mean "
+                     f"{np.mean(zg):+.1f} points (per seed {', '.join(f'{x:+.1f}' for x in zg)}).")
     text = "\n".join(lines)
     print(text)
     return text
+
+
+def _align_config(args) -> Optional[AlignConfig]:
+    """The registration's options: the default, or with --spread-weight set."""
+    return None if args.spread_weight is None else AlignConfig(spread_weight=args.spread_weight)
 
 
 def synthetic_main(args) -> int:
@@ -327,12 +347,13 @@ def synthetic_main(args) -> int:
             state["psmnet"] = cli.EstimatorMeasure(args.checkpoint, "cpu", args.num_threads,
                                                    pose_refinement=args.pose_refinement,
                                                    translation_search_m=args.translation_search_m,
-                                                   single_view_threshold=args.single_view_threshold)
+                                                   single_view_threshold=args.single_view_threshold,
+                                                   align_config=_align_config(args))
         return state["psmnet"]
 
 
     pairing = PairingConfig(args.max_pair_distance)
-    tag = cache_tag(args.max_pair_distance, args.pose_refinement, args.translation_search_m)
+    tag = cache_tag(args.max_pair_distance, args.pose_refinement, args.translation_search_m, args.spread_weight)
     rows = []
     t_start = time.time()
     for k in range(args.synthetic):
@@ -353,19 +374,22 @@ def synthetic_main(args) -> int:
         if args.budget_s and time.time() - t_start > args.budget_s:
             print(f"stopping after {k + 1} tours: --budget-s {args.budget_s:g} s spent", flush=True)
             break
-    zind = None
-    if args.zind:
-        tour = read_zind_tour(args.zind, DriftModel(), 0)
-        ms, sv, secs = measure_tour(tour, args.out / f"zind_seed0_{tag}", select_pairs(tour, pairing),
-                                             psmnet, args)
-        zind = score_tour("ZInD sample (drift seed 0)", tour, ms, sv, args.wrong_m, args.wrong_deg)
-        zind["estimate_seconds"] = secs
-    text = print_tables(rows, zind, args)
+    zinds = []
+    for seed in (args.zind_seeds if args.zind else []):
+        tour = read_zind_tour(args.zind, DriftModel(), seed)
+        ms, sv, secs = measure_tour(tour, args.out / f"zind_seed{seed}_{tag}", select_pairs(tour, pairing),
+                                    psmnet, args)
+        zinds.append(score_tour(f"ZInD sample (drift seed {seed})", tour, ms, sv, args.wrong_m, args.wrong_deg))
+        zinds[-1]["estimate_seconds"] = secs
+    zind = zinds[0] if zinds else None  # the first drift seed is the main tables' ZInD row
+    text = print_tables(rows, zind, args, zinds[1:])
     meta = {"command": " ".join(sys.argv), "width": args.width, "max_pair_distance_m": args.max_pair_distance,
             "pose_refinement": args.pose_refinement, "wrong_m": args.wrong_m, "wrong_deg": args.wrong_deg,
+            "spread_weight": AlignConfig().spread_weight if args.spread_weight is None else args.spread_weight,
             "load_average": os.getloadavg(), "seconds": time.time() - t_start}
     atomic_write_text(args.out / "bench_synthetic.json",
-                      json.dumps({"meta": meta, "synthetic": rows, "zind": zind, "table": text}, indent=1) + "\n")
+                      json.dumps({"meta": meta, "synthetic": rows, "zind": zind, "zind_other_seeds": zinds[1:],
+                                  "table": text}, indent=1) + "\n")
     return 0
 
 
@@ -458,6 +482,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--synthetic", type=int, default=0, help="benchmark N synthetic tours (seeds 0 .. N-1)")
     ap.add_argument("--zind", type=Path, default=None, help="with --synthetic: also this ZInD tour (evaluation only)")
+    ap.add_argument("--zind-seeds", type=int, nargs="+", default=[0],
+                    help="with --zind: the drift seeds of its guesses (the first is the main table's row)")
     ap.add_argument("--width", type=int, default=512, help="synthetic panorama width (height = width / 2)")
     ap.add_argument("--wrong-m", type=float, default=0.5, help="a pair measurement off by more is truly wrong")
     ap.add_argument("--wrong-deg", type=float, default=10.0, help="a pair measurement off by more is truly wrong")
@@ -472,6 +498,9 @@ def main() -> int:
     ap.add_argument("--num-threads", type=int, default=1)
     ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
                     help="the estimator's wide translation search (psmnet-floorplan's option; 0: off)")
+    ap.add_argument("--spread-weight", type=float, default=None,
+                    help="the registration's AlignConfig.spread_weight (default: its default; 0: the covariance "
+                    "without the boundary spread)")
     ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
                     help="floor level of the single views (psmnet-floorplan's option)")
     args = ap.parse_args()

@@ -78,6 +78,8 @@ def main() -> int:
                     help="GraphConfig fields of the left column, FIELD=VALUE,... (the right one is the default)")
     ap.add_argument("--left-without-search", action="store_true",
                     help="the left column without the translation search's candidates (the graph solved once)")
+    ap.add_argument("--spread-weight", type=float, default=None,
+                    help="the estimates' AlignConfig.spread_weight, as the benchmark ran (default: its default)")
     ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
                     help="read the estimates cached with this search radius (0: those without candidates)")
     ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
@@ -91,7 +93,7 @@ def main() -> int:
         left = GraphConfig(**_setting(args.left))
     except (TypeError, ValueError, SyntaxError) as exc:
         raise SystemExit(f"--left {args.left!r}: {exc}")
-    tag = bf.cache_tag(translation_search_m=args.translation_search_m)
+    tag = bf.cache_tag(translation_search_m=args.translation_search_m, spread_weight=args.spread_weight)
     # (name, cache, the tour's maker) of each tour drawn
     wanted = [(f"synthetic tour {k}", args.bench / f"seed_{k:02d}_{args.width}_{tag}",
                lambda k=k: bf.synthetic_tour(k, args.bench / "tours" / f"seed_{k:02d}", args.width)) for k in args.tours]

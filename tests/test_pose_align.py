@@ -11,7 +11,8 @@ import torch
 from psmnet_core.geometry import pose2d
 from psmnet_core.inference import PSMNetEstimator
 from psmnet_core.model import PSMNet
-from psmnet_core.pose.pose_align import AlignConfig, align_pose, extract_boundary, grid_offsets, search_translation
+from psmnet_core.pose.pose_align import (UNCONFIRMED_SPREAD, AlignConfig, align_pose, boundary_spread,
+                                         extract_boundary, grid_offsets, search_translation)
 from psmnet_core.synth import make_pair
 from psmnet_core.synth.visibility import floor_mask_among_walls
 
@@ -278,3 +279,84 @@ def test_the_search_grid_reaches_its_edge_at_every_camera_height():
         assert len(offsets) == 11, h
         assert offsets[-1] * h == pytest.approx(2.5) and offsets[0] == -offsets[-1]
     assert len(grid_offsets(0.0, 0.5)) == 1 and len(grid_offsets(0.4, 0.5)) == 1
+
+
+def _moved_wall(mask: np.ndarray, cols: slice, rows_up: int) -> np.ndarray:
+    """The mask with the floor of some columns reaching ``rows_up`` rows further towards the horizon."""
+    out = mask.copy().astype(np.float32)
+    h = mask.shape[0]
+    for c in range(mask.shape[1])[cols]:
+        floor = np.nonzero(mask[h // 2:, c] < 0.5)[0]  # wall rows below the horizon, top to bottom
+        if len(floor):
+            top = h // 2 + floor[-1]  # the lowest wall row: the boundary
+            out[max(h // 2 + 1, top - rows_up):top + 1, c] = 1.0
+    return out
+
+
+def test_boundary_spread_measures_where_the_members_disagree(gt_pairs):
+    pair = gt_pairs[0]
+    base = pair.floor_mask_anchor.astype(np.float32)
+    cfg = AlignConfig()
+    assert np.all(boundary_spread([base, base, base], cfg) == 0.0)
+    moved = _moved_wall(base, slice(40, 80), 3)
+    spread = boundary_spread([base, moved], cfg)
+    r0 = extract_boundary(base, cfg).free_range
+    r1 = extract_boundary(moved, cfg).free_range
+    both = np.isfinite(r0) & np.isfinite(r1)
+    assert np.allclose(spread[both], np.abs(np.log(np.minimum(r1, cfg.max_distance) / np.minimum(r0, cfg.max_distance)))[both])
+    assert spread[45:75].min() > 0.05 and np.all(spread[100:] == 0.0)
+    # a column only one member has a boundary in gets the largest spread any column has
+    blank = moved.copy()
+    blank[:, 200:210] = 0.0  # no floor under the camera: no boundary there
+    s2 = boundary_spread([base, blank], cfg)
+    assert np.all(s2[200:210] == s2.max()) and s2.max() == spread.max()
+    # floor to the horizon counts as a boundary at max_distance
+    gone = base.copy()
+    gone[:, 200:210] = 1.0
+    s3 = boundary_spread([base, gone], cfg)
+    assert np.allclose(s3[200:210], np.log(cfg.max_distance / r0[200:210]))
+    with pytest.raises(ValueError, match="one value per column"):
+        extract_boundary(base, cfg, spread=np.zeros(7))
+
+
+def test_the_boundary_spread_widens_the_covariance_not_the_pose(gt_pairs):
+    """Where the members disagree the covariance grows, and more with a larger disagreement; the registered pose,
+    score and reliability are those without the spread."""
+    for pair in gt_pairs[:4]:
+        h = pair.camera_height
+        true = np.array([pair.pose[0] / h, pair.pose[1] / h, pair.pose[2]])
+        init = true + _perturbation(pair.seed, h) * np.array([1.0, 1.0, 0.0])
+        a = pair.floor_mask_anchor.astype(np.float32)
+        b = pair.floor_mask_secondary.astype(np.float32)
+        cfg = AlignConfig(fix_yaw=True)
+        plain = align_pose(a, b, init, dataclasses.replace(cfg, spread_weight=0.0))
+        assert plain.reliable, plain.reason
+        zero = align_pose(a, b, init, cfg, np.zeros(a.shape[1]), np.zeros(b.shape[1]))
+        # no disagreement: the plain covariance times spread_covariance_scale (up to where it is linearised: the
+        # plain one at the fit's last step, this one at its end; measured within 3 %)
+        ratio = np.trace(zero.covariance) / (cfg.spread_covariance_scale * np.trace(plain.covariance))
+        assert abs(ratio - 1.0) < 0.1, (pair.seed, ratio)
+        traces = []
+        for rows in (2, 6):
+            spread_a = boundary_spread([a, _moved_wall(a, slice(0, 128), rows)], cfg)
+            spread_b = boundary_spread([b, _moved_wall(b, slice(128, 256), rows)], cfg)
+            res = align_pose(a, b, init, cfg, spread_a, spread_b)
+            off = align_pose(a, b, init, dataclasses.replace(cfg, spread_weight=0.0), spread_a, spread_b)
+            assert res.reliable, res.reason
+            assert np.array_equal(res.pose, plain.pose) and res.score == plain.score
+            assert np.array_equal(off.covariance, plain.covariance)  # spread_weight 0: the spread is not used
+            traces.append(np.trace(res.covariance))
+        assert traces[1] > traces[0] > np.trace(zero.covariance), (pair.seed, traces)
+
+
+def test_a_bad_boundary_spread_is_refused_and_unconfirmed_views_count_as_uncertain(gt_pairs):
+    pair = gt_pairs[0]
+    a = pair.floor_mask_anchor.astype(np.float32)
+    cfg = AlignConfig()
+    for bad, what in ((np.full(a.shape[1], np.nan), "finite"), (-np.ones(a.shape[1]), "finite and >= 0"),
+                      (np.zeros((1, a.shape[1])), "one value per column")):
+        with pytest.raises(ValueError, match=what):
+            align_pose(a, a, np.zeros(3), cfg, bad, None)
+    # members that share no boundary column confirm nothing: every column gets UNCONFIRMED_SPREAD, not 0
+    blank = np.zeros_like(a)
+    assert np.all(boundary_spread([a, blank], cfg) == UNCONFIRMED_SPREAD)

@@ -173,3 +173,68 @@ def test_single_view_layout_is_the_blend_s_single_view_polygon_in_metres():
         est.single_view_layout(img, h, mask_threshold=1.0)
     with pytest.raises(ValueError, match="no single-view model"):
         PSMNetEstimator(model=psm).single_view_layout(img, h)
+
+
+def test_single_view_passes_are_the_plain_and_the_mirrored_pass():
+    """``equi_passes``: the plain pass and the mirrored one turned back, whose mean is ``equi_logits``; and the
+    registration's members are PSMNet's logits with both."""
+    from psmnet_core.inference import boundary_members
+    from psmnet_core.layout.mirror import mirror_panoramas, unmirror_equirect
+    from psmnet_core.layout.view_fusion import single_view_outputs
+
+    psm, sv = _models()
+    est = PSMNetEstimator(model=psm, single_view_model=sv)
+    pairs = [est.prepare(_pano(128, s), _pano(128, s + 1), np.zeros(3), 1.4) for s in (3, 5)]
+    a = torch.stack([p.anchor for p in pairs])
+    b = torch.stack([p.secondary for p in pairs])
+    with torch.no_grad():
+        out = single_view_outputs(sv, a, b, mirror=True)
+        plain = sv(a)["equi_logits_anchor"]
+        mirrored = unmirror_equirect(sv(mirror_panoramas(b))["equi_logits_anchor"])
+        stage = psm.pose_stage(a, b, torch.zeros(2, 3))
+        alone = single_view_outputs(sv, a, mirror=False)
+    (pa, pa_m), (pb, pb_m) = out["equi_passes"]
+    assert pa.shape == (2, 1) + a.shape[2:] and torch.allclose(pa, plain, atol=1e-5)
+    assert torch.allclose(pb_m, mirrored, atol=1e-5)
+    assert not torch.allclose(pb, pb_m)  # a random model is no mirror image of itself
+    assert torch.allclose(out["equi_logits"][1], 0.5 * (pb + pb_m))
+    members = boundary_members(stage, out["equi_passes"], 0.5)
+    assert [len(m) for m in members] == [3, 3] and members[0][0] is stage.equi_logits_anchor
+    assert boundary_members(stage, out["equi_passes"], 0.0) is None  # nothing blended: nothing to compare
+    assert len(alone["equi_passes"][0]) == 1 and alone["equi_passes"][1] is None
+    assert torch.allclose(alone["equi_passes"][0][0], plain, atol=1e-5)
+
+
+def test_the_refiner_widens_the_covariance_where_the_members_disagree():
+    """BoundaryPoseRefiner with members: the same poses as without, a larger covariance where they disagree."""
+    from psmnet_core.pose.pose_align import AlignConfig, BoundaryPoseRefiner
+    from psmnet_core.synth import make_pair
+
+    pairs = [make_pair(s, width=256) for s in (0, 1)]
+    logit = lambda m: torch.from_numpy(np.where(m, 6.0, -6.0).astype(np.float32))[None, None]
+    la = torch.cat([logit(p.floor_mask_anchor) for p in pairs])
+    lb = torch.cat([logit(p.floor_mask_secondary) for p in pairs])
+    # a member that puts the floor of every column 4 rows further out
+    shifted = la.clone()
+    for k, p in enumerate(pairs):
+        m = p.floor_mask_anchor
+        for c in range(m.shape[1]):
+            wall = np.nonzero(~m[64:, c])[0]  # the wall rows below the horizon
+            if len(wall):
+                top = 64 + wall[-1]  # the lowest wall row: the boundary
+                shifted[k, 0, top - 3:top + 1, c] = 6.0
+    pose = torch.tensor([[p.pose[0] / p.camera_height + 0.2, p.pose[1] / p.camera_height, p.pose[2]] for p in pairs])
+    cfg = AlignConfig(fix_yaw=True)
+    ref = BoundaryPoseRefiner(cfg)
+    out0 = ref(pose, la, lb).clone()
+    res0 = [r for r, _ in ref.results]
+    out1 = ref(pose, la, lb, members=([la, shifted], [lb, lb]))
+    res1 = [r for r, _ in ref.results]
+    out2 = ref(pose, la, lb, members=([la, la], [lb, lb]))  # members that agree
+    res2 = [r for r, _ in ref.results]
+    assert torch.equal(out0, out1) and torch.equal(out0, out2)
+    for r0, r1, r2 in zip(res0, res1, res2):
+        assert r0.reliable and r1.reliable and r0.score == r1.score == r2.score
+        # agreeing members: about the plain covariance times the scale; disagreeing ones: more
+        assert abs(np.trace(r2.covariance) / (cfg.spread_covariance_scale * np.trace(r0.covariance)) - 1) < 0.1
+        assert np.trace(r1.covariance) > 1.2 * np.trace(r2.covariance)

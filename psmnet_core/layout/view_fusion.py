@@ -53,8 +53,11 @@ def single_view_outputs(model: torch.nn.Module, anchor: torch.Tensor, secondary:
                         mirror: bool = False) -> Dict[str, Tuple]:
     """The single-view model on both views of N pairs, in one batch: ``topdown_prob`` (anchors, secondaries),
     each (N, S, S) numpy, and ``equi_logits`` (anchors, secondaries), each (N, 1, H, W), the registration's
-    boundaries; ``secondary`` None: the anchors alone (the second entries None). ``mirror``: also on the
-    mirrored panoramas, each output the mean of both passes (psmnet_core.layout.mirror)."""
+    boundaries, and ``equi_passes`` (anchors', secondaries'), each a tuple of every pass's equirect logits (the
+    plain pass, and with ``mirror`` the mirrored one turned back), whose disagreement the registration's
+    covariance uses (pose_align.boundary_spread); ``secondary`` None: the anchors alone (the second entries
+    None). ``mirror``: also on the mirrored panoramas, each output the mean of both passes
+    (psmnet_core.layout.mirror)."""
     views = [anchor] if secondary is None else [anchor, secondary]
     k = len(views) * anchor.shape[0]
     if mirror:
@@ -62,10 +65,13 @@ def single_view_outputs(model: torch.nn.Module, anchor: torch.Tensor, secondary:
     out = model(torch.cat(views, 0))
     prob = torch.sigmoid(out["topdown_logits"].float())[:, 0].cpu().numpy()
     equi = out["equi_logits_anchor"]
+    passes = (equi,)
     if mirror:
         prob = 0.5 * (prob[:k] + unmirror_topdown(prob[k:]))
-        equi = 0.5 * (equi[:k] + unmirror_equirect(equi[k:]))
+        passes = (equi[:k], unmirror_equirect(equi[k:]))
+        equi = 0.5 * (passes[0] + passes[1])
     n = anchor.shape[0]
     if secondary is None:
-        return {"topdown_prob": (prob, None), "equi_logits": (equi, None)}
-    return {"topdown_prob": (prob[:n], prob[n:]), "equi_logits": (equi[:n], equi[n:])}
+        return {"topdown_prob": (prob, None), "equi_logits": (equi, None), "equi_passes": (passes, None)}
+    return {"topdown_prob": (prob[:n], prob[n:]), "equi_logits": (equi[:n], equi[n:]),
+            "equi_passes": (tuple(p[:n] for p in passes), tuple(p[n:] for p in passes))}

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import dataclasses
 from dataclasses import dataclass, field
-from typing import List, Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -65,6 +65,14 @@ class AlignConfig:
     # give it (the wall lines, psmnet_core.pose.manhattan); with three degrees of freedom low-overlap real
     # pairs turn into wrong fits (docs/pose_align.md, "Translation only")
     fix_yaw: bool = False
+    # where the boundary's members disagree (the models and passes blended into the floor probability), a
+    # point is known less well: in the covariance its sigma gains spread_weight x its range x the spread of
+    # the members' log ranges in its column (boundary_spread), at most spread_sigma_max. 0: off
+    spread_weight: float = 1.0
+    spread_sigma_max: float = 0.5
+    # times covariance_inflation for the covariance with the spread: the median squared Mahalanobis error of the
+    # line-yaw registrations of the synthetic validation pairs is then 2 dof's (1.39), as it was without
+    spread_covariance_scale: float = 0.56
 
 
 @dataclass
@@ -81,8 +89,13 @@ class Boundary:
     free_lo: np.ndarray = None  # (W,) lowest / highest boundary range over the column and its neighbours
     free_hi: np.ndarray = None
     sigma: np.ndarray = None  # (N,) noise of each point (camera heights)
+    # (N,) the noise the covariance weights each point by: sigma, widened where the boundary's members
+    # disagree (AlignConfig.spread_weight); the fit, its gates, inliers and score keep sigma
+    weight_sigma: np.ndarray = None
 
     def __post_init__(self):
+        if self.weight_sigma is None:
+            self.weight_sigma = self.sigma
         if self.free_lo is not None and self.free_hi is not None:  # a subset shares its view's free space
             return
         # a point next to a depth discontinuity counts neither as occluded nor as a contradiction;
@@ -95,7 +108,8 @@ class Boundary:
 
     def subset(self, keep: np.ndarray) -> "Boundary":
         return Boundary(self.points[keep], self.ranges[keep], self.columns[keep], self.normals[keep],
-                        self.free_range, self.width, self.height, self.free_lo, self.free_hi, self.sigma[keep])
+                        self.free_range, self.width, self.height, self.free_lo, self.free_hi, self.sigma[keep],
+                        self.weight_sigma[keep])
 
 
 @dataclass
@@ -124,8 +138,10 @@ def adaptive_threshold(low: np.ndarray) -> float:
     return float(0.5 * (lo + hi)) if hi - lo > 0.2 else 0.5
 
 
-def extract_boundary(prob: np.ndarray, cfg: AlignConfig) -> Boundary:
-    """Per-column floor boundary (sub-pixel) of an equirect floor probability (H, W), as floor points."""
+def extract_boundary(prob: np.ndarray, cfg: AlignConfig, spread: Optional[np.ndarray] = None) -> Boundary:
+    """Per-column floor boundary (sub-pixel) of an equirect floor probability (H, W), as floor points.
+    ``spread``: (W,) per column, the members' disagreement (:func:`boundary_spread`), which widens each point's
+    sigma by ``cfg.spread_weight``."""
     p = np.asarray(prob, dtype=np.float64)
     if p.ndim != 2:
         raise ValueError(f"floor probability must be (H, W), got shape {p.shape}")
@@ -165,7 +181,39 @@ def extract_boundary(prob: np.ndarray, cfg: AlignConfig) -> Boundary:
     # a soft crossing (a blurred wall base) locates the boundary less well than a sharp one
     soft = np.clip(cfg.sharp_slope / np.maximum(slope, 1e-6), 1.0, cfg.max_soft_factor) if cfg.sharp_slope > 0 else 1.0
     sig = cfg.sigma0 + cfg.pixel_sigma * soft * (math.pi / hgt) * (1.0 + rng * rng)
+    if spread is not None and cfg.spread_weight > 0:
+        spread = np.asarray(spread, np.float64)
+        if spread.shape != (wdt,):
+            raise ValueError(f"boundary spread must have one value per column ({wdt}), got shape {spread.shape}")
+        if not (np.isfinite(spread).all() and (spread >= 0).all()):
+            raise ValueError("boundary spread must be finite and >= 0 in every column")
+        extra = np.minimum(cfg.spread_weight * rng * spread[cols], cfg.spread_sigma_max)
+        return Boundary(pts, rng, cols, _normals(pts, cols, rng, wdt), free, wdt, hgt, sigma=sig,
+                        weight_sigma=np.hypot(sig, extra))
     return Boundary(pts, rng, cols, _normals(pts, cols, rng, wdt), free, wdt, hgt, sigma=sig)
+
+
+# the spread of a view whose members share no boundary column: a factor e between their ranges
+UNCONFIRMED_SPREAD = 1.0
+
+
+def boundary_spread(member_probs: Sequence[np.ndarray], cfg: AlignConfig) -> np.ndarray:
+    """(W,) per column, how far the boundaries of several floor probabilities of one view (the members of
+    a blend: two models, a mirrored pass) disagree: the spread (max - min) of their log ranges, a range
+    that reaches the horizon taken as ``cfg.max_distance``. A column where fewer than two members have a
+    boundary gets the largest spread any column has (nothing confirms it), or ``UNCONFIRMED_SPREAD`` when no
+    column has two (the members disagree on where the floor ends at all)."""
+    ranges = np.stack([extract_boundary(p, cfg).free_range for p in member_probs])
+    logr = np.log(np.clip(ranges, 1e-3, cfg.max_distance))  # nan stays nan; inf becomes max_distance
+    known = np.isfinite(logr)
+    two = known.sum(0) >= 2
+    spread = np.full(logr.shape[1], UNCONFIRMED_SPREAD)
+    if two.any():
+        hi = np.where(known, logr, -np.inf).max(0)
+        lo = np.where(known, logr, np.inf).min(0)
+        spread[two] = (hi - lo)[two]
+        spread[~two] = spread[two].max()
+    return spread
 
 
 def _normals(pts: np.ndarray, cols: np.ndarray, rng: np.ndarray, width: int) -> np.ndarray:
@@ -267,31 +315,10 @@ def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestG
     grids the full targets. Returns the poses and the last normal equations."""
     qa = bnd_a if query_a is None else query_a
     qb = bnd_b if query_b is None else query_b
-    sig_a, sig_b = bnd_a.sigma, bnd_b.sigma
-    sig_qa, sig_qb = qa.sigma, qb.sigma
     poses = poses.copy()
     hess = np.zeros((len(poses), 3, 3))
     for gate in gates:
-        # B's points on A's lines: r = n_A . (R p + t - a); dr/dt = n_A, dr/dyaw = n_A . perp(R p)
-        q, idx, res, sig, dist = _correspond(poses, qb, bnd_a, grid_a, sig_qb, sig_a)
-        w = _weights(res, sig, dist, q, bnd_a, gate, cfg)
-        nrm = bnd_a.normals[idx]
-        rp = q - poses[:, None, :2]
-        jac = np.stack([nrm[..., 0], nrm[..., 1], nrm[..., 1] * rp[..., 0] - nrm[..., 0] * rp[..., 1]], -1)
-        hess = np.matmul(jac.transpose(0, 2, 1) * w[:, None, :], jac)
-        grad = np.matmul(jac.transpose(0, 2, 1), (w * res)[..., None])[..., 0]
-        # A's points on B's lines: r = n_B . (R^T (a - t) - b) = (R n_B) . (a - t) - n_B . b
-        inv = pose2d.invert(poses)
-        q2, idx2, res2, sig2, dist2 = _correspond(inv, qa, bnd_b, grid_b, sig_qa, sig_b)
-        w2 = _weights(res2, sig2, dist2, q2, bnd_b, gate, cfg)
-        c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
-        nb = bnd_b.normals[idx2]
-        rn = np.stack([c * nb[..., 0] - s * nb[..., 1], s * nb[..., 0] + c * nb[..., 1]], -1)  # R n_B
-        at = qa.points[None] - poses[:, None, :2]
-        # perp(R n_B) = (-(Rn)_y, (Rn)_x); dr/dyaw = perp(R n_B) . (a - t)
-        jac2 = np.stack([-rn[..., 0], -rn[..., 1], rn[..., 0] * at[..., 1] - rn[..., 1] * at[..., 0]], -1)
-        hess = hess + np.matmul(jac2.transpose(0, 2, 1) * w2[:, None, :], jac2)
-        grad = grad + np.matmul(jac2.transpose(0, 2, 1), (w2 * res2)[..., None])[..., 0]
+        hess, grad = _normal_equations(poses, bnd_a, bnd_b, grid_a, grid_b, gate, cfg, qa, qb)
         d = 2 if cfg.fix_yaw else 3  # fix_yaw: the translation block alone, the yaw stays where it started
         h_d = hess[:, :d, :d]
         damp = (1e-6 + 1e-3 * np.trace(h_d, axis1=1, axis2=2))[:, None, None] * np.eye(d)
@@ -301,6 +328,41 @@ def _icp(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestG
         step[:, :2] = np.clip(step[:, :2], -0.5, 0.5)
         poses = np.concatenate([poses[:, :2] + step[:, :2], pose2d.wrap_angle(poses[:, 2:] + step[:, 2:])], 1)
     return poses, hess
+
+
+def _normal_equations(poses: np.ndarray, bnd_a: Boundary, bnd_b: Boundary, grid_a: "_NearestGrid",
+                      grid_b: "_NearestGrid", gate: float, cfg: AlignConfig, qa: Boundary, qb: Boundary,
+                      wide: bool = False) -> Tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton normal equations (K, 3, 3) and gradients (K, 3) of the symmetric point-to-line problem at
+    K poses. ``wide``: each correspondence weighted by the points' ``weight_sigma`` instead of their sigma
+    (the gates and the Cauchy weights keep sigma)."""
+    sig_a, sig_b = bnd_a.sigma, bnd_b.sigma
+    sig_qa, sig_qb = qa.sigma, qb.sigma
+    # B's points on A's lines: r = n_A . (R p + t - a); dr/dt = n_A, dr/dyaw = n_A . perp(R p)
+    q, idx, res, sig, dist = _correspond(poses, qb, bnd_a, grid_a, sig_qb, sig_a)
+    w = _weights(res, sig, dist, q, bnd_a, gate, cfg)
+    if wide:  # a point its members disagree on counts less in the normal equations
+        w = w * sig ** 2 / (qb.weight_sigma[None, :] ** 2 + bnd_a.weight_sigma[idx] ** 2)
+    nrm = bnd_a.normals[idx]
+    rp = q - poses[:, None, :2]
+    jac = np.stack([nrm[..., 0], nrm[..., 1], nrm[..., 1] * rp[..., 0] - nrm[..., 0] * rp[..., 1]], -1)
+    hess = np.matmul(jac.transpose(0, 2, 1) * w[:, None, :], jac)
+    grad = np.matmul(jac.transpose(0, 2, 1), (w * res)[..., None])[..., 0]
+    # A's points on B's lines: r = n_B . (R^T (a - t) - b) = (R n_B) . (a - t) - n_B . b
+    inv = pose2d.invert(poses)
+    q2, idx2, res2, sig2, dist2 = _correspond(inv, qa, bnd_b, grid_b, sig_qa, sig_b)
+    w2 = _weights(res2, sig2, dist2, q2, bnd_b, gate, cfg)
+    if wide:
+        w2 = w2 * sig2 ** 2 / (qa.weight_sigma[None, :] ** 2 + bnd_b.weight_sigma[idx2] ** 2)
+    c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+    nb = bnd_b.normals[idx2]
+    rn = np.stack([c * nb[..., 0] - s * nb[..., 1], s * nb[..., 0] + c * nb[..., 1]], -1)  # R n_B
+    at = qa.points[None] - poses[:, None, :2]
+    # perp(R n_B) = (-(Rn)_y, (Rn)_x); dr/dyaw = perp(R n_B) . (a - t)
+    jac2 = np.stack([-rn[..., 0], -rn[..., 1], rn[..., 0] * at[..., 1] - rn[..., 1] * at[..., 0]], -1)
+    hess = hess + np.matmul(jac2.transpose(0, 2, 1) * w2[:, None, :], jac2)
+    grad = grad + np.matmul(jac2.transpose(0, 2, 1), (w2 * res2)[..., None])[..., 0]
+    return hess, grad
 
 
 def _free_at(q: np.ndarray, other: Boundary):
@@ -378,10 +440,11 @@ class _Views:
         return len(self.a.points), len(self.b.points)
 
 
-def _views(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, cfg: AlignConfig):
+def _views(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, cfg: AlignConfig,
+           spread_a: Optional[np.ndarray] = None, spread_b: Optional[np.ndarray] = None):
     """(_Views, None), or (None, the reason) when a view has too short a boundary, and the point counts."""
-    bnd_a = extract_boundary(anchor_floor_prob, cfg)
-    bnd_b = extract_boundary(secondary_floor_prob, cfg)
+    bnd_a = extract_boundary(anchor_floor_prob, cfg, spread_a)
+    bnd_b = extract_boundary(secondary_floor_prob, cfg, spread_b)
     n = (len(bnd_a.points), len(bnd_b.points))
     if min(n) < cfg.min_points:
         which = "anchor" if n[0] < cfg.min_points else "secondary"
@@ -407,8 +470,14 @@ def _fit(v: _Views, starts: np.ndarray, origins: np.ndarray, cfg: AlignConfig, k
     poses, hess = _icp(poses[idx], v.a, v.b, v.grid_a, v.grid_b, cfg.gates[nc:], cfg)
     inl, con, in_b, res_b, sig_b = _score(poses, v.a, v.b, v.grid_a, v.grid_b, cfg)
     origin = origins if origins.ndim == 1 else origins[idx]
-    return dict(poses=poses, hess=hess, inl=inl, con=con, in_b=in_b, res_b=res_b, sig_b=sig_b,
-                score=inl - cfg.contradiction_weight * con, plausible=_plausible(poses, origin, cfg))
+    f = dict(poses=poses, hess=hess, inl=inl, con=con, in_b=in_b, res_b=res_b, sig_b=sig_b,
+             score=inl - cfg.contradiction_weight * con, plausible=_plausible(poses, origin, cfg))
+    if cfg.spread_weight > 0 and (v.a.weight_sigma is not v.a.sigma or v.b.weight_sigma is not v.b.sigma):
+        # the covariance from the normal equations with the members' disagreement in the points' noise (the
+        # fit itself keeps the plain weights: weighting the steps so cost the real tour's pairs accuracy)
+        f["hess_cov"], _ = _normal_equations(poses, v.a, v.b, v.grid_a, v.grid_b, cfg.gates[-1], cfg, v.a, v.b,
+                                             wide=True)
+    return f
 
 
 def _checked(f: dict, k: int, pose_init: np.ndarray, n: Tuple[int, int], cfg: AlignConfig) -> AlignResult:
@@ -436,14 +505,18 @@ def _checked(f: dict, k: int, pose_init: np.ndarray, n: Tuple[int, int], cfg: Al
         reason = f"degenerate geometry (translation conditioning {cond:.0f} > {cfg.max_condition:.0f}, e.g. a corridor)"
     if reason is not None:
         return _unreliable(pose_init, reason, n, float(score), best.copy(), **stats)
+    d = 2 if cfg.fix_yaw else 3  # fix_yaw: the registration says nothing of the yaw (its variance is the caller's)
     try:
-        if cfg.fix_yaw:  # the registration says nothing of the yaw: its variance is the caller's (0 here)
-            cov = np.zeros((3, 3))
-            cov[:2, :2] = cfg.covariance_inflation * s2 * np.linalg.inv(h[:2, :2])
-        else:
-            cov = cfg.covariance_inflation * s2 * np.linalg.inv(h)
+        cov = np.zeros((3, 3))
+        cov[:d, :d] = cfg.covariance_inflation * s2 * np.linalg.inv(h[:d, :d])
     except np.linalg.LinAlgError:
         return _unreliable(pose_init, "singular normal equations", n, float(score), best.copy(), **stats)
+    if "hess_cov" in f:  # the same fit, its covariance with the members' disagreement in the points' noise
+        try:
+            scale = cfg.covariance_inflation * cfg.spread_covariance_scale
+            cov[:d, :d] = scale * s2 * np.linalg.inv(f["hess_cov"][k][:d, :d])
+        except np.linalg.LinAlgError:
+            pass  # the plain covariance stands
     cov = 0.5 * (cov + cov.T)
     return AlignResult(best.copy(), float(score), cov, True, None, n_points=n, pose_unchecked=best.copy(), **stats)
 
@@ -456,8 +529,11 @@ def _pose_init(pose_init_units) -> np.ndarray:
 
 
 def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, pose_init_units,
-               config: Optional[AlignConfig] = None) -> AlignResult:
+               config: Optional[AlignConfig] = None, spread_a: Optional[np.ndarray] = None,
+               spread_b: Optional[np.ndarray] = None) -> AlignResult:
     """Refine B's pose in A (camera-height units) from the two equirect floor probabilities (H, W).
+    ``spread_a`` / ``spread_b``: each view's per-column boundary spread (:func:`boundary_spread`; used with
+    ``config.spread_weight`` > 0).
 
     Returns the initial pose unchanged, with ``reliable=False`` and a reason, when the boundaries are
     too short, the registration has too few inliers, is ill-conditioned (a corridor slides along its
@@ -465,7 +541,7 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     """
     cfg = config or AlignConfig()
     pose_init = _pose_init(pose_init_units)
-    v, reason, n = _views(anchor_floor_prob, secondary_floor_prob, cfg)
+    v, reason, n = _views(anchor_floor_prob, secondary_floor_prob, cfg, spread_a, spread_b)
     if v is None:
         return _unreliable(pose_init, reason, n)
     f = _fit(v, _starts(pose_init, cfg), pose_init, cfg, cfg.fine_starts)
@@ -484,7 +560,8 @@ def grid_offsets(radius: float, step: float) -> np.ndarray:
 
 
 def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, pose_init_units,
-                       radius: float, step: float, config: Optional[AlignConfig] = None) -> List[AlignResult]:
+                       radius: float, step: float, config: Optional[AlignConfig] = None,
+                       spread_a: Optional[np.ndarray] = None, spread_b: Optional[np.ndarray] = None) -> List[AlignResult]:
     """Every reliable registration within ``radius`` of the initial translation (camera heights), the yaw
     held: started from a square grid of translations ``step`` apart, each start allowed to move ``step``
     at most, so that the grid covers the square once. For pairs whose initial translation may be off by
@@ -495,7 +572,7 @@ def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.n
         raise ValueError(f"search_translation: radius must be >= 0 and step > 0, got {radius} and {step}")
     cfg = dataclasses.replace(config or AlignConfig(), fix_yaw=True, max_change_translation=step)
     pose_init = _pose_init(pose_init_units)
-    v, _, n = _views(anchor_floor_prob, secondary_floor_prob, cfg)
+    v, _, n = _views(anchor_floor_prob, secondary_floor_prob, cfg, spread_a, spread_b)
     if v is None:
         return []
     offsets = grid_offsets(radius, step)
@@ -514,6 +591,23 @@ def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.n
     return found
 
 
+def member_probs(members) -> Optional[Tuple[List[np.ndarray], List[np.ndarray]]]:
+    """(anchors', secondaries') floor probabilities, each a list of (N, H, W) arrays, of ``members`` (two
+    sequences of (N, 1, H, W) logits tensors); None for None."""
+    if members is None:
+        return None
+    import torch
+
+    return tuple([torch.sigmoid(m[:, 0]).float().cpu().numpy() for m in side] for side in members)
+
+
+def pair_spreads(probs, k: int, cfg: AlignConfig) -> Tuple[Optional[np.ndarray], Optional[np.ndarray]]:
+    """Pair ``k``'s boundary spreads of both views from :func:`member_probs` (Nones where they are not used)."""
+    if probs is None or cfg.spread_weight <= 0:
+        return None, None
+    return tuple(boundary_spread([p[k] for p in side], cfg) for side in probs)
+
+
 class BoundaryPoseRefiner:
     """Test-time pose refinement between PSMNet's pose stage and its layout stage (inference.run_stages).
 
@@ -528,8 +622,10 @@ class BoundaryPoseRefiner:
         self.config = config or AlignConfig()
         self.results: list = []
 
-    def __call__(self, pose, equi_logits_anchor, equi_logits_secondary, configs=None):
-        """``configs``: one AlignConfig per pair (None: ``self.config`` for every pair)."""
+    def __call__(self, pose, equi_logits_anchor, equi_logits_secondary, configs=None, members=None):
+        """``configs``: one AlignConfig per pair (None: ``self.config`` for every pair). ``members``: (anchors',
+        secondaries') sequences of (N, 1, H, W) equirect logits whose boundaries' disagreement widens the
+        covariance (:func:`boundary_spread`, for configs with ``spread_weight`` > 0)."""
         import time
 
         import torch
@@ -541,9 +637,11 @@ class BoundaryPoseRefiner:
         self.results = []
         if configs is not None and len(configs) != len(init):
             raise ValueError(f"configs holds {len(configs)} entries for {len(init)} pairs")
+        probs = member_probs(members)
         for k in range(len(init)):
             t0 = time.perf_counter()
-            res = align_pose(prob_a[k], prob_b[k], init[k], self.config if configs is None else configs[k])
+            cfg = self.config if configs is None else configs[k]
+            res = align_pose(prob_a[k], prob_b[k], init[k], cfg, *pair_spreads(probs, k, cfg))
             self.results.append((res, (time.perf_counter() - t0) * 1e3))
             if res.reliable:
                 out[k] = res.pose
