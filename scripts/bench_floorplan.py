@@ -5,7 +5,8 @@
 
 Synthetic tour k (k = 0 .. N-1) is ``floorplan.synth_tour`` seed k with 8 + k % 9 cameras in 3 + k % 3 rooms
 (drift seed k, the default DriftModel), rendered at --width x --width/2 and written once into
---out/tours/seed_KK (reused when present); the ZInD tour is read with drift seed 0 (evaluation only).
+--out/tours/seed_KK (reused when present); the ZInD tour is read with each drift seed of --zind-seeds (default 0;
+evaluation only; the first seed's row is the main table's).
 Every pair within --max-pair-distance of guessed position is estimated once with the shipped PSMNet
 (cached as JSON in --out), and each panorama once with the estimator's single-view model (its own layout, as
 psmnet-floorplan measures it), and each tour is scored as psmnet-floorplan scores it (cli.solve, cli.score):
