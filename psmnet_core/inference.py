@@ -29,7 +29,7 @@ from .estimator_options import (BACKENDS, DEFAULT_POSE_REFINEMENT, MAX_POSE_TRAN
                                 POLYGON_METHODS, POSE_REFINEMENTS, EstimatorOptions)
 from .estimate import PairEstimate, TranslationCandidate
 from .geometry.equirect import check_equirect_shape
-from .pose.pose_align import AlignConfig, BoundaryPoseRefiner, member_probs, pair_spreads, search_translation
+from .pose.pose_align import AlignConfig, BoundaryPoseRefiner, search_translation
 from .layout.two_way import canvas_grid, two_way_probs
 from .layout.mirror import mirrored_joint_probs
 from .layout.view_fusion import blend_with_single_views, single_view_outputs
@@ -158,12 +158,14 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
     boundaries of (1 - ``single_view_share``) x PSMNet's logits + ``single_view_share`` x the single view's
     (psmnet_core.layout.view_fusion; docs/results.md). Returns the output dict
     (``pose`` is the pose the layout used, ``line_yaw`` per pair whether the line yaw was used, ``stage`` the
-    pose stage, whose features two-way's reverse pass reuses) and, for
-    "sp2+align", the (AlignResult, milliseconds) of each pair."""
+    pose stage, whose features two-way's reverse pass reuses, ``boundary_spreads`` per pair the registration's
+    boundary spreads of both views, Nones where it had none) and, for "sp2+align", the (AlignResult,
+    milliseconds) of each pair."""
     if pose_refinement not in POSE_REFINEMENTS:
         raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
     stage = model.pose_stage(anchor, secondary, pose_guess)
     align: list = []
+    spreads: list = [(None, None)] * len(pose_guess)
     use_lines = [False] * len(pose_guess)
     line_ms = 0.0
     if pose_refinement == "none":
@@ -186,7 +188,7 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
             logits_a, logits_b = registration_logits(stage, single_view_equi, single_view_share)
             pose = refiner(pose.detach(), logits_a, logits_b, configs=[narrow if u else base for u in use_lines],
                            members=boundary_members(stage, single_view_passes, single_view_share))
-            align = refiner.results
+            align, spreads = refiner.results, refiner.spreads
     out = {
         "equi_logits_anchor": stage.equi_logits_anchor,
         "equi_logits_secondary": stage.equi_logits_secondary,
@@ -196,6 +198,7 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
         "line_yaw": use_lines,
         "line_yaw_ms": line_ms,  # per pair
         "stage": stage,  # the pose stage, whose features a reverse pass reuses (two-way fusion)
+        "boundary_spreads": spreads,  # per pair, the registration's boundary spreads of both views (or Nones)
     }
     return out, align
 
@@ -662,13 +665,11 @@ class PSMNetEstimator:
         prob_b = torch.sigmoid(logits_b[:, 0]).float().cpu().numpy()
         start = out["pose"].double().cpu().numpy()  # an unreliable pair's pose is the registration's start
         cfg = dataclasses.replace(self.align_config or AlignConfig(), **LINE_YAW_ALIGN)
-        members = member_probs(boundary_members(out["stage"], None if views is None else views["equi_passes"],
-                                                self.single_view_blend))
         for k in todo:
             t0 = time.perf_counter()
             h = pairs[k].camera_height
             for res in search_translation(prob_a[k], prob_b[k], start[k], self.translation_search_m / h,
-                                          self.translation_search_step_m / h, cfg, *pair_spreads(members, k, cfg)):
+                                          self.translation_search_step_m / h, cfg, *out["boundary_spreads"][k]):
                 pose, cov = _in_metres(res.pose, res.covariance, h)  # the yaw row is zero: the yaw was held
                 cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
                 found[k].append(TranslationCandidate(pose, cov, float(res.score)))

@@ -270,6 +270,17 @@ def cache_tag(max_pair_distance: float = PairingConfig.max_distance_m, pose_refi
     return tag
 
 
+def add_cache_options(ap: argparse.ArgumentParser) -> None:
+    """The options a reader of the benchmark's cache (sweep_graph_settings.py, draw_graph_settings.py) names its
+    files by, as the benchmark ran: --spread-weight, --translation-search-m and --single-view-threshold."""
+    ap.add_argument("--spread-weight", type=float, default=None,
+                    help="the estimates' AlignConfig.spread_weight, as the benchmark ran (default: its default)")
+    ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
+                    help="read the estimates cached with this search radius (0: those without candidates)")
+    ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
+                    help="read the single views cached at this floor level")
+
+
 def _mean(rows: List[Dict[str, Any]], method: str, key: str) -> float:
     return float(np.mean([r["methods"][method][key] for r in rows]))
 

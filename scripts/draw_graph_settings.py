@@ -78,12 +78,7 @@ def main() -> int:
                     help="GraphConfig fields of the left column, FIELD=VALUE,... (the right one is the default)")
     ap.add_argument("--left-without-search", action="store_true",
                     help="the left column without the translation search's candidates (the graph solved once)")
-    ap.add_argument("--spread-weight", type=float, default=None,
-                    help="the estimates' AlignConfig.spread_weight, as the benchmark ran (default: its default)")
-    ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
-                    help="read the estimates cached with this search radius (0: those without candidates)")
-    ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
-                    help="read the single views cached at this floor level")
+    bf.add_cache_options(ap)
     ap.add_argument("--left-single-view-threshold", type=float, default=None,
                     help="the left column's rooms from the single views cached at this floor level instead")
     ap.add_argument("--size", type=int, default=700)

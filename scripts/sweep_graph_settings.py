@@ -61,12 +61,7 @@ def main() -> int:
                     help="sigmas added to a taken candidate's translation covariance")
     ap.add_argument("--candidate-min-score", type=_floats, default=[CandidateConfig().min_score],
                     help="least registration score of a taken candidate")
-    ap.add_argument("--spread-weight", type=float, default=None,
-                    help="the estimates' AlignConfig.spread_weight, as the benchmark ran (default: its default)")
-    ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
-                    help="read the estimates cached with this search radius (0: those without candidates)")
-    ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
-                    help="read the single views cached at this floor level")
+    bf.add_cache_options(ap)
     ap.add_argument("--zind", type=Path, default=None)
     args = ap.parse_args()
     tag = bf.cache_tag(translation_search_m=args.translation_search_m, spread_weight=args.spread_weight)

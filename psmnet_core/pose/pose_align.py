@@ -470,18 +470,13 @@ def _fit(v: _Views, starts: np.ndarray, origins: np.ndarray, cfg: AlignConfig, k
     poses, hess = _icp(poses[idx], v.a, v.b, v.grid_a, v.grid_b, cfg.gates[nc:], cfg)
     inl, con, in_b, res_b, sig_b = _score(poses, v.a, v.b, v.grid_a, v.grid_b, cfg)
     origin = origins if origins.ndim == 1 else origins[idx]
-    f = dict(poses=poses, hess=hess, inl=inl, con=con, in_b=in_b, res_b=res_b, sig_b=sig_b,
-             score=inl - cfg.contradiction_weight * con, plausible=_plausible(poses, origin, cfg))
-    if cfg.spread_weight > 0 and (v.a.weight_sigma is not v.a.sigma or v.b.weight_sigma is not v.b.sigma):
-        # the covariance from the normal equations with the members' disagreement in the points' noise (the
-        # fit itself keeps the plain weights: weighting the steps so cost the real tour's pairs accuracy)
-        f["hess_cov"], _ = _normal_equations(poses, v.a, v.b, v.grid_a, v.grid_b, cfg.gates[-1], cfg, v.a, v.b,
-                                             wide=True)
-    return f
+    return dict(poses=poses, hess=hess, inl=inl, con=con, in_b=in_b, res_b=res_b, sig_b=sig_b,
+                score=inl - cfg.contradiction_weight * con, plausible=_plausible(poses, origin, cfg))
 
 
-def _checked(f: dict, k: int, pose_init: np.ndarray, n: Tuple[int, int], cfg: AlignConfig) -> AlignResult:
-    """Registration ``k`` of a fit, checked (inliers, score, conditioning) and with its covariance."""
+def _checked(v: _Views, f: dict, k: int, pose_init: np.ndarray, n: Tuple[int, int], cfg: AlignConfig) -> AlignResult:
+    """Registration ``k`` of a fit of the views ``v``, checked (inliers, score, conditioning) and with its
+    covariance."""
     best = f["poses"][k]
     inl, con, in_b, res_b, sig_b, score = (f[key][k] for key in ("inl", "con", "in_b", "res_b", "sig_b", "score"))
     stats = dict(inlier_fraction=float(inl), contradiction_fraction=float(con))
@@ -511,10 +506,15 @@ def _checked(f: dict, k: int, pose_init: np.ndarray, n: Tuple[int, int], cfg: Al
         cov[:d, :d] = cfg.covariance_inflation * s2 * np.linalg.inv(h[:d, :d])
     except np.linalg.LinAlgError:
         return _unreliable(pose_init, "singular normal equations", n, float(score), best.copy(), **stats)
-    if "hess_cov" in f:  # the same fit, its covariance with the members' disagreement in the points' noise
+    if cfg.spread_weight > 0 and (v.a.weight_sigma is not v.a.sigma or v.b.weight_sigma is not v.b.sigma):
+        # the covariance from the normal equations with the members' disagreement in the points' noise, at this
+        # registration only (the fit itself keeps the plain weights: weighting its steps so cost the real tour's
+        # pairs accuracy)
+        h_cov, _ = _normal_equations(best[None], v.a, v.b, v.grid_a, v.grid_b, cfg.gates[-1], cfg, v.a, v.b,
+                                     wide=True)
         try:
             scale = cfg.covariance_inflation * cfg.spread_covariance_scale
-            cov[:d, :d] = scale * s2 * np.linalg.inv(f["hess_cov"][k][:d, :d])
+            cov[:d, :d] = scale * s2 * np.linalg.inv(h_cov[0, :d, :d])
         except np.linalg.LinAlgError:
             pass  # the plain covariance stands
     cov = 0.5 * (cov + cov.T)
@@ -549,7 +549,7 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
         return _unreliable(pose_init, f"every registration moved more than {cfg.max_change_translation:.2f} units / "
                            f"{cfg.max_change_yaw_deg:.0f} deg from the start", n)
     k = int(np.argmax(np.where(f["plausible"], f["score"], -np.inf)))
-    return _checked(f, k, pose_init, n, cfg)
+    return _checked(v, f, k, pose_init, n, cfg)
 
 
 def grid_offsets(radius: float, step: float) -> np.ndarray:
@@ -585,7 +585,7 @@ def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.n
     for k in np.argsort(-np.where(f["plausible"], f["score"], -np.inf), kind="stable"):
         if not f["plausible"][k]:
             break
-        res = _checked(f, int(k), pose_init, n, cfg)
+        res = _checked(v, f, int(k), pose_init, n, cfg)
         if res.reliable and all(math.hypot(*(res.pose[:2] - r.pose[:2])) > step / 3 for r in found):
             found.append(res)
     return found
@@ -615,12 +615,14 @@ class BoundaryPoseRefiner:
     each pair's floor boundaries from that pose and returns the aligned pose where the
     registration is reliable (the SP2 pose elsewhere), so the layout branch then warps the
     secondary view through the better pose. ``results`` keeps, per pair of the last call,
-    the :class:`AlignResult` and its time in milliseconds.
+    the :class:`AlignResult` and its time in milliseconds, and ``spreads`` the boundary spreads of its two
+    views (Nones without members), for a later search of the same pair.
     """
 
     def __init__(self, config: Optional[AlignConfig] = None) -> None:
         self.config = config or AlignConfig()
         self.results: list = []
+        self.spreads: list = []
 
     def __call__(self, pose, equi_logits_anchor, equi_logits_secondary, configs=None, members=None):
         """``configs``: one AlignConfig per pair (None: ``self.config`` for every pair). ``members``: (anchors',
@@ -638,11 +640,14 @@ class BoundaryPoseRefiner:
         if configs is not None and len(configs) != len(init):
             raise ValueError(f"configs holds {len(configs)} entries for {len(init)} pairs")
         probs = member_probs(members)
+        self.spreads = []
         for k in range(len(init)):
             t0 = time.perf_counter()
             cfg = self.config if configs is None else configs[k]
-            res = align_pose(prob_a[k], prob_b[k], init[k], cfg, *pair_spreads(probs, k, cfg))
+            spreads = pair_spreads(probs, k, cfg)
+            res = align_pose(prob_a[k], prob_b[k], init[k], cfg, *spreads)
             self.results.append((res, (time.perf_counter() - t0) * 1e3))
+            self.spreads.append(spreads)
             if res.reliable:
                 out[k] = res.pose
         return torch.as_tensor(out, dtype=pose.dtype, device=pose.device)
