@@ -18,6 +18,7 @@
     manhattan_threshold_deg: 10.0   # layout edges within this of the main directions are snapped (read-only)
     pose_refinement: sp2+align      # none | sp2 | sp2+align (geometric alignment after the network) (read-only)
     yaw_from_lines: true            # the yaw modulo 90 deg from both images' wall lines (docs/pose_align.md) (read-only)
+    boundary_snap: false            # the registered floor boundaries placed on the images' edges (docs/pose_align.md) (read-only)
     two_way: true                   # a second pass with B as anchor, layouts past A's ~9 m view (read-only)
     backend: torch                  # torch | onnxruntime (the psmnet-export graphs, CPU) (read-only)
     onnx_dir: ""                    # psmnet-export folder for onnxruntime; "" = exported once into a cache (read-only)

@@ -39,6 +39,7 @@ class EstimatorOptions:
     onnx_dir: str = ""  # empty: the checkpoint exported once into a cache folder
     pose_refinement: str = DEFAULT_POSE_REFINEMENT
     yaw_from_lines: bool = True
+    boundary_snap: bool = False  # psmnet_core.pose.boundary_snap (measured, off by default: docs/pose_align.md)
     two_way: bool = True
     single_view_blend: float = 0.5  # psmnet_core.layout.view_fusion; 0: PSMNet's map alone
     single_view_checkpoint: str = ""  # empty: the shipped single-view model
@@ -84,6 +85,9 @@ SPECS: Dict[str, OptionSpec] = {
                                   "(docs/pose_align.md); none: the pose guess is exact", choices=POSE_REFINEMENTS),
     "yaw_from_lines": OptionSpec("fix the yaw's remainder modulo 90 deg from both images' wall lines and keep the "
                                  "multiple of 90 deg nearest the guess (psmnet_core.pose.manhattan; docs/pose_align.md)"),
+    "boundary_snap": OptionSpec("sp2+align: place each floor boundary the registration aligns on the strongest "
+                                "image edge near it, in the input images at up to 512 rows (psmnet_core.pose."
+                                "boundary_snap; docs/pose_align.md)"),
     "two_way": OptionSpec("a second network pass with B as the anchor (on the first pass's panorama features); the "
                           "layout comes from a top-down view twice as wide, so big rooms are not cut at its edge "
                           "(docs/results.md, \"Two-way fusion\")"),

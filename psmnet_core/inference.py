@@ -29,6 +29,7 @@ from .estimator_options import (BACKENDS, DEFAULT_POSE_REFINEMENT, MAX_POSE_TRAN
                                 POLYGON_METHODS, POSE_REFINEMENTS, EstimatorOptions)
 from .estimate import PairEstimate, TranslationCandidate
 from .geometry.equirect import check_equirect_shape
+from .pose.boundary_snap import pair_edge_maps
 from .pose.pose_align import AlignConfig, BoundaryPoseRefiner, search_translation
 from .layout.two_way import canvas_grid, two_way_probs
 from .layout.mirror import mirrored_joint_probs
@@ -144,6 +145,7 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
                single_view_equi: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
                single_view_share: float = 0.0,
                single_view_passes: Optional[Tuple[Sequence[torch.Tensor], Sequence[torch.Tensor]]] = None,
+               boundary_edges: Optional[Sequence[Optional[Tuple[np.ndarray, np.ndarray]]]] = None,
                ) -> Tuple[dict, list]:
     """The network as the estimator and the evaluation run it: pose stage -> refinement -> layout stage.
 
@@ -156,7 +158,10 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
     ``anchor`` and ``secondary`` as given. ``single_view_equi``: the single-view model's equirect floor logits
     (N, 1, H, W) of the anchors and of the secondaries; with "sp2+align" the registration then aligns the
     boundaries of (1 - ``single_view_share``) x PSMNet's logits + ``single_view_share`` x the single view's
-    (psmnet_core.layout.view_fusion; docs/results.md). Returns the output dict
+    (psmnet_core.layout.view_fusion; docs/results.md). ``boundary_edges``: per pair None or the edge maps of its
+    images at their own resolution (``pose.boundary_snap.pair_edge_maps``), on whose edges the registration
+    places its boundaries (``AlignConfig.snap_radius_deg``); None: the boundaries as the network gives them.
+    Returns the output dict
     (``pose`` is the pose the layout used, ``line_yaw`` per pair whether the line yaw was used, ``stage`` the
     pose stage, whose features two-way's reverse pass reuses, ``boundary_spreads`` per pair the registration's
     boundary spreads of both views, Nones where it had none) and, for "sp2+align", the (AlignResult,
@@ -187,7 +192,8 @@ def run_stages(model: torch.nn.Module, anchor: torch.Tensor, secondary: torch.Te
             refiner = BoundaryPoseRefiner(base)
             logits_a, logits_b = registration_logits(stage, single_view_equi, single_view_share)
             pose = refiner(pose.detach(), logits_a, logits_b, configs=[narrow if u else base for u in use_lines],
-                           members=boundary_members(stage, single_view_passes, single_view_share))
+                           members=boundary_members(stage, single_view_passes, single_view_share),
+                           edges=boundary_edges)
             align, spreads = refiner.results, refiner.spreads
     out = {
         "equi_logits_anchor": stage.equi_logits_anchor,
@@ -331,6 +337,9 @@ class PreparedPair:
     preprocess_ms: float
     line_candidates: Optional[np.ndarray] = None  # yaw_from_lines: from the input images, before resizing
     line_ms: float = 0.0  # the time those took
+    # sp2+align: both images' edge maps (pose.boundary_snap), from the input images before resizing, and their time
+    edges: Optional[Tuple[np.ndarray, np.ndarray]] = None
+    edges_ms: float = 0.0
 
 
 # the estimator's defaults are the entry points' (one spec: psmnet_core.estimator_options), so a
@@ -354,6 +363,9 @@ class PSMNetEstimator:
                   images (psmnet_core.pose.manhattan: the yaw modulo 90 deg, the multiple of 90 deg nearest the
                   guess), and the registration keeps within a few degrees of it; where an image has no
                   clear wall direction the network's yaw stands. On by default (docs/pose_align.md).
+    boundary_snap: with "sp2+align", each floor boundary the registration aligns is placed on the strongest
+                  intensity edge near it in the input image (reduced to 512 rows when larger;
+                  psmnet_core.pose.boundary_snap), finer than the network's 128 rows. On by default.
     backend:      "torch" (eager PyTorch) or "onnxruntime" (the exported graphs, psmnet_core.onnx_export, on
                   the CPU with ``num_threads`` intra-op threads); ``onnx_dir`` is the export's folder, by
                   default the checkpoint exported once into a cache folder (exported_onnx_dir).
@@ -388,6 +400,7 @@ class PSMNetEstimator:
         align_config: Optional[Any] = None,
         two_way: bool = _DEFAULTS.two_way,
         yaw_from_lines: bool = _DEFAULTS.yaw_from_lines,
+        boundary_snap: bool = _DEFAULTS.boundary_snap,
         max_pose_translation_m: float = _DEFAULTS.max_pose_translation_m,
         backend: str = _DEFAULTS.backend,
         onnx_dir: Union[str, os.PathLike, None] = None,
@@ -454,6 +467,7 @@ class PSMNetEstimator:
         self.align_config = align_config
         self.two_way = bool(two_way)
         self.yaw_from_lines = bool(yaw_from_lines)
+        self.boundary_snap = bool(boundary_snap)
         self.max_pose_translation_m = float(max_pose_translation_m)
         # the wide search for pairs whose registration failed (0: off): for pose graphs, which gate its
         # candidates against the other pairs (psmnet_core.floorplan.candidates); about 0.1 s more a searched pair
@@ -548,7 +562,16 @@ class PSMNetEstimator:
         # fix the yaw (on the real tour up to 5 deg of error from 128 rows, under 2 deg from 256)
         lines = line_yaw_from_images(anchor_rgb, secondary_rgb) if self.yaw_from_lines else None
         t2 = time.perf_counter()
-        return PreparedPair(a, b, units, h, (t1 - t0) * 1e3, lines, (t2 - t1) * 1e3)
+        # the registration's boundaries at the images' own resolution (pose.boundary_snap)
+        edges = pair_edge_maps(anchor_rgb, secondary_rgb) if self._snaps else None
+        t3 = time.perf_counter()
+        return PreparedPair(a, b, units, h, (t1 - t0) * 1e3, lines, (t2 - t1) * 1e3, edges, (t3 - t2) * 1e3)
+
+    @property
+    def _snaps(self) -> bool:
+        """Whether the registration places its boundaries on the images' edges (and so needs their edge maps)."""
+        return (self.boundary_snap and self.pose_refinement == "sp2+align"
+                and (self.align_config or AlignConfig()).snap_radius_deg > 0)
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
@@ -576,7 +599,8 @@ class PSMNetEstimator:
                                     line_candidates=[p.line_candidates for p in pairs],
                                     single_view_equi=None if views is None else views["equi_logits"],
                                     single_view_share=self.single_view_blend,
-                                    single_view_passes=None if views is None else views["equi_passes"])
+                                    single_view_passes=None if views is None else views["equi_passes"],
+                                    boundary_edges=[p.edges for p in pairs])
             pose = out["pose"].double().cpu().numpy()
             scale = torch.exp(out["pose_log_scale"]).double().cpu().numpy()
             prob, mirror_ms = layout_probs(self.model, a, b, out, self.grid,
@@ -615,7 +639,7 @@ class PSMNetEstimator:
             refinement = None
             if align:
                 cov, refinement = self._alignment_report(align[k][0], cov, h)
-                timing["align"] = align[k][1]
+                timing["align"] = align[k][1] + p.edges_ms
             if self.yaw_from_lines and self.pose_refinement != "none":
                 refinement = dict(refinement or {"method": "sp2"})
                 refinement["line_yaw"] = bool(out["line_yaw"][k])
@@ -669,7 +693,8 @@ class PSMNetEstimator:
             t0 = time.perf_counter()
             h = pairs[k].camera_height
             for res in search_translation(prob_a[k], prob_b[k], start[k], self.translation_search_m / h,
-                                          self.translation_search_step_m / h, cfg, *out["boundary_spreads"][k]):
+                                          self.translation_search_step_m / h, cfg, *out["boundary_spreads"][k],
+                                          edges=pairs[k].edges):
                 pose, cov = _in_metres(res.pose, res.covariance, h)  # the yaw row is zero: the yaw was held
                 cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
                 found[k].append(TranslationCandidate(pose, cov, float(res.score)))

@@ -258,7 +258,8 @@ def synthetic_tour(k: int, folder: Path, width: int) -> Tour:
 
 
 def cache_tag(max_pair_distance: float = PairingConfig.max_distance_m, pose_refinement: str = "sp2+align",
-              translation_search_m: float = 0.0, spread_weight: Optional[float] = None) -> str:
+              translation_search_m: float = 0.0, spread_weight: Optional[float] = None,
+              boundary_snap: bool = False) -> str:
     """The part of a cached tour's file names that says how its pairs were chosen and estimated (the readers of
     the cache, sweep_graph_settings.py and draw_graph_settings.py, name it the same way)."""
     tag = f"{max_pair_distance:g}_{pose_refinement}"
@@ -267,14 +268,19 @@ def cache_tag(max_pair_distance: float = PairingConfig.max_distance_m, pose_refi
     spread = AlignConfig().spread_weight if spread_weight is None else spread_weight
     if spread > 0 and pose_refinement == "sp2+align":  # the same poses, the covariances with the boundary spread
         tag += f"_spread{spread:g}s{AlignConfig().spread_covariance_scale:g}"
+    if boundary_snap and pose_refinement == "sp2+align":  # the boundaries on the images' edges (pose.boundary_snap)
+        tag += f"_snap{AlignConfig().snap_radius_deg:g}b{AlignConfig().snap_band[0]:g}"
     return tag
 
 
 def add_cache_options(ap: argparse.ArgumentParser) -> None:
     """The options a reader of the benchmark's cache (sweep_graph_settings.py, draw_graph_settings.py) names its
-    files by, as the benchmark ran: --spread-weight, --translation-search-m and --single-view-threshold."""
+    files by, as the benchmark ran: --spread-weight, --boundary-snap, --translation-search-m and
+    --single-view-threshold."""
     ap.add_argument("--spread-weight", type=float, default=None,
                     help="the estimates' AlignConfig.spread_weight, as the benchmark ran (default: its default)")
+    ap.add_argument("--boundary-snap", action="store_true",
+                    help="read the estimates made with the estimator's boundary_snap on, as the benchmark ran")
     ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
                     help="read the estimates cached with this search radius (0: those without candidates)")
     ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
@@ -360,12 +366,13 @@ def synthetic_main(args) -> int:
                                                    pose_refinement=args.pose_refinement,
                                                    translation_search_m=args.translation_search_m,
                                                    single_view_threshold=args.single_view_threshold,
-                                                   align_config=_align_config(args))
+                                                   align_config=_align_config(args), boundary_snap=args.boundary_snap)
         return state["psmnet"]
 
 
     pairing = PairingConfig(args.max_pair_distance)
-    tag = cache_tag(args.max_pair_distance, args.pose_refinement, args.translation_search_m, args.spread_weight)
+    tag = cache_tag(args.max_pair_distance, args.pose_refinement, args.translation_search_m, args.spread_weight,
+                    args.boundary_snap)
     rows = []
     t_start = time.time()
     for k in range(args.synthetic):
@@ -398,6 +405,7 @@ def synthetic_main(args) -> int:
     meta = {"command": " ".join(sys.argv), "width": args.width, "max_pair_distance_m": args.max_pair_distance,
             "pose_refinement": args.pose_refinement, "wrong_m": args.wrong_m, "wrong_deg": args.wrong_deg,
             "spread_weight": AlignConfig().spread_weight if args.spread_weight is None else args.spread_weight,
+            "boundary_snap": args.boundary_snap,
             "load_average": os.getloadavg(), "seconds": time.time() - t_start}
     atomic_write_text(args.out / "bench_synthetic.json",
                       json.dumps({"meta": meta, "synthetic": rows, "zind": zind, "zind_other_seeds": zinds[1:],
@@ -513,6 +521,9 @@ def main() -> int:
     ap.add_argument("--spread-weight", type=float, default=None,
                     help="the registration's AlignConfig.spread_weight (default: its default; 0: the covariance "
                     "without the boundary spread)")
+    ap.add_argument("--boundary-snap", action="store_true",
+                    help="the estimator's boundary_snap on (pose.boundary_snap: the registered boundaries on the "
+                    "images' edges; off by default, as in the estimator)")
     ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
                     help="floor level of the single views (psmnet-floorplan's option)")
     args = ap.parse_args()

@@ -88,7 +88,8 @@ def main() -> int:
         left = GraphConfig(**_setting(args.left))
     except (TypeError, ValueError, SyntaxError) as exc:
         raise SystemExit(f"--left {args.left!r}: {exc}")
-    tag = bf.cache_tag(translation_search_m=args.translation_search_m, spread_weight=args.spread_weight)
+    tag = bf.cache_tag(translation_search_m=args.translation_search_m, spread_weight=args.spread_weight,
+                       boundary_snap=args.boundary_snap)
     # (name, cache, the tour's maker) of each tour drawn
     wanted = [(f"synthetic tour {k}", args.bench / f"seed_{k:02d}_{args.width}_{tag}",
                lambda k=k: bf.synthetic_tour(k, args.bench / "tours" / f"seed_{k:02d}", args.width)) for k in args.tours]

@@ -64,7 +64,8 @@ def main() -> int:
     bf.add_cache_options(ap)
     ap.add_argument("--zind", type=Path, default=None)
     args = ap.parse_args()
-    tag = bf.cache_tag(translation_search_m=args.translation_search_m, spread_weight=args.spread_weight)
+    tag = bf.cache_tag(translation_search_m=args.translation_search_m, spread_weight=args.spread_weight,
+                       boundary_snap=args.boundary_snap)
     lo, hi = (int(x) for x in args.tours.split("-"))
     tours = []
     for k in range(lo, hi + 1):

@@ -10,7 +10,8 @@ views with their mirrored pass, SP2, the yaw from the wall lines), with the nois
 --cache, so variants are compared on the same inputs without running the networks again. A variant is
 ``NAME:FIELD=VALUE,...`` over the configuration of the line-yaw pairs (``AlignConfig()`` with
 ``inference.LINE_YAW_ALIGN``); pairs without a line yaw keep ``AlignConfig()`` with the same fields, the yaw
-free. Printed per set (and per part of a ZInD tour): median and mean translation error (m), median
+free; the boundaries are placed on the source images' edges as the estimator places them (``--boundary-snap``).
+Printed per set (and per part of a ZInD tour): median and mean translation error (m), median
 rotation error (deg) and the share of pairs whose registration was reliable. Pose only: the layouts'
 IoU comes from psmnet-eval.
 """
@@ -116,8 +117,9 @@ def build_inputs(data: str, threads: int) -> Dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in rec.items()}
 
 
-def evaluate_variant(d: Dict[str, np.ndarray], overrides: Dict[str, object]) -> Dict[str, np.ndarray]:
-    """Per pair translation error (m), rotation error (deg) and reliability of one variant."""
+def evaluate_variant(d: Dict[str, np.ndarray], overrides: Dict[str, object], edges=None) -> Dict[str, np.ndarray]:
+    """Per pair translation error (m), rotation error (deg) and reliability of one variant. ``edges``: pair id ->
+    both images' edge maps (the boundaries placed on them, as the estimator's ``boundary_snap``), or None."""
     from psmnet_core.datasets.augment import units_per_metre_at
     from psmnet_core.geometry import pose2d
     from psmnet_core.inference import LINE_YAW_ALIGN
@@ -128,13 +130,24 @@ def evaluate_variant(d: Dict[str, np.ndarray], overrides: Dict[str, object]) -> 
     t, r, rel = [], [], []
     for i in range(len(d["h"])):
         res = align_pose(prob(d["logits_a"][i]), prob(d["logits_b"][i]), d["start"][i],
-                         narrow if d["line_yaw"][i] else free)
+                         narrow if d["line_yaw"][i] else free, edges=None if edges is None else edges(str(d["id"][i])))
         pose = res.pose if res.reliable else d["start"][i]
         te, re = pose2d.pose_error(pose, d["true"][i])
         t.append(te / units_per_metre_at(float(d["h"][i])))
         r.append(re)
         rel.append(res.reliable)
     return {"t": np.array(t), "r": np.array(r), "reliable": np.array(rel)}
+
+
+def edges_of(data: str):
+    """Pair id -> the edge maps of its source images (``evaluate.source_edges``), or None for data that keep no
+    images of their own."""
+    from psmnet_core.datasets import build_dataset, detect_kind
+    from psmnet_core.experiments.evaluate import source_edges
+    from psmnet_core.geometry.topdown import TopDownGrid
+
+    return source_edges(build_dataset({"kind": detect_kind(data), "path": data, "root": data}, 128,
+                                      TopDownGrid(128, 160.0)))
 
 
 def parts_of(data: str) -> Optional[Dict[str, List[int]]]:
@@ -162,6 +175,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--variant", action="append", default=[], metavar="NAME:FIELD=VALUE,...",
                     help="an AlignConfig variant (repeatable; default: the shipped line-yaw configuration)")
     ap.add_argument("--num-threads", type=int, default=1)
+    ap.add_argument("--boundary-snap", choices=("on", "off"), default="on",
+                    help="the boundaries placed on the source images' edges, as the estimator's option (default on)")
     args = ap.parse_args(argv)
     try:
         variants = [parse_variant(v) for v in args.variant] or [("shipped", {})]
@@ -182,9 +197,10 @@ def main(argv: Optional[List[str]] = None) -> int:
             np.savez_compressed(tmp, **d)
             tmp.replace(f)  # atomic: an interrupted run leaves no half-written cache
         parts = parts_of(data)
+        edges = edges_of(data) if args.boundary_snap == "on" else None
         print(f"## {data} ({len(d['h'])} pairs)")
         for name, overrides in variants:
-            e = evaluate_variant(d, overrides)
+            e = evaluate_variant(d, overrides, edges)
             print(f"  {name}: {summary(e)}")
             for p, idx in (parts or {}).items():
                 print(f"    {p}: {summary(e, idx)}")

@@ -170,6 +170,15 @@ def test_cache_round_trip_and_dataset(tmp_path, synth_record):
     assert np.abs(back.anchor_rgb.astype(int) - synth_record.anchor_rgb).mean() < 6  # JPEG
     ds = CachedPairDataset(tmp_path, H, GRID)
     assert len(ds) == 1 and ds[0]["anchor"].shape == (3, H, 2 * H)
+    # the source images by id, as stored or reduced, never enlarged (evaluate.source_panoramas)
+    from psmnet_core.experiments.evaluate import source_edges, source_panoramas
+
+    assert ds.source_ids() == [ds[0]["id"]]
+    rows = back.anchor_rgb.shape[0]
+    a, b = source_panoramas(ds)(ds[0]["id"], rows // 2)
+    assert a.shape == (rows // 2, rows, 3) and b.shape == a.shape
+    assert source_panoramas(ds)(ds[0]["id"], 4 * rows)[0].shape == back.anchor_rgb.shape
+    assert source_edges(ds)(ds[0]["id"])[0].shape == (rows, 2 * rows)
     (tmp_path / "pair_000000006.npz").write_bytes(b"not an npz")
     with pytest.raises(ValueError, match="pair_000000006"):
         CachedPairDataset(tmp_path, H, GRID)[1]

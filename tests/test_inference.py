@@ -159,3 +159,16 @@ def test_bad_checkpoint_and_single_view_model_are_refused(tmp_path):
         PSMNetEstimator(p)
     with pytest.raises(ValueError, match="single-view"):
         PSMNetEstimator(model=PSMNet(PSMNetConfig.tiny(single_view=True)))
+
+
+def test_boundary_snap_takes_edge_maps_from_the_input_images(ckpt_path):
+    off = PSMNetEstimator(ckpt_path, mirror_tta=False)
+    assert off.prepare(_pano(256, 5), _pano(256, 6), (1.0, 0.0, 0.0), 1.6).edges is None  # off by default
+    on = PSMNetEstimator(ckpt_path, mirror_tta=False, boundary_snap=True)
+    p = on.prepare(_pano(1024, 5), _pano(256, 6), (1.0, 0.0, 0.0), 1.6)
+    assert p.edges[0].shape == (512, 1024) and p.edges[1].shape == (256, 512)  # at most 512 rows, never enlarged
+    r = on.run_prepared([p])[0]
+    assert np.isfinite(r.pose).all() and r.timing_ms["align"] >= p.edges_ms > 0
+    # without the registration there is nothing to snap
+    assert PSMNetEstimator(ckpt_path, boundary_snap=True, pose_refinement="sp2").prepare(
+        _pano(256, 5), _pano(256, 6), (1.0, 0.0, 0.0), 1.6).edges is None

@@ -10,7 +10,7 @@ import io
 import json
 import math
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -150,6 +150,11 @@ def cache_path(folder: Path, seed: int) -> Path:
     return Path(folder) / f"pair_{int(seed):09d}.npz"
 
 
+def _at_most(rgb: np.ndarray, height: int) -> np.ndarray:
+    """A panorama reduced to ``height`` rows when it is larger, else as it is."""
+    return resize_equirect(rgb, height) if rgb.shape[0] > height else rgb
+
+
 class CachedPairDataset(PairDataset):
     """Pre-rendered pairs read from a cache folder (``pair_*.npz``), in file-name order."""
 
@@ -165,6 +170,19 @@ class CachedPairDataset(PairDataset):
 
     def __len__(self) -> int:
         return len(self.files)
+
+    def source_ids(self) -> List[str]:
+        """The pairs' ids, in index order (for ``panoramas`` by id)."""
+        out = []
+        for f in self.files:
+            with np.load(f) as z:
+                out.append(str(z["id"]))
+        return out
+
+    def panoramas(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
+        """Anchor and secondary panorama of pair ``index`` as rendered, reduced to ``height`` rows when larger."""
+        rec = read_cached_record(self.files[index])
+        return _at_most(rec.anchor_rgb, height), _at_most(rec.secondary_rgb, height)
 
     def record(self, index: int) -> PairRecord:
         rec = read_cached_record(self.files[index])
@@ -236,14 +254,27 @@ class SyntheticSetDataset(PairDataset):
         q = Path(p)
         return q if q.is_absolute() else self.truth_file.parent / q
 
-    def _image(self, d: Mapping[str, Any], key: str, where: str) -> np.ndarray:
+    def _source(self, d: Mapping[str, Any], key: str) -> np.ndarray:
+        """The image of ``key`` (RGB uint8) as stored."""
         rel = d.get(key) or self.images.get(str(d.get("id")), {}).get(key)
         if rel is None:
             raise ValueError(f"no {key} on the line nor in pairs.jsonl")
         img = cv2.imread(str(self._path(rel)), cv2.IMREAD_COLOR)
         if img is None:
             raise ValueError(f"cannot read {key} {self._path(rel)}")
-        return resize_equirect(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), self.height)
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+    def _image(self, d: Mapping[str, Any], key: str, where: str) -> np.ndarray:
+        return resize_equirect(self._source(d, key), self.height)
+
+    def source_ids(self) -> List[str]:
+        """The pairs' ids, in index order (for ``panoramas`` by id)."""
+        return [str(d.get("id", i)) for i, d in enumerate(self.rows)]
+
+    def panoramas(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
+        """Anchor and secondary panorama of pair ``index`` from their files, reduced to ``height`` rows when larger."""
+        d = self.rows[index]
+        return tuple(_at_most(self._source(d, key), height) for key in ("anchor_image", "secondary_image"))
 
     def record(self, index: int) -> PairRecord:
         d = self.rows[index]

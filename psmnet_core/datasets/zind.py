@@ -320,6 +320,10 @@ class ZindPairDataset(PairDataset):
     def pairs(self) -> List[ZindPair]:
         return self.index.pairs
 
+    def source_ids(self) -> List[str]:
+        """The pairs' ids, in index order (for ``panoramas`` by id)."""
+        return [p.id for p in self.index.pairs]
+
     def panoramas(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
         """Anchor and secondary panorama of pair ``index`` read from their files at ``height`` rows (RGB), for pictures."""
         pair = self.index.pairs[index]

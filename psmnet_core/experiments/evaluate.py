@@ -75,6 +75,7 @@ from ..datasets.common import batch_to_device, polygon_union
 from ..datasets.zind_split import PARTS, part_indices
 from ..geometry import pose2d
 from ..estimator_options import EstimatorOptions
+from ..pose.boundary_snap import EDGE_HEIGHT, pair_edge_maps
 from ..inference import (DEFAULT_POSE_REFINEMENT, LINE_YAW_MAX_HEIGHT, POSE_REFINEMENTS, layout_probs,
                          line_yaw_from_images, run_stages)
 from ..layout.two_way import canvas_grid, embed_in_canvas, two_way_probs, warp_topdown
@@ -144,7 +145,8 @@ class PSMNetPredictor:
                  two_way: bool = False, yaw_from_lines: bool = True,
                  line_source: Optional[Callable[[str], Optional[np.ndarray]]] = None,
                  single_views: Optional["SingleViewUnionPredictor"] = None, single_view_blend: float = 0.0,
-                 mirror_tta: bool = False):
+                 mirror_tta: bool = False,
+                 edge_source: Optional[Callable[[str], Optional[Tuple[np.ndarray, np.ndarray]]]] = None):
         if not 0.0 <= single_view_blend <= 1.0:
             raise ValueError(f"single_view_blend must be in [0, 1], got {single_view_blend}")
         if single_view_blend > 0.0 and single_views is None:
@@ -161,6 +163,9 @@ class PSMNetPredictor:
         # (None: from the network-size images of the batch)
         self.line_source = line_source
         self._lines: Dict[str, Optional[np.ndarray]] = {}
+        # pair id -> both source images' edge maps (pose.boundary_snap), for the registration's boundaries
+        # (None: the boundaries as the network gives them)
+        self.edge_source = edge_source
         self.grid = model.cfg.grid
         self.canvas = canvas_grid(self.grid) if self.two_way else None  # the grid two-way maps live on
 
@@ -175,9 +180,13 @@ class PSMNetPredictor:
             lines = [self._lines[k] for k in b["id"]]
         views = self.single_views.view_outputs(batch, self.mirror_tta) if self.single_views is not None else None
         equi = None if views is None else tuple(torch.stack([v[k] for v in views]).to(self.device) for k in (2, 3))
+        edges = None
+        if self.edge_source is not None and self.pose_refinement == "sp2+align":
+            edges = [self.edge_source(k) for k in b["id"]]
         out, _ = run_stages(self.model, b["anchor"], b["secondary"], b["pose_guess"], self.pose_refinement,
                             yaw_from_lines=self.yaw_from_lines, line_candidates=lines,
-                            single_view_equi=equi, single_view_share=self.single_view_blend)
+                            single_view_equi=equi, single_view_share=self.single_view_blend,
+                            boundary_edges=edges)
         maps = None if views is None else ([v[0] for v in views], [v[1] for v in views])
         prob, _ = layout_probs(self.model, b["anchor"], b["secondary"], out, self.grid, maps,
                                self.single_view_blend, self.mirror_tta)
@@ -187,20 +196,34 @@ class PSMNetPredictor:
         return [Prediction(pose=pose[i], prob=prob[i], grid=self.canvas) for i in range(len(prob))]
 
 
-def source_lines(dataset) -> Optional[Callable[[str], Optional[np.ndarray]]]:
-    """Pair id -> line-yaw candidates from the dataset's source panoramas (up to the estimator's
-    LINE_YAW_MAX_HEIGHT rows), for datasets that keep larger images than the network's (ZInD); else None."""
+def source_panoramas(dataset) -> Optional[Callable[[str, int], Tuple[np.ndarray, np.ndarray]]]:
+    """(pair id, rows) -> the pair's source panoramas (RGB uint8) at that many rows, or as stored where they are
+    smaller, for datasets that keep their images (``panoramas`` and ``source_ids``); else None."""
     base = dataset
     while isinstance(base, Subset):
         base = base.dataset
-    if not hasattr(base, "panoramas") or not hasattr(base, "pairs"):
+    if not hasattr(base, "panoramas") or not hasattr(base, "source_ids"):
         return None
-    where = {p.id: i for i, p in enumerate(base.pairs)}
+    where = {k: i for i, k in enumerate(base.source_ids())}
+    return lambda pair_id, rows: base.panoramas(where[pair_id], rows)
 
-    def lines(pair_id: str) -> Optional[np.ndarray]:
-        return line_yaw_from_images(*base.panoramas(where[pair_id], LINE_YAW_MAX_HEIGHT))
 
-    return lines
+def source_lines(dataset) -> Optional[Callable[[str], Optional[np.ndarray]]]:
+    """Pair id -> line-yaw candidates from the dataset's source panoramas (up to the estimator's
+    LINE_YAW_MAX_HEIGHT rows), for datasets that keep their images (``source_panoramas``); else None."""
+    panoramas = source_panoramas(dataset)
+    if panoramas is None:
+        return None
+    return lambda pair_id: line_yaw_from_images(*panoramas(pair_id, LINE_YAW_MAX_HEIGHT))
+
+
+def source_edges(dataset) -> Optional[Callable[[str], Tuple[np.ndarray, np.ndarray]]]:
+    """Pair id -> the edge maps of its source panoramas at up to ``boundary_snap.EDGE_HEIGHT`` rows, as the
+    estimator makes them from its input images; None for datasets that do not keep their images."""
+    panoramas = source_panoramas(dataset)
+    if panoramas is None:
+        return None
+    return lambda pair_id: pair_edge_maps(*panoramas(pair_id, EDGE_HEIGHT))
 
 
 class SingleViewUnionPredictor:
@@ -643,6 +666,11 @@ def build_parser() -> argparse.ArgumentParser:
                    default="on" if EstimatorOptions().yaw_from_lines else "off",
                    help="the yaw from both images' wall lines before the refinement, as the estimator's option "
                         "(psmnet_core.pose.manhattan; default as in the estimator)")
+    p.add_argument("--boundary-snap", nargs="?", const="on", choices=("on", "off"),
+                   default="on" if EstimatorOptions().boundary_snap else "off",
+                   help="the registration's floor boundaries placed on the source images' edges (at up to 512 "
+                        "rows), as the estimator's option (psmnet_core.pose.boundary_snap; default as in the "
+                        "estimator; data that keep no larger images than the network's use theirs)")
     p.add_argument("--mirror-tta", nargs="?", const="on", choices=("on", "off"),
                    default="on" if EstimatorOptions().mirror_tta else "off",
                    help="PSMNet's row also from the mirrored panoramas, the floor maps averaged, as the estimator's "
@@ -741,6 +769,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             ds = Subset(ds, range(min(args.max_pairs, len(ds))))
         if not args.oracle and psm.yaw_from_lines:
             psm.line_source = psm_true.line_source = source_lines(ds)
+        if not args.oracle and args.boundary_snap == "on":
+            psm.edge_source = psm_true.edge_source = source_edges(ds)
     except (FileNotFoundError, ValueError, TypeError, RuntimeError) as exc:
         print(f"psmnet-eval: {exc}", file=sys.stderr)
         return 2
@@ -755,6 +785,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             "yaw_from_lines": None if args.oracle else psm.yaw_from_lines,
             "single_view_blend": None if args.oracle else psm.single_view_blend,
             "mirror_tta": None if args.oracle else psm.mirror_tta,
+            "boundary_snap": None if args.oracle else args.boundary_snap == "on",
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "mask_threshold": args.mask_threshold, "seed": args.seed, "seconds": round(time.time() - t0, 1)}

@@ -51,12 +51,14 @@ class EstimatorMeasure:
 
     def __init__(self, checkpoint: Optional[Path], device: str, num_threads: Optional[int], cache: int = 6,
                  pose_refinement: str = "sp2+align", translation_search_m: float = 0.0,
-                 single_view_threshold: Optional[float] = None, align_config: Optional[Any] = None):
+                 single_view_threshold: Optional[float] = None, align_config: Optional[Any] = None,
+                 boundary_snap: Optional[bool] = None):
         from ..inference import PSMNetEstimator  # torch loads only once the outputs have been checked
 
         self.estimator = PSMNetEstimator(checkpoint=checkpoint, device=device, num_threads=num_threads,
                                          pose_refinement=pose_refinement, translation_search_m=translation_search_m,
-                                         align_config=align_config)
+                                         align_config=align_config,
+                                         **({} if boundary_snap is None else {"boundary_snap": boundary_snap}))
         self.single_view_threshold = single_view_threshold
         self._images: "OrderedDict[Path, np.ndarray]" = OrderedDict()
         self._cache = cache

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from ..geometry import equirect, pose2d
+from .boundary_snap import snap_ranges
 
 
 @dataclass
@@ -73,6 +74,12 @@ class AlignConfig:
     # times covariance_inflation for the covariance with the spread: the median squared Mahalanobis error of the
     # line-yaw registrations of the synthetic validation pairs is then 2 dof's (1.39), as it was without
     spread_covariance_scale: float = 0.56
+    # with the camera's own images (edge maps, psmnet_core.pose.boundary_snap): each column's boundary moves
+    # to the strongest vertical edge within snap_radius_deg of it, weighted by a Gaussian of snap_prior_deg
+    # (docs/pose_align.md, "The boundary at the image's resolution"). 0: off
+    snap_radius_deg: float = 4.2
+    snap_prior_deg: float = 2.1
+    snap_band: Tuple[float, float] = (0.1, 0.9)  # the floor probabilities between which an edge may lie
 
 
 @dataclass
@@ -138,10 +145,12 @@ def adaptive_threshold(low: np.ndarray) -> float:
     return float(0.5 * (lo + hi)) if hi - lo > 0.2 else 0.5
 
 
-def extract_boundary(prob: np.ndarray, cfg: AlignConfig, spread: Optional[np.ndarray] = None) -> Boundary:
+def extract_boundary(prob: np.ndarray, cfg: AlignConfig, spread: Optional[np.ndarray] = None,
+                     edges: Optional[np.ndarray] = None) -> Boundary:
     """Per-column floor boundary (sub-pixel) of an equirect floor probability (H, W), as floor points.
     ``spread``: (W,) per column, the members' disagreement (:func:`boundary_spread`), which widens each point's
-    sigma by ``cfg.spread_weight``."""
+    sigma by ``cfg.spread_weight``. ``edges``: the view's edge map (``boundary_snap.edge_map`` of its image),
+    to whose edges each column's boundary moves (``cfg.snap_radius_deg``; the free space as well)."""
     p = np.asarray(prob, dtype=np.float64)
     if p.ndim != 2:
         raise ValueError(f"floor probability must be (H, W), got shape {p.shape}")
@@ -171,6 +180,10 @@ def extract_boundary(prob: np.ndarray, cfg: AlignConfig, spread: Optional[np.nda
     cols, rows = cols[good], rows[good]
     pts = equirect.pixel_to_floor(cols.astype(np.float64), rows, wdt, hgt, 1.0)
     rng = np.hypot(pts[:, 0], pts[:, 1])
+    if edges is not None and cfg.snap_radius_deg > 0:
+        snapped = snap_ranges(cols, rng, wdt, edges, cfg.snap_radius_deg, cfg.snap_prior_deg, p, cfg.snap_band)
+        pts = pts * (snapped / np.maximum(rng, 1e-12))[:, None]
+        rng = snapped
     free = np.full(wdt, np.nan)
     free[cols] = rng
     # columns whose floor reaches the horizon see free space to at least max_distance
@@ -441,10 +454,12 @@ class _Views:
 
 
 def _views(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, cfg: AlignConfig,
-           spread_a: Optional[np.ndarray] = None, spread_b: Optional[np.ndarray] = None):
-    """(_Views, None), or (None, the reason) when a view has too short a boundary, and the point counts."""
-    bnd_a = extract_boundary(anchor_floor_prob, cfg, spread_a)
-    bnd_b = extract_boundary(secondary_floor_prob, cfg, spread_b)
+           spread_a: Optional[np.ndarray] = None, spread_b: Optional[np.ndarray] = None, edges=None):
+    """(_Views, None), or (None, the reason) when a view has too short a boundary, and the point counts.
+    ``edges``: None or both views' edge maps."""
+    edges_a, edges_b = edges if edges is not None else (None, None)
+    bnd_a = extract_boundary(anchor_floor_prob, cfg, spread_a, edges_a)
+    bnd_b = extract_boundary(secondary_floor_prob, cfg, spread_b, edges_b)
     n = (len(bnd_a.points), len(bnd_b.points))
     if min(n) < cfg.min_points:
         which = "anchor" if n[0] < cfg.min_points else "secondary"
@@ -530,10 +545,11 @@ def _pose_init(pose_init_units) -> np.ndarray:
 
 def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, pose_init_units,
                config: Optional[AlignConfig] = None, spread_a: Optional[np.ndarray] = None,
-               spread_b: Optional[np.ndarray] = None) -> AlignResult:
+               spread_b: Optional[np.ndarray] = None, edges=None) -> AlignResult:
     """Refine B's pose in A (camera-height units) from the two equirect floor probabilities (H, W).
     ``spread_a`` / ``spread_b``: each view's per-column boundary spread (:func:`boundary_spread`; used with
-    ``config.spread_weight`` > 0).
+    ``config.spread_weight`` > 0). ``edges``: None or the (anchor, secondary) edge maps of the two images
+    (``boundary_snap.edge_map``), which place each boundary at the image's resolution.
 
     Returns the initial pose unchanged, with ``reliable=False`` and a reason, when the boundaries are
     too short, the registration has too few inliers, is ill-conditioned (a corridor slides along its
@@ -541,7 +557,7 @@ def align_pose(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, 
     """
     cfg = config or AlignConfig()
     pose_init = _pose_init(pose_init_units)
-    v, reason, n = _views(anchor_floor_prob, secondary_floor_prob, cfg, spread_a, spread_b)
+    v, reason, n = _views(anchor_floor_prob, secondary_floor_prob, cfg, spread_a, spread_b, edges)
     if v is None:
         return _unreliable(pose_init, reason, n)
     f = _fit(v, _starts(pose_init, cfg), pose_init, cfg, cfg.fine_starts)
@@ -561,18 +577,20 @@ def grid_offsets(radius: float, step: float) -> np.ndarray:
 
 def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, pose_init_units,
                        radius: float, step: float, config: Optional[AlignConfig] = None,
-                       spread_a: Optional[np.ndarray] = None, spread_b: Optional[np.ndarray] = None) -> List[AlignResult]:
+                       spread_a: Optional[np.ndarray] = None, spread_b: Optional[np.ndarray] = None,
+                       edges=None) -> List[AlignResult]:
     """Every reliable registration within ``radius`` of the initial translation (camera heights), the yaw
     held: started from a square grid of translations ``step`` apart, each start allowed to move ``step``
     at most, so that the grid covers the square once. For pairs whose initial translation may be off by
     more than the registration reaches from one start (a pose graph's weakly held pairs; docs/floorplan.md,
     "Translation search"). Returns the reliable registrations, best score first, one per place (fits
-    within ``step`` / 3 of a better one are dropped); empty when none passes the checks of ``config``."""
+    within ``step`` / 3 of a better one are dropped); empty when none passes the checks of ``config``.
+    ``spread_a``, ``spread_b`` and ``edges`` as for :func:`align_pose`."""
     if not (math.isfinite(radius) and math.isfinite(step) and radius >= 0 and step > 0):
         raise ValueError(f"search_translation: radius must be >= 0 and step > 0, got {radius} and {step}")
     cfg = dataclasses.replace(config or AlignConfig(), fix_yaw=True, max_change_translation=step)
     pose_init = _pose_init(pose_init_units)
-    v, _, n = _views(anchor_floor_prob, secondary_floor_prob, cfg, spread_a, spread_b)
+    v, _, n = _views(anchor_floor_prob, secondary_floor_prob, cfg, spread_a, spread_b, edges)
     if v is None:
         return []
     offsets = grid_offsets(radius, step)
@@ -624,10 +642,11 @@ class BoundaryPoseRefiner:
         self.results: list = []
         self.spreads: list = []
 
-    def __call__(self, pose, equi_logits_anchor, equi_logits_secondary, configs=None, members=None):
+    def __call__(self, pose, equi_logits_anchor, equi_logits_secondary, configs=None, members=None, edges=None):
         """``configs``: one AlignConfig per pair (None: ``self.config`` for every pair). ``members``: (anchors',
         secondaries') sequences of (N, 1, H, W) equirect logits whose boundaries' disagreement widens the
-        covariance (:func:`boundary_spread`, for configs with ``spread_weight`` > 0)."""
+        covariance (:func:`boundary_spread`, for configs with ``spread_weight`` > 0). ``edges``: per pair None or
+        the (anchor, secondary) edge maps of its images (``boundary_snap.edge_map``)."""
         import time
 
         import torch
@@ -639,13 +658,15 @@ class BoundaryPoseRefiner:
         self.results = []
         if configs is not None and len(configs) != len(init):
             raise ValueError(f"configs holds {len(configs)} entries for {len(init)} pairs")
+        if edges is not None and len(edges) != len(init):
+            raise ValueError(f"edges holds {len(edges)} entries for {len(init)} pairs")
         probs = member_probs(members)
         self.spreads = []
         for k in range(len(init)):
             t0 = time.perf_counter()
             cfg = self.config if configs is None else configs[k]
             spreads = pair_spreads(probs, k, cfg)
-            res = align_pose(prob_a[k], prob_b[k], init[k], cfg, *spreads)
+            res = align_pose(prob_a[k], prob_b[k], init[k], cfg, *spreads, edges=None if edges is None else edges[k])
             self.results.append((res, (time.perf_counter() - t0) * 1e3))
             self.spreads.append(spreads)
             if res.reliable:
