@@ -10,7 +10,8 @@ views with their mirrored pass, SP2, the yaw from the wall lines), with the nois
 --cache, so variants are compared on the same inputs without running the networks again. A variant is
 ``NAME:FIELD=VALUE,...`` over the configuration of the line-yaw pairs (``AlignConfig()`` with
 ``inference.LINE_YAW_ALIGN``); pairs without a line yaw keep ``AlignConfig()`` with the same fields, the yaw
-free; the boundaries are placed on the source images' edges as the estimator places them (``--boundary-snap``).
+free; with ``--boundary-snap on`` the boundaries are placed on the source images' edges as the estimator's
+option places them.
 Printed per set (and per part of a ZInD tour): median and mean translation error (m), median
 rotation error (deg) and the share of pairs whose registration was reliable. Pose only: the layouts'
 IoU comes from psmnet-eval.
@@ -29,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from psmnet_core.estimator_options import EstimatorOptions  # noqa: E402
 from psmnet_core.pose.pose_align import AlignConfig, align_pose  # noqa: E402
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "psmnet_core" / "weights"
@@ -175,8 +177,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--variant", action="append", default=[], metavar="NAME:FIELD=VALUE,...",
                     help="an AlignConfig variant (repeatable; default: the shipped line-yaw configuration)")
     ap.add_argument("--num-threads", type=int, default=1)
-    ap.add_argument("--boundary-snap", choices=("on", "off"), default="on",
-                    help="the boundaries placed on the source images' edges, as the estimator's option (default on)")
+    ap.add_argument("--boundary-snap", choices=("on", "off"), default="on" if EstimatorOptions().boundary_snap else "off",
+                    help="the boundaries placed on the source images' edges, as the estimator's option (default as "
+                         "in the estimator)")
     args = ap.parse_args(argv)
     try:
         variants = [parse_variant(v) for v in args.variant] or [("shipped", {})]
