@@ -365,7 +365,8 @@ class PSMNetEstimator:
                   clear wall direction the network's yaw stands. On by default (docs/pose_align.md).
     boundary_snap: with "sp2+align", each floor boundary the registration aligns is placed on the strongest
                   intensity edge near it in the input image (reduced to 512 rows when larger;
-                  psmnet_core.pose.boundary_snap), finer than the network's 128 rows. On by default.
+                  psmnet_core.pose.boundary_snap), finer than the network's 128 rows. Off by default
+                  (measured: docs/pose_align.md).
     backend:      "torch" (eager PyTorch) or "onnxruntime" (the exported graphs, psmnet_core.onnx_export, on
                   the CPU with ``num_threads`` intra-op threads); ``onnx_dir`` is the export's folder, by
                   default the checkpoint exported once into a cache folder (exported_onnx_dir).
@@ -565,7 +566,8 @@ class PSMNetEstimator:
         # the registration's boundaries at the images' own resolution (pose.boundary_snap)
         edges = pair_edge_maps(anchor_rgb, secondary_rgb) if self._snaps else None
         t3 = time.perf_counter()
-        return PreparedPair(a, b, units, h, (t1 - t0) * 1e3, lines, (t2 - t1) * 1e3, edges, (t3 - t2) * 1e3)
+        return PreparedPair(a, b, units, h, (t1 - t0) * 1e3, lines, (t2 - t1) * 1e3, edges,
+                            (t3 - t2) * 1e3 if edges is not None else 0.0)
 
     @property
     def _snaps(self) -> bool:

@@ -57,8 +57,9 @@ def test_snap_moves_a_nearby_boundary_to_the_edge_and_keeps_a_far_one():
     np.testing.assert_array_equal(far, 6.0)
     # off: unchanged
     np.testing.assert_array_equal(snap_ranges(cols, np.full(len(cols), 2.15), 256, edges, 0.0, 2.1), 2.15)
-    with pytest.raises(ValueError, match="whole number"):
-        snap_ranges(cols, np.full(len(cols), 2.0), 300, edges, 4.2, 2.1)
+    # an image whose width is no multiple of the boundary's (300 rows for 256 columns)
+    odd = edge_map(_room_image(300, 2.0))
+    np.testing.assert_allclose(snap_ranges(cols, np.full(len(cols), 2.15), 256, odd, 4.2, 2.1), 2.0, rtol=0.015)
 
 
 def test_extract_boundary_on_edges():
@@ -69,7 +70,7 @@ def test_extract_boundary_on_edges():
     snapped = extract_boundary(prob, cfg, edges=edges)
     assert np.median(plain.ranges) > 2.2
     np.testing.assert_allclose(snapped.ranges, 2.0, rtol=0.02)
-    # where the network is sure (a sharp boundary: the true edge lies where it says wall), the boundary moves
+    # where the network is sure (a sharp boundary: the true edge lies where it says floor), the boundary moves
     # within the network's own row at most and does not reach the edge
     sure = extract_boundary(_floor_prob(128, 2.3), cfg, edges=edges)
     assert np.all(sure.ranges > 2.1)
@@ -87,7 +88,7 @@ def test_snap_band_keeps_edges_where_the_network_is_unsure():
     unsure = _floor_prob(128, 2.15, soft_deg=3.0)
     sure = _floor_prob(128, 2.15)
     np.testing.assert_allclose(snap_ranges(cols, start, 256, edges, 4.2, 2.1, unsure, (0.1, 0.9)), 2.0, rtol=0.01)
-    # a sharp network boundary: the edge two network rows away lies where it is sure of wall
+    # a sharp network boundary: the edge more than a network row away lies where it is sure of floor
     assert np.all(snap_ranges(cols, start, 256, edges, 4.2, 2.1, sure, (0.1, 0.9)) > 2.06)
 
 

@@ -172,14 +172,14 @@ class CachedPairDataset(PairDataset):
         return len(self.files)
 
     def source_ids(self) -> List[str]:
-        """The pairs' ids, in index order (for ``panoramas`` by id)."""
+        """The pairs' ids, in index order (for ``source_images`` by id)."""
         out = []
         for f in self.files:
             with np.load(f) as z:
                 out.append(str(z["id"]))
         return out
 
-    def panoramas(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
+    def source_images(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
         """Anchor and secondary panorama of pair ``index`` as rendered, reduced to ``height`` rows when larger."""
         rec = read_cached_record(self.files[index])
         return _at_most(rec.anchor_rgb, height), _at_most(rec.secondary_rgb, height)
@@ -268,10 +268,10 @@ class SyntheticSetDataset(PairDataset):
         return resize_equirect(self._source(d, key), self.height)
 
     def source_ids(self) -> List[str]:
-        """The pairs' ids, in index order (for ``panoramas`` by id)."""
+        """The pairs' ids, in index order (for ``source_images`` by id)."""
         return [str(d.get("id", i)) for i, d in enumerate(self.rows)]
 
-    def panoramas(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
+    def source_images(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
         """Anchor and secondary panorama of pair ``index`` from their files, reduced to ``height`` rows when larger."""
         d = self.rows[index]
         return tuple(_at_most(self._source(d, key), height) for key in ("anchor_image", "secondary_image"))

@@ -321,8 +321,12 @@ class ZindPairDataset(PairDataset):
         return self.index.pairs
 
     def source_ids(self) -> List[str]:
-        """The pairs' ids, in index order (for ``panoramas`` by id)."""
+        """The pairs' ids, in index order (for ``source_images`` by id)."""
         return [p.id for p in self.index.pairs]
+
+    def source_images(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
+        """Anchor and secondary panorama of pair ``index`` read from their files at ``height`` rows (RGB)."""
+        return self.panoramas(index, height)
 
     def panoramas(self, index: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
         """Anchor and secondary panorama of pair ``index`` read from their files at ``height`` rows (RGB), for pictures."""

@@ -198,23 +198,30 @@ class PSMNetPredictor:
 
 def source_panoramas(dataset) -> Optional[Callable[[str, int], Tuple[np.ndarray, np.ndarray]]]:
     """(pair id, rows) -> the pair's source panoramas (RGB uint8) at that many rows, or as stored where they are
-    smaller, for datasets that keep their images (``panoramas`` and ``source_ids``); else None."""
+    smaller, for datasets that keep their images (``source_images`` and ``source_ids``); else None."""
     base = dataset
     while isinstance(base, Subset):
         base = base.dataset
-    if not hasattr(base, "panoramas") or not hasattr(base, "source_ids"):
+    if not hasattr(base, "source_images") or not hasattr(base, "source_ids"):
         return None
     where = {k: i for i, k in enumerate(base.source_ids())}
-    return lambda pair_id, rows: base.panoramas(where[pair_id], rows)
+    return lambda pair_id, rows: base.source_images(where[pair_id], rows)
 
 
 def source_lines(dataset) -> Optional[Callable[[str], Optional[np.ndarray]]]:
     """Pair id -> line-yaw candidates from the dataset's source panoramas (up to the estimator's
-    LINE_YAW_MAX_HEIGHT rows), for datasets that keep their images (``source_panoramas``); else None."""
-    panoramas = source_panoramas(dataset)
-    if panoramas is None:
+    LINE_YAW_MAX_HEIGHT rows), for datasets that keep larger images than the network's (ZInD); else None."""
+    base = dataset
+    while isinstance(base, Subset):
+        base = base.dataset
+    if not hasattr(base, "panoramas") or not hasattr(base, "pairs"):
         return None
-    return lambda pair_id: line_yaw_from_images(*panoramas(pair_id, LINE_YAW_MAX_HEIGHT))
+    where = {p.id: i for i, p in enumerate(base.pairs)}
+
+    def lines(pair_id: str) -> Optional[np.ndarray]:
+        return line_yaw_from_images(*base.panoramas(where[pair_id], LINE_YAW_MAX_HEIGHT))
+
+    return lines
 
 
 def source_edges(dataset) -> Optional[Callable[[str], Tuple[np.ndarray, np.ndarray]]]:
@@ -670,7 +677,7 @@ def build_parser() -> argparse.ArgumentParser:
                    default="on" if EstimatorOptions().boundary_snap else "off",
                    help="the registration's floor boundaries placed on the source images' edges (at up to 512 "
                         "rows), as the estimator's option (psmnet_core.pose.boundary_snap; default as in the "
-                        "estimator; data that keep no larger images than the network's use theirs)")
+                        "estimator; ZInD tours, pair caches and psmnet-synth sets, whose source images it reads)")
     p.add_argument("--mirror-tta", nargs="?", const="on", choices=("on", "off"),
                    default="on" if EstimatorOptions().mirror_tta else "off",
                    help="PSMNet's row also from the mirrored panoramas, the floor maps averaged, as the estimator's "
@@ -771,6 +778,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             psm.line_source = psm_true.line_source = source_lines(ds)
         if not args.oracle and args.boundary_snap == "on":
             psm.edge_source = psm_true.edge_source = source_edges(ds)
+            if psm.edge_source is None:
+                log.warning("--boundary-snap on: %s keeps no images of its own (source_images); the registration "
+                            "uses the boundaries as the network gives them", args.data)
     except (FileNotFoundError, ValueError, TypeError, RuntimeError) as exc:
         print(f"psmnet-eval: {exc}", file=sys.stderr)
         return 2
@@ -785,7 +795,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             "yaw_from_lines": None if args.oracle else psm.yaw_from_lines,
             "single_view_blend": None if args.oracle else psm.single_view_blend,
             "mirror_tta": None if args.oracle else psm.mirror_tta,
-            "boundary_snap": None if args.oracle else args.boundary_snap == "on",
+            "boundary_snap": None if args.oracle else psm.edge_source is not None,
             "checkpoint": None if args.oracle else (args.checkpoint or "shipped default"),
             "single_view_checkpoint": None if args.oracle else (args.single_view_checkpoint or "shipped default"),
             "mask_threshold": args.mask_threshold, "seed": args.seed, "seconds": round(time.time() - t0, 1)}

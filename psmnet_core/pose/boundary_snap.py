@@ -45,9 +45,10 @@ def snap_ranges(columns: np.ndarray, ranges: np.ndarray, width: int, edges: np.n
                 prior_deg: float, prob: Optional[np.ndarray] = None, band: Tuple[float, float] = (0.0, 1.0)
                 ) -> np.ndarray:
     """The floor ranges (camera heights) of boundary points in ``columns`` of a ``width``-column equirect
-    probability, each moved to the strongest edge of ``edges`` (:func:`edge_map`; any size that is a multiple
-    of ``width``) within ``radius_deg`` of its elevation, weighted by a Gaussian of ``prior_deg``. Points whose
-    window leaves the lower half or that find no edge keep their range. ``prob``: the (H, ``width``) floor
+    probability, each moved to the strongest edge of ``edges`` (:func:`edge_map`, any size) within
+    ``radius_deg`` of its elevation, weighted by a Gaussian of ``prior_deg``; the window's rows outside the lower
+    half (and outside ``band``) are left out, and a point that finds no edge there keeps its range (the strongest
+    row may be the window's end, where an edge just outside it rises). ``prob``: the (H, ``width``) floor
     probability the boundary came from; an edge is then taken only where it lies within ``band``, the rows
     where the network is unsure, not where it is sure of floor or of wall."""
     ranges = np.asarray(ranges, np.float64)
@@ -55,9 +56,6 @@ def snap_ranges(columns: np.ndarray, ranges: np.ndarray, width: int, edges: np.n
     if len(cols) == 0 or radius_deg <= 0:
         return ranges.copy()
     hgt, wdt = edges.shape
-    if wdt % width or wdt < width:
-        raise ValueError(f"edge map of width {wdt} does not hold the boundary's {width} columns a whole number of times")
-    f = wdt // width
     el = -np.arctan(1.0 / ranges)
     _, row = equirect.angles_to_pixel(np.zeros_like(el), el, wdt, hgt)
     rad = max(1, int(round(math.radians(radius_deg) / math.pi * hgt)))
@@ -73,8 +71,8 @@ def snap_ranges(columns: np.ndarray, ranges: np.ndarray, width: int, edges: np.n
         t = y - y0
         pv = (1 - t) * prob[y0, cols[:, None]] + t * prob[y1, cols[:, None]]
         inside &= (pv >= band[0]) & (pv <= band[1])
-    # the strength of each window row over the image columns of the boundary column
-    strip = edges.reshape(hgt, width, f).mean(2)  # (H, width)
+    # the strength of each window row over the image columns of the boundary column (any image width)
+    strip = edges if wdt == width else cv2.resize(edges, (width, hgt), interpolation=cv2.INTER_AREA)
     g = strip[np.clip(rr, 0, hgt - 1), cols[:, None]] * np.exp(-0.5 * ((rr - row[:, None]) / sig) ** 2)
     g = np.where(inside, g, -1.0)
     k = np.argmax(g, 1)
@@ -87,7 +85,7 @@ def snap_ranges(columns: np.ndarray, ranges: np.ndarray, width: int, edges: np.n
     interior = (k > 0) & (k < len(offs) - 1) & (gm >= 0) & (gp >= 0) & (den < 0)
     off = np.where(interior, 0.5 * (gm - gp) / np.where(den < 0, den, -1.0), 0.0)
     r_new = rr[n, k] + off
-    _, e_new = equirect.pixel_to_angles(cols * f + (f - 1) / 2.0, r_new, wdt, hgt)
+    _, e_new = equirect.pixel_to_angles(cols.astype(np.float64), r_new, width, hgt)
     ok = (best > 0) & (e_new < -1e-3)
     return np.where(ok, 1.0 / np.tan(-np.minimum(e_new, -1e-3)), ranges)
 
