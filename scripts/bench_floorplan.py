@@ -274,17 +274,19 @@ def cache_tag(max_pair_distance: float = PairingConfig.max_distance_m, pose_refi
 
 
 def add_cache_options(ap: argparse.ArgumentParser) -> None:
-    """The options a reader of the benchmark's cache (sweep_graph_settings.py, draw_graph_settings.py) names its
-    files by, as the benchmark ran: --spread-weight, --boundary-snap, --translation-search-m and
-    --single-view-threshold."""
+    """How the pairs and single views are estimated, which the cache's names carry: the benchmark's options,
+    and those its cache's readers (sweep_graph_settings.py, draw_graph_settings.py) name its files by."""
     ap.add_argument("--spread-weight", type=float, default=None,
-                    help="the estimates' AlignConfig.spread_weight, as the benchmark ran (default: its default)")
+                    help="the registration's AlignConfig.spread_weight (default: its default; 0: the covariance "
+                    "without the boundary spread)")
     ap.add_argument("--boundary-snap", action="store_true",
-                    help="read the estimates made with the estimator's boundary_snap on, as the benchmark ran")
+                    help="the estimator's boundary_snap on (pose.boundary_snap: the registered boundaries on the "
+                    "images' edges; off by default, as in the estimator)")
     ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
-                    help="read the estimates cached with this search radius (0: those without candidates)")
+                    help="the estimator's wide translation search (psmnet-floorplan's option; 0: off, the "
+                    "estimates without candidates)")
     ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
-                    help="read the single views cached at this floor level")
+                    help="floor level of the single views (psmnet-floorplan's option)")
 
 
 def _mean(rows: List[Dict[str, Any]], method: str, key: str) -> float:
@@ -516,16 +518,7 @@ def main() -> int:
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--pose-refinement", choices=("sp2", "sp2+align"), default="sp2+align")
     ap.add_argument("--num-threads", type=int, default=1)
-    ap.add_argument("--translation-search-m", type=float, default=cli.TRANSLATION_SEARCH_M,
-                    help="the estimator's wide translation search (psmnet-floorplan's option; 0: off)")
-    ap.add_argument("--spread-weight", type=float, default=None,
-                    help="the registration's AlignConfig.spread_weight (default: its default; 0: the covariance "
-                    "without the boundary spread)")
-    ap.add_argument("--boundary-snap", action="store_true",
-                    help="the estimator's boundary_snap on (pose.boundary_snap: the registered boundaries on the "
-                    "images' edges; off by default, as in the estimator)")
-    ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
-                    help="floor level of the single views (psmnet-floorplan's option)")
+    add_cache_options(ap)
     args = ap.parse_args()
     if args.synthetic > 0 or args.zind is not None:
         return synthetic_main(args)

@@ -199,9 +199,7 @@ class PSMNetPredictor:
 def source_panoramas(dataset) -> Optional[Callable[[str, int], Tuple[np.ndarray, np.ndarray]]]:
     """(pair id, rows) -> the pair's source panoramas (RGB uint8) at that many rows, or as stored where they are
     smaller, for datasets that keep their images (``source_images`` and ``source_ids``); else None."""
-    base = dataset
-    while isinstance(base, Subset):
-        base = base.dataset
+    base, _ = base_item(dataset, None)
     if not hasattr(base, "source_images") or not hasattr(base, "source_ids"):
         return None
     where = {k: i for i, k in enumerate(base.source_ids())}
@@ -210,18 +208,12 @@ def source_panoramas(dataset) -> Optional[Callable[[str, int], Tuple[np.ndarray,
 
 def source_lines(dataset) -> Optional[Callable[[str], Optional[np.ndarray]]]:
     """Pair id -> line-yaw candidates from the dataset's source panoramas (up to the estimator's
-    LINE_YAW_MAX_HEIGHT rows), for datasets that keep larger images than the network's (ZInD); else None."""
-    base = dataset
-    while isinstance(base, Subset):
-        base = base.dataset
-    if not hasattr(base, "panoramas") or not hasattr(base, "pairs"):
+    LINE_YAW_MAX_HEIGHT rows), for datasets that keep larger images than the network's (ZInD, whose
+    ``panoramas`` read them at any size); else None (the lines from the batch's images)."""
+    if not hasattr(base_item(dataset, None)[0], "panoramas"):
         return None
-    where = {p.id: i for i, p in enumerate(base.pairs)}
-
-    def lines(pair_id: str) -> Optional[np.ndarray]:
-        return line_yaw_from_images(*base.panoramas(where[pair_id], LINE_YAW_MAX_HEIGHT))
-
-    return lines
+    panoramas = source_panoramas(dataset)
+    return lambda pair_id: line_yaw_from_images(*panoramas(pair_id, LINE_YAW_MAX_HEIGHT))
 
 
 def source_edges(dataset) -> Optional[Callable[[str], Tuple[np.ndarray, np.ndarray]]]:
@@ -399,10 +391,11 @@ def base_positions(dataset) -> List[int]:
     return list(range(len(dataset)))
 
 
-def base_item(dataset, index: int) -> Tuple[Any, int]:
-    """The dataset under any nesting of ``Subset`` and the position there of item ``index``."""
+def base_item(dataset, index: Optional[int]) -> Tuple[Any, Optional[int]]:
+    """The dataset under any nesting of ``Subset`` and the position there of item ``index`` (None: the dataset
+    alone)."""
     while isinstance(dataset, Subset):
-        dataset, index = dataset.dataset, int(dataset.indices[index])
+        dataset, index = dataset.dataset, None if index is None else int(dataset.indices[index])
     return dataset, index
 
 

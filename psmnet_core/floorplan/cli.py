@@ -21,6 +21,7 @@ import numpy as np
 
 from .. import cli_io
 from ..cli_io import OutputPathError, float_in, int_in
+from ..estimator_options import EstimatorOptions
 from ..geometry import pose2d
 from . import metrics as fp_metrics
 from .candidates import CandidateConfig, choose_candidates
@@ -52,13 +53,12 @@ class EstimatorMeasure:
     def __init__(self, checkpoint: Optional[Path], device: str, num_threads: Optional[int], cache: int = 6,
                  pose_refinement: str = "sp2+align", translation_search_m: float = 0.0,
                  single_view_threshold: Optional[float] = None, align_config: Optional[Any] = None,
-                 boundary_snap: Optional[bool] = None):
+                 boundary_snap: bool = EstimatorOptions().boundary_snap):
         from ..inference import PSMNetEstimator  # torch loads only once the outputs have been checked
 
         self.estimator = PSMNetEstimator(checkpoint=checkpoint, device=device, num_threads=num_threads,
                                          pose_refinement=pose_refinement, translation_search_m=translation_search_m,
-                                         align_config=align_config,
-                                         **({} if boundary_snap is None else {"boundary_snap": boundary_snap}))
+                                         align_config=align_config, boundary_snap=boundary_snap)
         self.single_view_threshold = single_view_threshold
         self._images: "OrderedDict[Path, np.ndarray]" = OrderedDict()
         self._cache = cache

@@ -65,7 +65,10 @@ def snap_ranges(columns: np.ndarray, ranges: np.ndarray, width: int, edges: np.n
     inside = (rr > hgt // 2) & (rr < hgt)
     if prob is not None:
         ph = prob.shape[0]
-        y = np.clip((np.clip(rr, 0, hgt - 1) + 0.5) * ph / hgt - 0.5, 0, ph - 1)
+        # the window's rows in the probability's rows, through their elevation
+        _, eps = equirect.pixel_to_angles(np.zeros(rr.shape), np.clip(rr, 0, hgt - 1).astype(np.float64), wdt, hgt)
+        _, y = equirect.angles_to_pixel(np.zeros(rr.shape), eps, width, ph)
+        y = np.clip(y, 0, ph - 1)
         y0 = np.floor(y).astype(np.int64)
         y1 = np.minimum(y0 + 1, ph - 1)
         t = y - y0
@@ -90,10 +93,8 @@ def snap_ranges(columns: np.ndarray, ranges: np.ndarray, width: int, edges: np.n
     return np.where(ok, 1.0 / np.tan(-np.minimum(e_new, -1e-3)), ranges)
 
 
-def pair_edge_maps(anchor_rgb: Optional[np.ndarray], secondary_rgb: Optional[np.ndarray]):
-    """Both views' edge maps, or None when either image is missing."""
-    if anchor_rgb is None or secondary_rgb is None:
-        return None
+def pair_edge_maps(anchor_rgb: np.ndarray, secondary_rgb: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Both views' edge maps."""
     return edge_map(anchor_rgb), edge_map(secondary_rgb)
 
 
