@@ -144,3 +144,47 @@ def test_the_lever_configs_differ_from_their_baseline_only_in_the_appearance(lev
     assert {k: v for k, v in on["train"].items() if k != "out_dir"} == {k: v for k, v in off["train"].items()
                                                                         if k != "out_dir"}
     assert on["model"] == off["model"] and on["data"] == off["data"]
+
+
+def test_exposure_darkens_by_the_drawn_stops_and_off_keeps_the_draws(record):
+    img = record.anchor_rgb
+    rng = lambda: np.random.default_rng(7)  # noqa: E731
+    plain = A.AugmentConfig(brightness=0.0, contrast=0.0, saturation=0.0, gamma=0.0)
+    dark = A.AugmentConfig(brightness=0.0, contrast=0.0, saturation=0.0, gamma=0.0, exposure_stops=(-1.0, -1.0))
+    base = A.photometric_jitter(img, rng(), plain).astype(np.float64)
+    out = A.photometric_jitter(img, rng(), dark).astype(np.float64)
+    assert np.array_equal(base, img.astype(np.float64))  # nothing on: the image as it was
+    # one stop darker in linear light: the stored values times 2 ** (-1 / 2.2), to the rounding of uint8
+    assert np.abs(out - base * 2.0 ** (-1.0 / 2.2)).max() <= 1.0
+    # a range draws per image, reproducibly; the default draws nothing, so the jitter's numbers stay as they were
+    wide = A.AugmentConfig(exposure_stops=(-1.5, 0.0))
+    assert np.array_equal(A.photometric_jitter(img, rng(), wide), A.photometric_jitter(img, rng(), wide))
+    g1, g2 = rng(), rng()
+    A.photometric_jitter(img, g1, A.AugmentConfig())
+    A.photometric_jitter(img, g2, wide)
+    assert g2.uniform() != g1.uniform()  # the range took one number more
+    assert A.photometric_jitter(img, rng(), wide).mean() <= A.photometric_jitter(img, rng(), A.AugmentConfig()).mean()
+
+
+def test_exposure_stops_are_checked():
+    with pytest.raises(ValueError, match="exposure_stops"):
+        A.AugmentConfig.from_dict({"exposure_stops": [0.0, -1.0]})
+    with pytest.raises(ValueError, match="exposure_stops"):
+        A.AugmentConfig.from_dict({"exposure_stops": 1.0})
+    assert A.AugmentConfig.from_dict({"exposure_stops": [-1.5, 0]}).exposure_stops == (-1.5, 0.0)
+
+
+@pytest.mark.parametrize("lever, baseline", [("psmnet_exposure", "psmnet_edges_off"),
+                                             ("single_view_exposure", "single_view_appearance_off")])
+def test_the_exposure_configs_differ_from_their_baseline_only_in_the_exposure(lever, baseline):
+    from pathlib import Path
+
+    from psmnet_core.experiments.train import load_config
+
+    root = Path(__file__).resolve().parents[1] / "psmnet_core" / "configs"
+    on, off = load_config(root / f"{lever}.yaml"), load_config(root / f"{baseline}.yaml")
+    assert A.AugmentConfig.from_dict(on["augment"]).exposure_stops == (-1.5, 0.0)
+    assert {k: v for k, v in on["augment"].items() if k != "exposure_stops"} == off["augment"]
+    assert {k: v for k, v in on["train"].items() if k != "out_dir"} == {k: v for k, v in off["train"].items()
+                                                                        if k != "out_dir"}
+    assert on["model"] == off["model"] and on["data"] == off["data"]

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, Tuple
 
 import numpy as np
 
@@ -53,6 +53,10 @@ class AugmentConfig:
     contrast: float = 0.2
     saturation: float = 0.2
     gamma: float = 0.2
+    # the camera's exposure, in stops, drawn uniformly per image after the jitter (a stop is a factor 2 in
+    # linear light, 2 ** (1 / 2.2) in the stored values); the real tour's panoramas are about 1.4 stops darker
+    # than the renders (docs/results.md, "Tone mapping of the inputs"). (0, 0): off, no draw
+    exposure_stops: Tuple[float, float] = (0.0, 0.0)
     # appearance randomisation (appearance.py): the share of images given each change
     sun_patch_probability: float = 0.0
     highlight_probability: float = 0.0
@@ -67,6 +71,12 @@ class AugmentConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"augment config: unknown keys {unknown}; known keys are {sorted(known)}")
+        if "exposure_stops" in d:
+            e = d["exposure_stops"]
+            if not (isinstance(e, (list, tuple)) and len(e) == 2 and all(isinstance(v, (int, float)) for v in e)
+                    and float(e[0]) <= float(e[1])):
+                raise ValueError(f"augment config: exposure_stops must be [low, high] stops with low <= high, got {e!r}")
+            d["exposure_stops"] = (float(e[0]), float(e[1]))
         return cls(**d)
 
     @classmethod
@@ -239,6 +249,9 @@ def photometric_jitter(image: np.ndarray, rng: np.random.Generator, cfg: Augment
     img = np.clip(img, 0.0, 1.0)
     if cfg.gamma > 0:
         img = img ** float(math.exp(rng.uniform(-cfg.gamma, cfg.gamma)))
+    lo, hi = cfg.exposure_stops
+    if lo != 0.0 or hi != 0.0:  # drawn only when on, so configs without it keep their draws bit for bit
+        img = np.clip(img * float(2.0 ** (rng.uniform(lo, hi) / 2.2)), 0.0, 1.0)
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
