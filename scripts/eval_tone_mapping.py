@@ -9,12 +9,14 @@ luminance 0.741 against 0.474, at the network's 128 rows), further than the trai
 reaches. The mapping raises each network-size panorama to the power ``1 + share x (g - 1)``, where ``g`` moves
 its median luminance to ``--target`` (at least ``--min-gamma``; an image already brighter than the target is
 left as it is). Everything after ``--`` goes to psmnet-eval, whose batches are mapped before both models see
-them (the line yaw and the edge maps keep reading the source images). ``--stats`` prints the luminance
-quantiles of pair sets instead.
+them; the line yaw and the edge maps read the source images where the data keep them (a ZInD tour), else the
+mapped batch. The settings go to OUT/tone_mapping.json beside psmnet-eval's results. ``--stats`` prints the
+luminance quantiles of pair sets instead.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import List, Optional, Sequence
@@ -24,6 +26,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from psmnet_core.atomic_io import atomic_write_text  # noqa: E402
 from psmnet_core.experiments import evaluate  # noqa: E402
 
 # the median luminance of the shipped models' training renders (`--stats runs/cache_128_v2`: 300 panoramas of
@@ -101,7 +104,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return batch
 
     evaluate.collate_pairs = mapped  # evaluate() builds its loader with the module's collate_pairs
-    return evaluate.main(eval_args)
+    try:
+        rc = evaluate.main(eval_args)
+    finally:
+        evaluate.collate_pairs = collate
+    out = eval_args[eval_args.index("--out") + 1] if "--out" in eval_args[:-1] else None
+    if rc == 0 and out is not None and Path(out).is_dir():
+        settings = {"tone_mapping": "gamma to the median", "target": args.target, "share": args.share,
+                    "min_gamma": args.min_gamma, "psmnet_eval": eval_args}
+        atomic_write_text(Path(out) / "tone_mapping.json", json.dumps(settings, indent=1) + "\n")
+    return rc
 
 
 if __name__ == "__main__":

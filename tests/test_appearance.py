@@ -171,6 +171,13 @@ def test_exposure_stops_are_checked():
         A.AugmentConfig.from_dict({"exposure_stops": [0.0, -1.0]})
     with pytest.raises(ValueError, match="exposure_stops"):
         A.AugmentConfig.from_dict({"exposure_stops": 1.0})
+    with pytest.raises(ValueError, match="exposure_stops"):
+        A.AugmentConfig(exposure_stops=(float("-inf"), 0.0))
+    with pytest.raises(ValueError, match="exposure_stops"):
+        A.AugmentConfig(exposure_stops=(False, True))
+    with pytest.raises(ValueError, match="photometric"):
+        A.AugmentConfig.from_dict({"exposure_stops": [-1.0, 0.0], "photometric": False})
+    assert A.AugmentConfig.none().exposure_stops == (0.0, 0.0)
     assert A.AugmentConfig.from_dict({"exposure_stops": [-1.5, 0]}).exposure_stops == (-1.5, 0.0)
 
 

@@ -52,3 +52,25 @@ def test_share_and_floor_of_the_exponent(tone):
 def test_luminance_rejects_wrong_shape(tone):
     with pytest.raises(ValueError, match=r"\(3, H, W\)"):
         tone.luminance(torch.zeros(16, 32, 3))
+
+
+def test_main_maps_the_evaluations_batches_and_restores_collate(tone, monkeypatch, tmp_path):
+    from psmnet_core.experiments import evaluate
+
+    seen = {}
+
+    def fake_main(argv):  # stands for psmnet-eval: one dark pair through the module's collate_pairs
+        item = {"anchor": torch.full((3, 8, 16), 0.3), "secondary": torch.full((3, 8, 16), 0.9)}
+        seen["batch"] = evaluate.collate_pairs([item])
+        seen["argv"] = argv
+        return 0
+
+    monkeypatch.setattr(evaluate, "collate_pairs", lambda items: {k: torch.stack([i[k] for i in items]) for k in items[0]})
+    monkeypatch.setattr(evaluate, "main", fake_main)
+    before = evaluate.collate_pairs
+    assert tone.main(["--target", "0.6", "--", "--data", "D", "--out", str(tmp_path)]) == 0
+    assert seen["argv"] == ["--data", "D", "--out", str(tmp_path)]
+    assert abs(float(seen["batch"]["anchor"].median()) - 0.6) < 1e-4  # the dark view brightened to the target
+    assert torch.allclose(seen["batch"]["secondary"], torch.full((1, 3, 8, 16), 0.9))  # the bright one kept
+    assert evaluate.collate_pairs is before  # the patch is undone
+    assert '"target": 0.6' in (tmp_path / "tone_mapping.json").read_text()

@@ -71,13 +71,20 @@ class AugmentConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"augment config: unknown keys {unknown}; known keys are {sorted(known)}")
-        if "exposure_stops" in d:
-            e = d["exposure_stops"]
-            if not (isinstance(e, (list, tuple)) and len(e) == 2 and all(isinstance(v, (int, float)) for v in e)
-                    and float(e[0]) <= float(e[1])):
-                raise ValueError(f"augment config: exposure_stops must be [low, high] stops with low <= high, got {e!r}")
-            d["exposure_stops"] = (float(e[0]), float(e[1]))
+        if isinstance(d.get("exposure_stops"), list):
+            d["exposure_stops"] = tuple(d["exposure_stops"])  # YAML and checkpoint metadata keep it as a list
         return cls(**d)
+
+    def __post_init__(self) -> None:
+        e = self.exposure_stops
+        if not (isinstance(e, tuple) and len(e) == 2
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in e)
+                and e[0] <= e[1]):
+            raise ValueError(f"augment config: exposure_stops must be [low, high], finite stops with low <= high, got {e!r}")
+        self.exposure_stops = (float(e[0]), float(e[1]))
+        if self.exposure_stops != (0.0, 0.0) and not self.photometric:
+            raise ValueError("augment config: exposure_stops is applied with the photometric jitter; "
+                             "it needs photometric: true")
 
     @classmethod
     def none(cls) -> "AugmentConfig":
@@ -250,7 +257,9 @@ def photometric_jitter(image: np.ndarray, rng: np.random.Generator, cfg: Augment
     if cfg.gamma > 0:
         img = img ** float(math.exp(rng.uniform(-cfg.gamma, cfg.gamma)))
     lo, hi = cfg.exposure_stops
-    if lo != 0.0 or hi != 0.0:  # drawn only when on, so configs without it keep their draws bit for bit
+    # drawn only when on, so configs without it keep their draws bit for bit; when on, it takes a number from
+    # the jitter's generator, so the second view's jitter is drawn anew (from the same distributions)
+    if lo != 0.0 or hi != 0.0:
         img = np.clip(img * float(2.0 ** (rng.uniform(lo, hi) / 2.2)), 0.0, 1.0)
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
