@@ -263,16 +263,23 @@ def _cli(work, *extra):
 
 
 def _interrupt_after(work, lines_seen: int, sig) -> subprocess.Popen:
-    proc = subprocess.Popen(_cli(work), stderr=subprocess.PIPE, text=True)
     out = work / "o.jsonl"
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        if out.exists() and out.read_bytes().count(b"\n") >= lines_seen:
-            break
-        time.sleep(0.005)
-    proc.send_signal(sig)
-    proc.wait(timeout=60)
-    return proc
+    for _ in range(5):
+        proc = subprocess.Popen(_cli(work), stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None:
+            if out.exists() and out.read_bytes().count(b"\n") >= lines_seen:
+                break
+            time.sleep(0.005)
+        if proc.poll() is None:
+            proc.send_signal(sig)
+            proc.wait(timeout=60)
+            return proc
+        # on a loaded machine the run may finish before this process looks again: nothing was interrupted, so
+        # start over (from an empty output) rather than test an interruption that did not happen
+        proc.stderr.close()
+        out.unlink(missing_ok=True)
+    raise AssertionError("the run finished before it could be interrupted, five times")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
