@@ -1,8 +1,8 @@
-"""Measure a test-time tone mapping of the network's inputs (measured, not shipped: docs/results.md, "Tone mapping").
+"""Measure a test-time tone mapping of the network's inputs (measured, not shipped: docs/results.md, "Tone mapping of the inputs").
 
     python scripts/eval_tone_mapping.py --stats runs/cache_128_v2 ../shared/data/zind_sample_000
     python scripts/eval_tone_mapping.py --share 1 -- --data ../shared/data/zind_sample_000 --zind-half select \
-        --out runs/tone/select_gbright --num-threads 1 --sweep-levels 0 --no-delta --threshold-table ""
+        --out runs/tone/select --num-threads 1 --sweep-levels 0 --no-delta --threshold-table ""
 
 The synthetic renders the models were trained on are much brighter than the real tour's panoramas (median
 luminance 0.741 against 0.474, at the network's 128 rows), further than the training's photometric jitter
@@ -27,12 +27,12 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from psmnet_core.atomic_io import atomic_write_text  # noqa: E402
+from psmnet_core.datasets.appearance import LUMA  # noqa: E402
 from psmnet_core.experiments import evaluate  # noqa: E402
 
 # the median luminance of the shipped models' training renders (`--stats runs/cache_128_v2`: 300 panoramas of
 # 150 pairs, seed 0)
 TRAINING_MEDIAN = 0.741
-LUMA = (0.299, 0.587, 0.114)  # ITU-R BT.601, as OpenCV's RGB -> grey
 QUANTILES = (1, 5, 25, 50, 75, 95, 99)
 WEIGHTS = Path(__file__).resolve().parents[1] / "psmnet_core" / "weights"
 
@@ -41,7 +41,7 @@ def luminance(x: torch.Tensor) -> torch.Tensor:
     """(3, H, W) RGB in [0, 1] -> (H, W) luminance."""
     if x.ndim != 3 or x.shape[0] != 3:
         raise ValueError(f"tone mapping: expected a (3, H, W) RGB tensor, got shape {tuple(x.shape)}")
-    return (x * torch.tensor(LUMA, dtype=x.dtype).view(3, 1, 1)).sum(0)
+    return (x * torch.as_tensor(LUMA, dtype=x.dtype).view(3, 1, 1)).sum(0)
 
 
 def tone_gamma(x: torch.Tensor, target: float = TRAINING_MEDIAN, share: float = 1.0, min_gamma: float = 0.33) -> float:
