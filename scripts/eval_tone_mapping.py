@@ -1,4 +1,4 @@
-"""Measure a test-time tone mapping of the network's inputs (measured, not shipped: docs/results.md, "Tone mapping of the inputs").
+"""Measure a test-time tone mapping of the network's inputs (not shipped: docs/results.md, "Tone mapping of the inputs").
 
     python scripts/eval_tone_mapping.py --stats runs/cache_128_v2 ../shared/data/zind_sample_000
     python scripts/eval_tone_mapping.py --share 1 -- --data ../shared/data/zind_sample_000 --zind-half select \

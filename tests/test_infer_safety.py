@@ -262,7 +262,10 @@ def _cli(work, *extra):
             "--checkpoint", str(work / "tiny.pt"), "--no-progress", "--num-threads", "1", *extra]
 
 
-def _interrupt_after(work, lines_seen: int, sig) -> subprocess.Popen:
+def _interrupt_after(work, lines_seen: int, sig, total: int) -> subprocess.Popen:
+    """A run of ``total`` input lines signalled once ``lines_seen`` output lines are written. On a loaded machine
+    the run may write all its lines before this process looks again (and then exit, or be signalled while it
+    shuts down): nothing was interrupted, so it starts over from an empty output, at most five times."""
     out = work / "o.jsonl"
     for _ in range(5):
         proc = subprocess.Popen(_cli(work), stderr=subprocess.PIPE, text=True)
@@ -271,15 +274,17 @@ def _interrupt_after(work, lines_seen: int, sig) -> subprocess.Popen:
             if out.exists() and out.read_bytes().count(b"\n") >= lines_seen:
                 break
             time.sleep(0.005)
-        if proc.poll() is None:
+        finished_alone = proc.poll() is not None
+        if not finished_alone:
             proc.send_signal(sig)
-            proc.wait(timeout=60)
+        proc.wait(timeout=60)
+        if finished_alone and proc.returncode != 0:
+            raise AssertionError(f"the run failed before it was signalled: {proc.stderr.read()}")
+        if (out.read_bytes().count(b"\n") if out.exists() else 0) < total:
             return proc
-        # on a loaded machine the run may finish before this process looks again: nothing was interrupted, so
-        # start over (from an empty output) rather than test an interruption that did not happen
         proc.stderr.close()
-        out.unlink(missing_ok=True)
-    raise AssertionError("the run finished before it could be interrupted, five times")
+        out.unlink()
+    raise AssertionError("the run wrote every line before it could be interrupted, five times")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
@@ -290,7 +295,7 @@ def test_interrupted_run_resumes_to_exactly_the_uninterrupted_output(work, sig):
     subprocess.run(_cli(work, "--out", str(work / "full.jsonl")), check=True, capture_output=True)
     full = (work / "full.jsonl").read_text().splitlines()
 
-    proc = _interrupt_after(work, rnd.randint(3, 30), sig)
+    proc = _interrupt_after(work, rnd.randint(3, 30), sig, len(lines))
     partial = (work / "o.jsonl").read_bytes()
     if sig != signal.SIGKILL:
         assert proc.returncode == 130, proc.stderr.read()
