@@ -142,14 +142,17 @@ def evaluate_variant(d: Dict[str, np.ndarray], overrides: Dict[str, object], edg
 
 
 def edges_of(data: str):
-    """Pair id -> the edge maps of its source images (``evaluate.source_edges``), or None for data that keep no
-    images of their own."""
+    """Pair id -> the edge maps of its source images (``evaluate.source_edges``), each pair's made once for
+    every variant, or None for data that keep no images of their own."""
+    from functools import lru_cache
+
     from psmnet_core.datasets import build_dataset, detect_kind
     from psmnet_core.experiments.evaluate import source_edges
     from psmnet_core.geometry.topdown import TopDownGrid
 
-    return source_edges(build_dataset({"kind": detect_kind(data), "path": data, "root": data}, 128,
-                                      TopDownGrid(128, 160.0)))
+    edges = source_edges(build_dataset({"kind": detect_kind(data), "path": data, "root": data}, 128,
+                                       TopDownGrid(128, 160.0)))
+    return None if edges is None else lru_cache(maxsize=None)(edges)
 
 
 def parts_of(data: str) -> Optional[Dict[str, List[int]]]:
