@@ -45,6 +45,7 @@ from ..datasets.sampling import StepBatchSampler
 from ..geometry import pose2d
 from ..model import PSMNet, PSMNetConfig, psmnet_loss
 from ..model.edges import widen_first_conv
+from ..model.pose_head import resize_flat_layers
 
 log = logging.getLogger("psmnet.train")
 
@@ -242,8 +243,16 @@ def warm_start_state(init_cfg: PSMNetConfig, cfg: PSMNetConfig, state: Mapping[s
 
     The two configs must be equal except for the ``loss_*`` weights, or except that ``cfg`` adds the
     edge channels (with any ``edge_gain``): the first convolution then gets their input channels zero-initialised and everything
-    else is copied, so the new model starts out computing exactly what the checkpoint did."""
+    else is copied, so the new model starts out computing exactly what the checkpoint did. ``cfg`` may also
+    take larger inputs (``equi_height`` and ``topdown_size`` each a whole multiple of the checkpoint's): the
+    network is convolutional and keeps every weight, but for SP2's two fully connected layers, which are
+    spread over the larger grid (``pose_head.resize_flat_layers``)."""
     a, b = init_cfg.network_dict(), cfg.network_dict()
+    sizes = ("equi_height", "topdown_size")
+    if all(b[k] % a[k] == 0 and b[k] >= a[k] for k in sizes) and {**a, **{k: b[k] for k in sizes}} != a:
+        # a larger input: the same network at another size (and, on its own terms below, the edge channels)
+        state = resize_flat_layers(dict(state), dict(target))
+        a = {**a, **{k: b[k] for k in sizes}}
     if a == b:
         return dict(state)
     # adding the channels: the checkpoint's edge_gain means nothing (it had no edge channels to scale)
@@ -252,7 +261,8 @@ def warm_start_state(init_cfg: PSMNetConfig, cfg: PSMNetConfig, state: Mapping[s
     diff = sorted(k for k in b if a.get(k) != b[k])
     raise ValueError(f"{where}: its model config differs from this config's model section in "
                      + ", ".join(f"{k} (checkpoint {a.get(k)!r}, config {b[k]!r})" for k in diff)
-                     + "; only the loss_* weights may differ, or edge_channels be added")
+                     + "; only the loss_* weights may differ, edge_channels be added, or equi_height and "
+                     "topdown_size grow by whole multiples")
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:

@@ -6,7 +6,7 @@ views, three convolutions, flatten, a fully connected layer for
 """
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Dict, Tuple
 
 import torch
 import torch.nn as nn
@@ -52,3 +52,32 @@ class PoseHead(nn.Module):
         x = self.convs(torch.cat([ta, tb], 1)).flatten(1)
         log_scale = self.fc_log_scale(x).clamp(*LOG_SCALE_RANGE)
         return self.fc_delta(x), log_scale
+
+
+FLAT_LAYERS = ("fc_delta.weight", "fc_log_scale.weight")  # the only weights whose shape follows the grid's size
+
+
+def resize_flat_layers(state: Dict[str, torch.Tensor], target: Dict[str, torch.Tensor],
+                       prefix: str = "pose_head.") -> Dict[str, torch.Tensor]:
+    """A state dict whose pose head saw a smaller top-down grid, made to fit ``target``'s (a grid ``f`` times
+    as wide, ``f`` a whole number).
+
+    The fully connected layers read the flattened (C, s, s) output of the last convolution; each weight of
+    the old s x s grid is spread over its f x f cells of the new grid and divided by f^2, so the new head
+    computes on the (C, S, S) features exactly what the old one did on their f x f average pool."""
+    out = dict(state)
+    for name in FLAT_LAYERS:
+        key = prefix + name
+        if key not in state or key not in target or state[key].shape == target[key].shape:
+            continue
+        old, new = state[key], target[key]
+        channels = target[prefix + "convs.4.weight"].shape[0]
+        s2, big2 = old.shape[1] / channels, new.shape[1] / channels
+        s, big = round(s2 ** 0.5), round(big2 ** 0.5)
+        if old.shape[0] != new.shape[0] or s * s != s2 or big * big != big2 or big % s:
+            raise ValueError(f"cannot resize {key} from {tuple(old.shape)} to {tuple(new.shape)}: the grids "
+                             f"({channels} channels) must be square and the new one a whole multiple of the old")
+        f = big // s
+        w = old.reshape(old.shape[0], channels, s, s).repeat_interleave(f, 2).repeat_interleave(f, 3) / (f * f)
+        out[key] = w.reshape(new.shape).to(new.dtype).contiguous()
+    return out
