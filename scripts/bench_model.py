@@ -18,7 +18,7 @@ batch ``--train-batch``, the training configs' 6) on one fixed batch of syntheti
 pairs after a warm-up step, so data loading is not in it; peak memory then
 includes training.
 With ``--checkpoint`` the estimator is built from it as an entry point builds it, so the shipped
-single-view model is blended in (``single_view_blend``) and timed as ``single_views``; two-way fusion
+single-view model (or ``--single-view-checkpoint``) is blended in (``single_view_blend``) and timed as ``single_views``; two-way fusion
 runs as in the estimator (on by default; ``--no-two-way`` for one way). Without ``--checkpoint`` the weights are random; post-processing is then also
 timed on the ground-truth mask of a synthetic pair, which is what a trained
 model's output resembles.
@@ -91,7 +91,8 @@ def _train_step_ms(model, cfg, steps: int, batch_size: int, device) -> float:
 
 
 def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str | None, train_steps: int = 0,
-           train_batch: int = 6, two_way: bool = False, mirror_tta: bool = True, single_view_blend: float = 0.5) -> dict:
+           train_batch: int = 6, two_way: bool = False, mirror_tta: bool = True, single_view_blend: float = 0.5,
+           single_view_checkpoint: str | None = None) -> dict:
     import cv2
     import numpy as np
     import torch
@@ -106,7 +107,7 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
     if checkpoint and setting == "default":
         # the estimator as shipped: with the single-view model blended in (single_view_blend) when it fits
         est = PSMNetEstimator(checkpoint, device=device, two_way=two_way, mirror_tta=mirror_tta,
-                              single_view_blend=single_view_blend)
+                              single_view_blend=single_view_blend, single_view_checkpoint=single_view_checkpoint)
     else:
         cfg = _config(setting)
         torch.manual_seed(0)
@@ -141,6 +142,8 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
         "equi_input": f"{est.cfg.equi_height}x{est.cfg.equi_width}", "topdown": est.cfg.topdown_size,
         "params": count_parameters(est.model),
         "weights": checkpoint if checkpoint and setting == "default" else "random",
+        "single_view_weights": (None if est.single_view_model is None
+                                else single_view_checkpoint or "shipped"),
         **{k: round(statistics.median(v), 2) for k, v in times.items()},
         "total_ms_min": round(min(times["total_ms"]), 2),
         "rss_python_torch_mb": round(base_rss, 1), "rss_after_imports_mb": round(rss_after_import, 1),
@@ -166,7 +169,9 @@ def worker(setting: str, device: str, threads: int, runs: int, checkpoint: str |
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", default=None, help="trained default-size checkpoint (default: random weights)")
+    ap.add_argument("--checkpoint", default=None, help="trained checkpoint, run by the setting 'default' (default: random weights)")
+    ap.add_argument("--single-view-checkpoint", default=None,
+                    help="the single-view model blended in with --checkpoint (default: the shipped one, where it fits)")
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--settings", nargs="+", default=["default", "paper"], choices=["default", "large", "edges", "paper"])
@@ -180,10 +185,12 @@ def main(argv=None) -> int:
     ap.add_argument("--single-view-blend", type=float, default=0.5, help="the estimator's single_view_blend (default 0.5)")
     ap.add_argument("--worker", nargs=2, metavar=("SETTING", "DEVICE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.single_view_checkpoint and not (args.checkpoint and "default" in args.settings):
+        ap.error("--single-view-checkpoint blends into --checkpoint's model, which only the setting 'default' runs")
     if args.worker:
         print(json.dumps(worker(args.worker[0], args.worker[1], args.threads, args.runs, args.checkpoint,
                                 args.train_steps, args.train_batch, args.two_way, args.mirror_tta,
-                                args.single_view_blend)))
+                                args.single_view_blend, args.single_view_checkpoint)))
         return 0
     import torch
 
@@ -196,6 +203,8 @@ def main(argv=None) -> int:
                    "--train-steps", str(args.train_steps), "--train-batch", str(args.train_batch)]
             if args.checkpoint:
                 cmd += ["--checkpoint", args.checkpoint]
+            if args.single_view_checkpoint:
+                cmd += ["--single-view-checkpoint", args.single_view_checkpoint]
             cmd += ["--two-way" if args.two_way else "--no-two-way"]
             if not args.mirror_tta:
                 cmd += ["--no-mirror-tta"]

@@ -19,6 +19,9 @@ def _models(**big):
 
 def test_larger_input_keeps_every_weight_and_spreads_the_pose_head():
     small_cfg, small, big_cfg, big = _models(equi_height=128, topdown_size=128)
+    with torch.no_grad():  # fc_log_scale starts at zero: random weights, so that a wrong spread shows
+        for layer in (small.pose_head.fc_delta, small.pose_head.fc_log_scale):
+            layer.weight.normal_()
     old = small.state_dict()
     state = train.warm_start_state(small_cfg, big_cfg, old, big.state_dict())
     big.load_state_dict(state, strict=True)
@@ -63,10 +66,19 @@ def test_larger_input_with_edge_channels_added_too():
     (dict(equi_height=96, topdown_size=96), "equi_height"),  # not a whole multiple
     (dict(equi_height=32, topdown_size=32), "equi_height"),  # smaller
     (dict(equi_height=128, topdown_size=128, topdown_fov_deg=120.0), "topdown_fov_deg"),  # another change besides
+    (dict(equi_height=128, topdown_size=128, pose_head_channels=8), "pose_head_channels"),  # named, not a shape error
 ])
 def test_other_size_changes_are_refused_naming_the_field(sizes, field):
     small_cfg, small, big_cfg, big = _models(**sizes)
     with pytest.raises(ValueError, match=field):
+        train.warm_start_state(small_cfg, big_cfg, small.state_dict(), big.state_dict())
+
+
+def test_a_size_whose_pose_grid_does_not_grow_by_a_whole_factor_is_refused_naming_the_sizes():
+    # SP2 at 1/16: a 96-pixel view's last grid is 2 x 2, a 192-pixel view's 3 x 3
+    small_cfg, big_cfg = PSMNetConfig.tiny(topdown_size=96, sp2_layer=3), PSMNetConfig.tiny(topdown_size=192, sp2_layer=3)
+    small, big = PSMNet(small_cfg), PSMNet(big_cfg)
+    with pytest.raises(ValueError, match=r"64 x 96 -> 64 x 192.*whole multiple"):
         train.warm_start_state(small_cfg, big_cfg, small.state_dict(), big.state_dict())
 
 

@@ -249,15 +249,20 @@ def warm_start_state(init_cfg: PSMNetConfig, cfg: PSMNetConfig, state: Mapping[s
     spread over the larger grid (``pose_head.resize_flat_layers``)."""
     a, b = init_cfg.network_dict(), cfg.network_dict()
     sizes = ("equi_height", "topdown_size")
-    if all(b[k] % a[k] == 0 and b[k] >= a[k] for k in sizes) and {**a, **{k: b[k] for k in sizes}} != a:
-        # a larger input: the same network at another size (and, on its own terms below, the edge channels)
-        state = resize_flat_layers(dict(state), dict(target))
+    larger = all(b[k] % a[k] == 0 and b[k] >= a[k] for k in sizes) and any(b[k] != a[k] for k in sizes)
+    if larger:  # the same network at a larger size; every other field is checked below before a weight moves
         a = {**a, **{k: b[k] for k in sizes}}
-    if a == b:
-        return dict(state)
     # adding the channels: the checkpoint's edge_gain means nothing (it had no edge channels to scale)
-    if not a["edge_channels"] and b["edge_channels"] and {**a, "edge_channels": True, "edge_gain": b["edge_gain"]} == b:
-        return widen_first_conv(dict(state), dict(target))
+    widen = not a["edge_channels"] and b["edge_channels"] and {**a, "edge_channels": True, "edge_gain": b["edge_gain"]} == b
+    if a == b or widen:
+        state = dict(state)
+        if larger:
+            try:
+                state = resize_flat_layers(state, dict(target))
+            except ValueError as exc:  # e.g. SP2 at 1/16, whose last grid does not grow with every size
+                raise ValueError(f"{where}: cannot warm-start {init_cfg.equi_height} x {init_cfg.topdown_size} -> "
+                                 f"{cfg.equi_height} x {cfg.topdown_size} (equi_height x topdown_size): {exc}") from exc
+        return widen_first_conv(state, dict(target)) if widen else state
     diff = sorted(k for k in b if a.get(k) != b[k])
     raise ValueError(f"{where}: its model config differs from this config's model section in "
                      + ", ".join(f"{k} (checkpoint {a.get(k)!r}, config {b[k]!r})" for k in diff)
