@@ -32,7 +32,8 @@ class PairEstimate:
     timing_ms:   per-stage wall-clock times in milliseconds.
     refinement:  when the geometric alignment ran: method used ("align" or "sp2"), reliable, score, reason.
     translation_candidates: with ``PSMNetEstimator(translation_search_m=...)``, where the registration was not
-                 reliable: the reliable registrations of a wider search, best score first (TranslationCandidate).
+                 reliable: the reliable registrations of a wider search, best score first (TranslationCandidate);
+                 with ``translation_search_registered`` also where it was, the registration's own fit first.
     """
 
     pose: np.ndarray

@@ -411,6 +411,7 @@ class PSMNetEstimator:
         single_view_model: Optional[torch.nn.Module] = None,
         translation_search_m: float = 0.0,
         translation_search_step_m: float = 0.5,
+        translation_search_registered: bool = False,
     ) -> None:
         if pose_refinement not in POSE_REFINEMENTS:
             raise ValueError(f"pose_refinement must be one of {POSE_REFINEMENTS}, got {pose_refinement!r}")
@@ -474,6 +475,9 @@ class PSMNetEstimator:
         # candidates against the other pairs (psmnet_core.floorplan.candidates); about 0.1 s more a searched pair
         self.translation_search_m = float(translation_search_m) if pose_refinement == "sp2+align" else 0.0
         self.translation_search_step_m = float(translation_search_step_m)
+        # the search around the registered pairs too, their own fit first: a pose graph can then tell a registration
+        # with an equally good fit elsewhere (similar walls) from a clear one (floorplan.candidates, "ambiguous")
+        self.translation_search_registered = bool(translation_search_registered)
         # the grid the layout is read from: A's view, or the two-way canvas (an odd size is refused here)
         self.layout_grid = canvas_grid(self.grid) if self.two_way else self.grid
         self.mirror_tta = bool(mirror_tta)
@@ -677,12 +681,13 @@ class PSMNetEstimator:
     def _search_translations(self, pairs: Sequence[PreparedPair], out: dict, align: list,
                              views: Optional[dict]) -> Tuple[List[List[TranslationCandidate]], List[float]]:
         """Per pair, the wide translation search's candidates (``translation_search_m``) and its milliseconds:
-        only where the registration was not reliable and the yaw came from the wall lines (the search holds the
-        yaw; the network's own yaw is too loose to hold)."""
+        only where the yaw came from the wall lines (the search holds the yaw; the network's own yaw is too loose
+        to hold), and where the registration was not reliable unless ``translation_search_registered`` (a
+        registered pair's candidates then start with its own fit)."""
         found: List[List[TranslationCandidate]] = [[] for _ in pairs]
         ms = [0.0] * len(pairs)
-        todo = [k for k in range(len(align)) if self.translation_search_m > 0 and not align[k][0].reliable
-                and out["line_yaw"][k]]
+        todo = [k for k in range(len(align)) if self.translation_search_m > 0 and out["line_yaw"][k]
+                and (self.translation_search_registered or not align[k][0].reliable)]
         if not todo:
             return found, ms
         logits_a, logits_b = registration_logits(out["stage"], None if views is None else views["equi_logits"],
@@ -694,6 +699,11 @@ class PSMNetEstimator:
         for k in todo:
             t0 = time.perf_counter()
             h = pairs[k].camera_height
+            if align[k][0].reliable:  # a registered pair: its own fit first, then the search's others
+                pose, cov = _in_metres(align[k][0].pose, align[k][0].covariance, h)
+                cov[2, :] = cov[:, 2] = 0.0
+                cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
+                found[k].append(TranslationCandidate(pose, cov, float(align[k][0].score)))
             for res in search_translation(prob_a[k], prob_b[k], start[k], self.translation_search_m / h,
                                           self.translation_search_step_m / h, cfg, *out["boundary_spreads"][k],
                                           edges=pairs[k].edges):

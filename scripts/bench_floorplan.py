@@ -259,12 +259,14 @@ def synthetic_tour(k: int, folder: Path, width: int) -> Tour:
 
 def cache_tag(max_pair_distance: float = PairingConfig.max_distance_m, pose_refinement: str = "sp2+align",
               translation_search_m: float = 0.0, spread_weight: Optional[float] = None,
-              boundary_snap: bool = False) -> str:
+              boundary_snap: bool = False, search_registered: bool = False) -> str:
     """The part of a cached tour's file names that says how its pairs were chosen and estimated (the readers of
     the cache, sweep_graph_settings.py and draw_graph_settings.py, name it the same way)."""
     tag = f"{max_pair_distance:g}_{pose_refinement}"
     if translation_search_m > 0:  # the same estimates plus the search's candidates
         tag += f"_search{translation_search_m:g}"
+        if search_registered:  # ... and around the registered pairs too (their candidates: own fit first)
+            tag += "_reg"
     spread = AlignConfig().spread_weight if spread_weight is None else spread_weight
     if spread > 0 and pose_refinement == "sp2+align":  # the same poses, the covariances with the boundary spread
         tag += f"_spread{spread:g}s{AlignConfig().spread_covariance_scale:g}"
@@ -287,6 +289,9 @@ def add_cache_options(ap: argparse.ArgumentParser) -> None:
                     "estimates without candidates)")
     ap.add_argument("--single-view-threshold", type=float, default=cli.SINGLE_VIEW_THRESHOLD,
                     help="floor level of the single views (psmnet-floorplan's option)")
+    ap.add_argument("--search-registered", action="store_true",
+                    help="the estimator's translation search around the registered pairs too (their candidates, "
+                    "own fit first, for CandidateConfig.ambiguous_margin; the estimates are otherwise the same)")
 
 
 def _mean(rows: List[Dict[str, Any]], method: str, key: str) -> float:
@@ -368,16 +373,17 @@ def synthetic_main(args) -> int:
                                                    pose_refinement=args.pose_refinement,
                                                    translation_search_m=args.translation_search_m,
                                                    single_view_threshold=args.single_view_threshold,
-                                                   align_config=_align_config(args), boundary_snap=args.boundary_snap)
+                                                   align_config=_align_config(args), boundary_snap=args.boundary_snap,
+                                                   search_registered=args.search_registered)
         return state["psmnet"]
 
 
     pairing = PairingConfig(args.max_pair_distance)
     tag = cache_tag(args.max_pair_distance, args.pose_refinement, args.translation_search_m, args.spread_weight,
-                    args.boundary_snap)
+                    args.boundary_snap, args.search_registered)
     rows = []
     t_start = time.time()
-    for k in range(args.synthetic):
+    for k in range(args.synthetic_from, args.synthetic):
         t0 = time.time()
         name = f"seed_{k:02d}"
         tour = synthetic_tour(k, args.out / "tours" / name, args.width)
@@ -503,6 +509,8 @@ def zind_study(args) -> int:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--synthetic", type=int, default=0, help="benchmark N synthetic tours (seeds 0 .. N-1)")
+    ap.add_argument("--synthetic-from", type=int, default=0,
+                    help="start at this tour seed (seeds K .. N-1; the sweep's choosing tours 20-39: 20 with N 40)")
     ap.add_argument("--zind", type=Path, default=None, help="with --synthetic: also this ZInD tour (evaluation only)")
     ap.add_argument("--zind-seeds", type=int, nargs="+", default=[0],
                     help="with --zind: the drift seeds of its guesses (the first is the main table's row)")

@@ -45,6 +45,10 @@ def cached(cache: Path, make_tour, single_view_threshold: float = cli.SINGLE_VIE
     return tour, ms, sv
 
 
+def _margins(text: str) -> list:
+    return [None if x == "off" else float(x) for x in text.split(",")]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--bench", type=Path, required=True)
@@ -61,11 +65,16 @@ def main() -> int:
                     help="sigmas added to a taken candidate's translation covariance")
     ap.add_argument("--candidate-min-score", type=_floats, default=[CandidateConfig().min_score],
                     help="least registration score of a taken candidate")
+    ap.add_argument("--ambiguous-margin", type=_margins, default=[CandidateConfig().ambiguous_margin],
+                    help="CandidateConfig.ambiguous_margin values, 'off' for None (needs --search-registered caches)")
+    ap.add_argument("--ambiguous-distance-m", type=_floats, default=[CandidateConfig().ambiguous_distance_m])
     bf.add_cache_options(ap)
     ap.add_argument("--zind", type=Path, default=None)
+    ap.add_argument("--zind-seeds", type=int, nargs="+", default=[0],
+                    help="drift seeds of the ZInD tour (their means are printed)")
     args = ap.parse_args()
     tag = bf.cache_tag(translation_search_m=args.translation_search_m, spread_weight=args.spread_weight,
-                       boundary_snap=args.boundary_snap)
+                       boundary_snap=args.boundary_snap, search_registered=args.search_registered)
     lo, hi = (int(x) for x in args.tours.split("-"))
     tours = []
     for k in range(lo, hi + 1):
@@ -73,28 +82,35 @@ def main() -> int:
         tours.append(cached(args.bench / f"{name}_{args.width}_{tag}",
                             lambda: bf.synthetic_tour(k, args.bench / "tours" / name, args.width),
                             args.single_view_threshold))
-    zind = None
-    if args.zind:
-        zind = cached(args.bench / f"zind_seed0_{tag}", lambda: read_zind_tour(args.zind, DriftModel(), 0),
-                      args.single_view_threshold)
+    zinds = []
+    for seed in (args.zind_seeds if args.zind else []):
+        zinds.append(cached(args.bench / f"zind_seed{seed}_{tag}",
+                            lambda: read_zind_tour(args.zind, DriftModel(), seed), args.single_view_threshold))
+    zind_odo = [bf._ate(t.guesses, t)["ate_m"] for t, _, _ in zinds]
     odo = np.mean([bf._ate(t.guesses, t)["ate_m"] for t, _, _ in tours])
-    print(f"| floor (m / deg) | Huber k | unregistered sigma (m) | search gate / candidate floor (m) / min score | synthetic ATE (m) "
-          f"| ratio | plan IoU | searched taken (within 0.3 m) |"
-          + (" ZInD ATE (m) | ZInD plan | ZInD taken (within 0.3 m) |" if zind else ""))
-    print("|---|---|---|---|---|---|---|---|" + ("---|---|---|" if zind else ""))
-    for fm, fd, k, us, gate, cf, cs in itertools.product(args.floor_m, args.floor_deg, args.robust_k,
-                                                         args.unregistered_sigma_m, args.search_gate,
-                                                         args.candidate_floor_m, args.candidate_min_score):
+    print(f"| floor (m / deg) | Huber k | unregistered sigma (m) | search gate / candidate floor (m) / min score "
+          f"| ambiguous margin / distance (m) | synthetic ATE (m) | ratio | plan IoU | searched taken (within 0.3 m) |"
+          + (f" ZInD ATE (m), mean of {len(zinds)} | ratio | ZInD plan | ZInD taken (within 0.3 m) |" if zinds else ""))
+    print("|---|---|---|---|---|---|---|---|---|" + ("---|---|---|---|" if zinds else ""))
+    for fm, fd, k, us, gate, cf, cs, am, ad in itertools.product(
+            args.floor_m, args.floor_deg, args.robust_k, args.unregistered_sigma_m, args.search_gate,
+            args.candidate_floor_m, args.candidate_min_score, args.ambiguous_margin, args.ambiguous_distance_m):
         cfg = GraphConfig(robust_k=k, pair_sigma_floor_m=fm, pair_sigma_floor_deg=fd,
                           unregistered_translation_sigma_m=us)
-        ccfg = CandidateConfig(gate=gate, covariance_floor_m=cf, min_score=cs) if gate > 0 else None
+        ccfg = (CandidateConfig(gate=gate, covariance_floor_m=cf, min_score=cs, ambiguous_margin=am,
+                                ambiguous_distance_m=ad) if gate > 0 else None)
         rows = [bf._graph_row(t, ms, sv, cfg, [False] * len(ms), candidate_cfg=ccfg) for t, ms, sv in tours]
         ate, iou = np.mean([r["ate_m"] for r in rows]), np.mean([r["iou"] for r in rows])
         taken = f"{sum(r['chosen'] for r in rows)} ({sum(r['chosen_right'] for r in rows)})"
-        line = f"| {fm:g} / {fd:g} | {k:g} | {us:g} | {gate:g} / {cf:g} / {cs:g} | {ate:.3f} | {ate / odo:.2f} | {iou:.3f} | {taken} |"
-        if zind:
-            z = bf._graph_row(zind[0], zind[1], zind[2], cfg, [False] * len(zind[1]), candidate_cfg=ccfg)
-            line += f" {z['ate_m']:.3f} | {z['iou']:.3f} | {z['chosen']} ({z['chosen_right']}) |"
+        amb = "off" if am is None else f"{am:g} / {ad:g}"
+        line = (f"| {fm:g} / {fd:g} | {k:g} | {us:g} | {gate:g} / {cf:g} / {cs:g} | {amb} | {ate:.3f} | {ate / odo:.2f} "
+                f"| {iou:.3f} | {taken} |")
+        if zinds:
+            zs = [bf._graph_row(t, ms, sv, cfg, [False] * len(ms), candidate_cfg=ccfg) for t, ms, sv in zinds]
+            line += (f" {np.mean([z['ate_m'] for z in zs]):.3f} | "
+                     f"{np.mean([z['ate_m'] for z in zs]) / np.mean(zind_odo):.2f} | "
+                     f"{np.mean([z['iou'] for z in zs]):.3f} | {sum(z['chosen'] for z in zs)} "
+                     f"({sum(z['chosen_right'] for z in zs)}) |"
         print(line, flush=True)
     return 0
 

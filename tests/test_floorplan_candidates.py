@@ -10,7 +10,8 @@ import pytest
 
 from psmnet_core.estimate import TranslationCandidate
 from psmnet_core.floorplan import cli
-from psmnet_core.floorplan.candidates import CandidateConfig, choose_candidates, relative_translation_covariances
+from psmnet_core.floorplan.candidates import (CandidateConfig, choose_candidates, demote_ambiguous, is_ambiguous,
+                                            relative_translation_covariances)
 from psmnet_core.floorplan.graph import GraphConfig, PairMeasurement, measurement_from_truth, optimise_tour
 from psmnet_core.floorplan.rooms import RoomConfig
 from psmnet_core.floorplan.tour import DriftModel, Tour, TourPano, drift_poses, relative_guess
@@ -231,3 +232,64 @@ def test_relative_covariance_turns_into_a_s_frame():
         np.testing.assert_allclose(cov_ab, np.cov(t.T), rtol=0.05, atol=2e-4)
     # the pair is long along A's x: in A's frame the x variance dominates (not in B's, turned by 1.2 rad)
     assert got[0][0, 0] > 5 * got[0][1, 1]
+
+
+def _one_room_with_a_wrong_registration(other_score: float):
+    """Five panoramas in one room, every pair registered exactly but for (0, 4), registered 1.5 m off; its search
+    found its own (wrong) fit, scored 0.8, and the true place, scored ``other_score``."""
+    true = np.stack([np.array([0.0, 1.0, 2.0, 2.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0, 1.0]),
+                     np.linspace(0.0, 0.4, 5)], -1)
+    tour = Tour([TourPano(f"p{k}", Path(f"p{k}.png"), drift_poses(true, DRIFT, 3)[k], 1.5, true[k], "A")
+                 for k in range(5)], "synthetic")
+    cov = np.diag([TRUE_SIGMA ** 2, TRUE_SIGMA ** 2, 0.01 ** 2])
+    ms = []
+    for a in range(5):
+        for b in range(a + 1, 5):
+            m = measurement_from_truth(true, a, b, TRUE_SIGMA, 0.01)
+            if (a, b) == (0, 4):
+                wrong = m.pose + np.array([1.2, -0.9, 0.0])
+                m = dataclasses.replace(m, pose=wrong, candidates=(TranslationCandidate(wrong, cov, 0.8),
+                                                                   TranslationCandidate(m.pose.copy(), cov, other_score)))
+            ms.append(m)
+    return tour, ms
+
+
+def test_an_ambiguous_registration_is_gated_like_a_failed_one():
+    """A registered pair whose search found a near-equal fit elsewhere gives its yaw alone in the first pass and
+    then takes the fit that agrees with the other pairs; with the option off (the default) it stays as registered."""
+    tour, ms = _one_room_with_a_wrong_registration(0.78)
+    cfg = CandidateConfig(ambiguous_margin=0.05)
+    assert [i for i, m in enumerate(ms) if is_ambiguous(m, cfg)] == [3]  # (0, 4) is the fourth pair
+    assert not any(is_ambiguous(m) for m in ms)  # off by default
+    demoted, changed = demote_ambiguous(ms, cfg)
+    assert changed == [3] and not demoted[3].translation_registered and demoted[3].candidates == ms[3].candidates
+    assert all(demoted[i] is ms[i] for i in range(len(ms)) if i != 3)
+
+    gated = cli.solve(tour, ms, [], DRIFT, GraphConfig(), RoomConfig(), cfg)
+    plain = cli.solve(tour, ms, [], DRIFT, GraphConfig(), RoomConfig())
+    exact = [measurement_from_truth(tour.true_poses, m.a, m.b, TRUE_SIGMA, 0.01) for m in ms]
+    t_gated, _ = pose2d.pose_error(gated[0].poses, tour.true_poses)
+    t_plain, _ = pose2d.pose_error(plain[0].poses, tour.true_poses)
+    t_exact, _ = pose2d.pose_error(optimise_tour(tour.guesses, exact, DRIFT).poses, tour.true_poses)
+    # the true fit taken: the graph of exact pairs exactly (the odometry's drift leaves it a few cm off the truth)
+    np.testing.assert_allclose(t_gated, t_exact, atol=1e-6)
+    assert t_plain.max() > t_exact.max() + 0.05  # the wrong registration pulls the room (measured 0.106 m, 0.042 exact)
+    taken = gated[3][3]
+    assert taken.from_search and taken.translation_registered
+    np.testing.assert_allclose(taken.pose[:2], ms[3].candidates[1].pose[:2])
+
+
+def test_a_clear_registration_is_not_ambiguous():
+    """The other fit scores well below the pair's own (or lies near it): the registration is trusted as it is."""
+    _, ms = _one_room_with_a_wrong_registration(0.6)
+    assert not is_ambiguous(ms[3], CandidateConfig(ambiguous_margin=0.05))
+    assert is_ambiguous(ms[3], CandidateConfig(ambiguous_margin=0.25))
+    near = dataclasses.replace(ms[3], candidates=(ms[3].candidates[0], TranslationCandidate(
+        ms[3].pose + np.array([0.3, 0.0, 0.0]), ms[3].candidates[0].covariance, 0.8)))
+    assert not is_ambiguous(near, CandidateConfig(ambiguous_margin=0.05))  # 0.3 m: the same place
+    unregistered = dataclasses.replace(ms[3], translation_registered=False)
+    assert not is_ambiguous(unregistered, CandidateConfig(ambiguous_margin=0.05))  # a failed pair is searched anyway
+    with pytest.raises(ValueError, match="ambiguous_margin"):
+        CandidateConfig(ambiguous_margin=-0.1)
+    with pytest.raises(ValueError, match="ambiguous_distance_m"):
+        CandidateConfig(ambiguous_distance_m=-1.0)

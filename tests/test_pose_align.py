@@ -272,6 +272,33 @@ def test_estimator_searches_wider_where_the_registration_fails(tiny_ckpt):
         PSMNetEstimator(model=model, translation_search_m=1e4)
 
 
+def test_estimator_searches_around_registered_pairs_when_asked(tiny_ckpt):
+    """``translation_search_registered``: a registered pair also gets the search's fits, its own fit first (the
+    estimate's pose, the registration's score and covariance); off, a registered pair has none."""
+    from psmnet_core.inference import LINE_YAW_SIGMA_RAD
+
+    pair = make_pair(SEEDS[0], width=128)
+    h = pair.camera_height
+    net = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").model
+    model = _MaskModel(net, pair.floor_mask_anchor, pair.floor_mask_secondary)
+    guess = np.asarray(pair.pose, np.float64) + np.array([0.15, -0.1, 0.0])
+    plain = PSMNetEstimator(model=model, pose_refinement="sp2+align", translation_search_m=2.5).estimate(
+        pair.anchor_rgb, pair.secondary_rgb, guess, h)
+    assert plain.refinement["reliable"] and plain.translation_candidates == []
+    res = PSMNetEstimator(model=model, pose_refinement="sp2+align", translation_search_m=2.5,
+                          translation_search_registered=True).estimate(pair.anchor_rgb, pair.secondary_rgb, guess, h)
+    np.testing.assert_allclose(res.pose, plain.pose)  # the search changes no estimate
+    own = res.translation_candidates[0]
+    np.testing.assert_allclose(own.pose, res.pose, atol=1e-9)
+    assert own.score == pytest.approx(res.refinement["score"])
+    np.testing.assert_allclose(own.covariance[:2, :2], res.covariance[:2, :2], rtol=1e-9)
+    assert own.covariance[2, 2] == pytest.approx(LINE_YAW_SIGMA_RAD ** 2) and own.covariance[0, 2] == 0.0
+    # the search from the grid finds that place again (within its one-per-place spacing), maybe others besides
+    others = res.translation_candidates[1:]
+    assert others and min(np.hypot(*(c.pose[:2] - own.pose[:2])) for c in others) < 0.3
+    assert res.timing_ms["translation_search"] > 0
+
+
 def test_the_search_grid_reaches_its_edge_at_every_camera_height():
     """2.5 m in 0.5 m steps is 11 starts a side whatever the camera height that turns metres into units."""
     for h in np.arange(1.0, 2.0, 0.01):

@@ -38,13 +38,23 @@ class CandidateConfig:
     # 0.5), but a fit found among many starts is more often a wrong one that happens to score: at 0.5 the ZInD
     # tour took three, two of them wrong (docs/floorplan.md, "Translation search")
     min_score: float = 0.6
+    # a registered pair is ambiguous when the search around it (``PSMNetEstimator(translation_search_registered=
+    # True)``) found another fit farther than ``ambiguous_distance_m`` from its own that scores at least its own
+    # score minus ``ambiguous_margin``: in a room of similar walls the registration then picked one of two
+    # near-equal places. Such a pair gives its yaw alone in the first pass and takes the gated candidate like a
+    # failed one (None: off, registered pairs are trusted as they are)
+    ambiguous_margin: Optional[float] = None
+    ambiguous_distance_m: float = 0.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.gate) and self.gate > 0):
             raise ValueError(f"candidates: gate must be > 0, got {self.gate}")
         if not -1.0 <= self.min_score <= 1.0:
             raise ValueError(f"candidates: min_score must be in [-1, 1], got {self.min_score}")
-        for name in ("sigma_floor_m", "covariance_floor_m"):
+        if self.ambiguous_margin is not None and not (math.isfinite(self.ambiguous_margin)
+                                                      and 0.0 <= self.ambiguous_margin <= 2.0):
+            raise ValueError(f"candidates: ambiguous_margin must be in [0, 2] or None, got {self.ambiguous_margin}")
+        for name in ("sigma_floor_m", "covariance_floor_m", "ambiguous_distance_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"candidates: {name} must be >= 0, got {v}")
@@ -98,6 +108,30 @@ def choose_candidate(m: PairMeasurement, relative: np.ndarray, relative_cov: np.
     cov[:2, :] = cov[:, :2] = 0.0
     cov[:2, :2] = np.asarray(best.covariance, np.float64)[:2, :2] + np.eye(2) * cfg.covariance_floor_m ** 2
     return dataclasses.replace(m, pose=pose, covariance=cov, translation_registered=True, from_search=True)
+
+
+def is_ambiguous(m: PairMeasurement, cfg: CandidateConfig = CandidateConfig()) -> bool:
+    """Whether a registered pair's search found a near-equal fit elsewhere (``CandidateConfig.ambiguous_margin``).
+    Its candidates start with its own fit (the estimator's ``translation_search_registered``)."""
+    if cfg.ambiguous_margin is None or not m.translation_registered or len(m.candidates) < 2:
+        return False
+    own = m.candidates[0]
+    t_own = np.asarray(own.pose, np.float64)[:2]
+    return any(c.score >= own.score - cfg.ambiguous_margin
+               and np.hypot(*(np.asarray(c.pose, np.float64)[:2] - t_own)) > cfg.ambiguous_distance_m
+               for c in m.candidates[1:])
+
+
+def demote_ambiguous(measurements: Sequence[PairMeasurement],
+                     cfg: CandidateConfig = CandidateConfig()) -> Tuple[List[PairMeasurement], List[int]]:
+    """The measurements with each ambiguous registered pair (``is_ambiguous``) giving its yaw alone, its
+    candidates (its own fit among them) kept for ``choose_candidates``, and the indices of those pairs."""
+    out, changed = list(measurements), []
+    for i, m in enumerate(measurements):
+        if is_ambiguous(m, cfg):
+            out[i] = dataclasses.replace(m, translation_registered=False)
+            changed.append(i)
+    return out, changed
 
 
 def _searched(m: PairMeasurement) -> bool:

@@ -24,7 +24,7 @@ from ..cli_io import OutputPathError, float_in, int_in
 from ..estimator_options import EstimatorOptions
 from ..geometry import pose2d
 from . import metrics as fp_metrics
-from .candidates import CandidateConfig, choose_candidates
+from .candidates import CandidateConfig, choose_candidates, demote_ambiguous
 from .graph import GraphConfig, PairMeasurement, optimise_tour, pair_noise_covariance
 from .incremental import KeyframeRule
 from .output import write_geojson, write_json, write_picture, write_poses_jsonl
@@ -53,12 +53,13 @@ class EstimatorMeasure:
     def __init__(self, checkpoint: Optional[Path], device: str, num_threads: Optional[int], cache: int = 6,
                  pose_refinement: str = "sp2+align", translation_search_m: float = 0.0,
                  single_view_threshold: Optional[float] = None, align_config: Optional[Any] = None,
-                 boundary_snap: bool = EstimatorOptions().boundary_snap):
+                 boundary_snap: bool = EstimatorOptions().boundary_snap, search_registered: bool = False):
         from ..inference import PSMNetEstimator  # torch loads only once the outputs have been checked
 
         self.estimator = PSMNetEstimator(checkpoint=checkpoint, device=device, num_threads=num_threads,
                                          pose_refinement=pose_refinement, translation_search_m=translation_search_m,
-                                         align_config=align_config, boundary_snap=boundary_snap)
+                                         align_config=align_config, boundary_snap=boundary_snap,
+                                         translation_search_registered=search_registered)
         self.single_view_threshold = single_view_threshold
         self._images: "OrderedDict[Path, np.ndarray]" = OrderedDict()
         self._cache = cache
@@ -98,7 +99,7 @@ def estimator_measurement(estimator: Any, a: int, b: int, rgb_a: np.ndarray, rgb
     return PairMeasurement(a, b, np.asarray(est.pose, np.float64).reshape(3),
                            np.asarray(est.covariance, np.float64).reshape(3, 3),
                            np.asarray(est.layout, np.float64).reshape(-1, 2), registered,
-                           () if registered else tuple(getattr(est, "translation_candidates", ()) or ()))
+                           tuple(getattr(est, "translation_candidates", ()) or ()))
 
 
 def translation_registered(estimator: Any, est: Any) -> bool:
@@ -233,6 +234,8 @@ def solve(tour: Tour, measurements: Sequence[PairMeasurement], singles: Sequence
     every layout. Where pairs carry translation candidates (and ``candidate_cfg`` is not None), the graph is
     solved a second time with the candidates it accepts (psmnet_core.floorplan.candidates). Returns the
     result, the rooms, the baseline's rooms and the measurements of the last solution."""
+    if candidate_cfg is not None:
+        measurements = demote_ambiguous(measurements, candidate_cfg)[0]
     result = optimise_tour(tour.guesses, measurements, drift, graph_cfg)
     if candidate_cfg is not None and any(m.candidates for m in measurements):
         measurements, chosen = choose_candidates(tour.guesses, measurements, result.poses, drift, graph_cfg,
