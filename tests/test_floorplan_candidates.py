@@ -293,3 +293,19 @@ def test_a_clear_registration_is_not_ambiguous():
         CandidateConfig(ambiguous_margin=-0.1)
     with pytest.raises(ValueError, match="ambiguous_distance_m"):
         CandidateConfig(ambiguous_distance_m=-1.0)
+
+
+def test_the_incremental_graph_gates_an_ambiguous_registration():
+    """The node's path demotes an ambiguous registration as psmnet-floorplan does, and takes the fit that agrees."""
+    from psmnet_core.floorplan.incremental import IncrementalFloorplan
+
+    tour, ms = _one_room_with_a_wrong_registration(0.78)
+    by_pair = {(m.a, m.b): m for m in ms}
+    cfg = CandidateConfig(ambiguous_margin=0.05)
+    fp = IncrementalFloorplan(lambda t, a, b, g: by_pair[(a, b)], drift=DRIFT, single_views=False,
+                              room_cfg=RoomConfig(layouts="pairs"), candidate_cfg=cfg)
+    reports = [fp.add_keyframe(p) for p in tour.panos]
+    assert [r.from_search for r in reports] == [0, 0, 0, 0, 1]  # (0, 4) arrives with the last keyframe
+    result, _ = fp.solve()
+    batch = cli.solve(tour, ms, [], DRIFT, GraphConfig(), RoomConfig(layouts="pairs"), cfg)[0]
+    np.testing.assert_allclose(result.poses, batch.poses, atol=1e-4)

@@ -24,7 +24,7 @@ import gtsam
 import numpy as np
 
 from ..geometry import pose2d
-from .candidates import CandidateConfig, choose_candidates
+from .candidates import CandidateConfig, choose_candidates, demote_ambiguous
 from .graph import (GraphConfig, GraphResult, PairMeasurement, odometry_factor, pair_factor, pair_noise_covariance,
                     pair_report, prior_factor, robust_kernel)
 from .pairs import PairingConfig, pair_distance
@@ -302,6 +302,8 @@ class IncrementalFloorplan:
                 report.pairs.append((a, k))
             except Exception as exc:  # noqa: BLE001 - an estimator's failure costs its pair, not the tour's state
                 report.failed.append(f"{self.tour.panos[a].id} - {pano.id}: {type(exc).__name__}: {exc}")
+        if self.candidate_cfg is not None:  # an ambiguous registration enters with its yaw alone, as in psmnet-floorplan
+            measurements = demote_ambiguous(measurements, self.candidate_cfg)[0]
         try:
             self.graph.add_keyframe(pano.pose_guess, measurements)
         except Exception:
