@@ -110,7 +110,7 @@ def main() -> int:
             line += (f" {np.mean([z['ate_m'] for z in zs]):.3f} | "
                      f"{np.mean([z['ate_m'] for z in zs]) / np.mean(zind_odo):.2f} | "
                      f"{np.mean([z['iou'] for z in zs]):.3f} | {sum(z['chosen'] for z in zs)} "
-                     f"({sum(z['chosen_right'] for z in zs)}) |"
+                     f"({sum(z['chosen_right'] for z in zs)}) |")
         print(line, flush=True)
     return 0
 
