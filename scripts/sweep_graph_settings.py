@@ -3,6 +3,7 @@
     python scripts/sweep_graph_settings.py --bench runs/bench_floorplan_now --tours 20-39 \
         --floor-m 0,0.05 --floor-deg 1 --robust-k 1.345,2,3,5,8 [--unregistered-sigma-m 0,1,3,10,100]
         [--search-gate 0,4,9,16,25] [--translation-search-m 0] [--zind ../shared/data/zind_sample_000]
+        [--zind-seeds 0 1 2 3 4] [--zind-bench DIR] [--search-registered --ambiguous-margin off,0.05]
 
 Reads the pair estimates and single views that ``scripts/bench_floorplan.py --out BENCH`` cached for the
 synthetic tours (seeds as given; the tours must be under BENCH/tours) and, with ``--zind``, for the ZInD tour,
@@ -72,6 +73,9 @@ def main() -> int:
     ap.add_argument("--zind", type=Path, default=None)
     ap.add_argument("--zind-seeds", type=int, nargs="+", default=[0],
                     help="drift seeds of the ZInD tour (their means are printed)")
+    ap.add_argument("--zind-bench", type=Path, default=None,
+                    help="the folder of the ZInD tour's cached estimates (default: --bench; bench_floorplan.py's "
+                    "--out of a run with --zind)")
     args = ap.parse_args()
     tag = bf.cache_tag(translation_search_m=args.translation_search_m, spread_weight=args.spread_weight,
                        boundary_snap=args.boundary_snap, search_registered=args.search_registered)
@@ -84,7 +88,7 @@ def main() -> int:
                             args.single_view_threshold))
     zinds = []
     for seed in (args.zind_seeds if args.zind else []):
-        zinds.append(cached(args.bench / f"zind_seed{seed}_{tag}",
+        zinds.append(cached((args.zind_bench or args.bench) / f"zind_seed{seed}_{tag}",
                             lambda: read_zind_tour(args.zind, DriftModel(), seed), args.single_view_threshold))
     zind_odo = [bf._ate(t.guesses, t)["ate_m"] for t, _, _ in zinds]
     odo = np.mean([bf._ate(t.guesses, t)["ate_m"] for t, _, _ in tours])
