@@ -694,7 +694,8 @@ class PSMNetEstimator:
                                                  self.single_view_blend)
         prob_a = torch.sigmoid(logits_a[:, 0]).float().cpu().numpy()
         prob_b = torch.sigmoid(logits_b[:, 0]).float().cpu().numpy()
-        start = out["pose"].double().cpu().numpy()  # an unreliable pair's pose is the registration's start
+        # an unreliable pair's pose is the registration's start, a registered one's its registered pose
+        start = out["pose"].double().cpu().numpy()
         cfg = dataclasses.replace(self.align_config or AlignConfig(), **LINE_YAW_ALIGN)
         for k in todo:
             t0 = time.perf_counter()
@@ -704,10 +705,13 @@ class PSMNetEstimator:
                 cov[2, :] = cov[:, 2] = 0.0
                 cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
                 found[k].append(TranslationCandidate(pose, cov, float(align[k][0].score)))
+            own = found[k][0].pose[:2] if found[k] else None
             for res in search_translation(prob_a[k], prob_b[k], start[k], self.translation_search_m / h,
                                           self.translation_search_step_m / h, cfg, *out["boundary_spreads"][k],
                                           edges=pairs[k].edges):
                 pose, cov = _in_metres(res.pose, res.covariance, h)  # the yaw row is zero: the yaw was held
+                if own is not None and np.hypot(*(pose[:2] - own)) <= self.translation_search_step_m / 3:
+                    continue  # the registered fit found again (the search's own one-per-place rule)
                 cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
                 found[k].append(TranslationCandidate(pose, cov, float(res.score)))
             ms[k] = (time.perf_counter() - t0) * 1e3

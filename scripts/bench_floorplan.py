@@ -399,7 +399,7 @@ def synthetic_main(args) -> int:
               f"{g[SV]['iou']:.3f} / odo {g[ODO]['iou']:.3f} / graph {g[GRAPH]['iou']:.3f}",
               flush=True)
         if args.budget_s and time.time() - t_start > args.budget_s:
-            print(f"stopping after {k + 1} tours: --budget-s {args.budget_s:g} s spent", flush=True)
+            print(f"stopping after {len(rows)} tours: --budget-s {args.budget_s:g} s spent", flush=True)
             break
     zinds = []
     for seed in (args.zind_seeds if args.zind else []):
@@ -413,7 +413,8 @@ def synthetic_main(args) -> int:
     meta = {"command": " ".join(sys.argv), "width": args.width, "max_pair_distance_m": args.max_pair_distance,
             "pose_refinement": args.pose_refinement, "wrong_m": args.wrong_m, "wrong_deg": args.wrong_deg,
             "spread_weight": AlignConfig().spread_weight if args.spread_weight is None else args.spread_weight,
-            "boundary_snap": args.boundary_snap,
+            "boundary_snap": args.boundary_snap, "search_registered": args.search_registered,
+            "synthetic_tours": [args.synthetic_from, args.synthetic],
             "load_average": os.getloadavg(), "seconds": time.time() - t_start}
     atomic_write_text(args.out / "bench_synthetic.json",
                       json.dumps({"meta": meta, "synthetic": rows, "zind": zind, "zind_other_seeds": zinds[1:],
@@ -508,7 +509,8 @@ def zind_study(args) -> int:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--synthetic", type=int, default=0, help="benchmark N synthetic tours (seeds 0 .. N-1)")
+    ap.add_argument("--synthetic", type=int, default=0,
+                    help="benchmark synthetic tours up to seed N-1 (seeds --synthetic-from .. N-1)")
     ap.add_argument("--synthetic-from", type=int, default=0,
                     help="start at this tour seed (seeds K .. N-1; the sweep's choosing tours 20-39: 20 with N 40)")
     ap.add_argument("--zind", type=Path, default=None, help="with --synthetic: also this ZInD tour (evaluation only)")
@@ -528,6 +530,8 @@ def main() -> int:
     ap.add_argument("--num-threads", type=int, default=1)
     add_cache_options(ap)
     args = ap.parse_args()
+    if args.synthetic and not 0 <= args.synthetic_from < args.synthetic:
+        ap.error(f"--synthetic-from {args.synthetic_from}: give a seed from 0 to --synthetic - 1 = {args.synthetic - 1}")
     if args.synthetic > 0 or args.zind is not None:
         return synthetic_main(args)
     if args.tour is None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
+from typing import List, Optional
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -46,7 +47,7 @@ def cached(cache: Path, make_tour, single_view_threshold: float = cli.SINGLE_VIE
     return tour, ms, sv
 
 
-def _margins(text: str) -> list:
+def _margins(text: str) -> List[Optional[float]]:
     return [None if x == "off" else float(x) for x in text.split(",")]
 
 
@@ -77,6 +78,9 @@ def main() -> int:
                     help="the folder of the ZInD tour's cached estimates (default: --bench; bench_floorplan.py's "
                     "--out of a run with --zind)")
     args = ap.parse_args()
+    if any(m is not None for m in args.ambiguous_margin) and not args.search_registered:
+        ap.error("--ambiguous-margin needs the caches of a --search-registered benchmark (give --search-registered): "
+                 "without them no registered pair has candidates and the margin does nothing")
     tag = bf.cache_tag(translation_search_m=args.translation_search_m, spread_weight=args.spread_weight,
                        boundary_snap=args.boundary_snap, search_registered=args.search_registered)
     lo, hi = (int(x) for x in args.tours.split("-"))
@@ -96,9 +100,12 @@ def main() -> int:
           f"| ambiguous margin / distance (m) | synthetic ATE (m) | ratio | plan IoU | searched taken (within 0.3 m) |"
           + (f" ZInD ATE (m), mean of {len(zinds)} | ratio | ZInD plan | ZInD taken (within 0.3 m) |" if zinds else ""))
     print("|---|---|---|---|---|---|---|---|---|" + ("---|---|---|---|" if zinds else ""))
-    for fm, fd, k, us, gate, cf, cs, am, ad in itertools.product(
+    # the margin "off" once, not once per distance
+    ambiguity = [(None, CandidateConfig().ambiguous_distance_m)] if None in args.ambiguous_margin else []
+    ambiguity += [(m, d) for m in args.ambiguous_margin if m is not None for d in args.ambiguous_distance_m]
+    for fm, fd, k, us, gate, cf, cs, (am, ad) in itertools.product(
             args.floor_m, args.floor_deg, args.robust_k, args.unregistered_sigma_m, args.search_gate,
-            args.candidate_floor_m, args.candidate_min_score, args.ambiguous_margin, args.ambiguous_distance_m):
+            args.candidate_floor_m, args.candidate_min_score, ambiguity):
         cfg = GraphConfig(robust_k=k, pair_sigma_floor_m=fm, pair_sigma_floor_deg=fd,
                           unregistered_translation_sigma_m=us)
         ccfg = (CandidateConfig(gate=gate, covariance_floor_m=cf, min_score=cs, ambiguous_margin=am,

@@ -289,10 +289,60 @@ def test_a_clear_registration_is_not_ambiguous():
     assert not is_ambiguous(near, CandidateConfig(ambiguous_margin=0.05))  # 0.3 m: the same place
     unregistered = dataclasses.replace(ms[3], translation_registered=False)
     assert not is_ambiguous(unregistered, CandidateConfig(ambiguous_margin=0.05))  # a failed pair is searched anyway
-    with pytest.raises(ValueError, match="ambiguous_margin"):
-        CandidateConfig(ambiguous_margin=-0.1)
-    with pytest.raises(ValueError, match="ambiguous_distance_m"):
-        CandidateConfig(ambiguous_distance_m=-1.0)
+    m = ms[3]
+    own, rival = m.candidates
+    cfg = CandidateConfig(ambiguous_margin=0.25)
+    # a rival the gate could not take (below min_score) does not make the pair ambiguous
+    low_rival = dataclasses.replace(m, candidates=(own, dataclasses.replace(rival, score=0.59)))
+    assert not is_ambiguous(low_rival, cfg)
+    # nor does any rival when the pair's own fit is below min_score: the gate could not take it back
+    low_own = dataclasses.replace(m, candidates=(dataclasses.replace(own, score=0.55), dataclasses.replace(rival, score=0.6)))
+    assert not is_ambiguous(low_own, cfg)
+    # the first candidate must be the pair's own fit (at its pose)
+    moved = dataclasses.replace(m, candidates=(dataclasses.replace(own, pose=own.pose + np.array([0.1, 0.0, 0.0])), rival))
+    assert not is_ambiguous(moved, cfg)
+    for bad in ({"ambiguous_margin": -0.1}, {"ambiguous_margin": float("nan")}, {"ambiguous_margin": 3.0}):
+        with pytest.raises(ValueError, match="ambiguous_margin"):
+            CandidateConfig(**bad)
+    for bad in (-1.0, 0.0, float("inf")):
+        with pytest.raises(ValueError, match="ambiguous_distance_m"):
+            CandidateConfig(ambiguous_distance_m=bad)
+
+
+def test_registered_pairs_candidates_change_nothing_while_the_gate_is_off():
+    """With ``ambiguous_margin`` None (the default) a registered pair's candidates are never used: the graph, the
+    chosen measurements and the rooms are those of the same pairs without them."""
+    tour, ms = _one_room_with_a_wrong_registration(0.78)
+    bare = [dataclasses.replace(m, candidates=()) for m in ms]
+    with_c = cli.solve(tour, ms, [], DRIFT, GraphConfig(), RoomConfig())
+    without = cli.solve(tour, bare, [], DRIFT, GraphConfig(), RoomConfig())
+    np.testing.assert_array_equal(with_c[0].poses, without[0].poses)
+    assert not any(m.from_search for m in with_c[3])
+    assert [m.translation_registered for m in with_c[3]] == [True] * len(ms)
+
+
+def test_estimator_measurement_keeps_a_registered_pairs_candidates():
+    """psmnet-floorplan's measurement carries the estimate's candidates whether or not the registration held."""
+    from types import SimpleNamespace
+
+    cand = TranslationCandidate(np.array([1.0, 0.0, 0.1]), np.eye(3) * 1e-3, 0.9)
+
+    class Stub:
+        pose_refinement = "sp2+align"
+        single_view_model = None
+
+        def __init__(self, reliable):
+            self.reliable = reliable
+
+        def estimate(self, *_):
+            return SimpleNamespace(pose=np.array([1.0, 0.0, 0.1]), covariance=np.eye(3) * 1e-2,
+                                   layout=np.zeros((0, 2)), refinement={"reliable": self.reliable},
+                                   translation_candidates=[cand])
+
+    img = np.zeros((4, 8, 3), np.uint8)
+    for reliable in (True, False):
+        m = cli.estimator_measurement(Stub(reliable), 0, 1, img, img, np.zeros(3), 1.5)
+        assert m.translation_registered is reliable and m.candidates == (cand,)
 
 
 def test_the_incremental_graph_gates_an_ambiguous_registration():

@@ -293,9 +293,8 @@ def test_estimator_searches_around_registered_pairs_when_asked(tiny_ckpt):
     assert own.score == pytest.approx(res.refinement["score"])
     np.testing.assert_allclose(own.covariance[:2, :2], res.covariance[:2, :2], rtol=1e-9)
     assert own.covariance[2, 2] == pytest.approx(LINE_YAW_SIGMA_RAD ** 2) and own.covariance[0, 2] == 0.0
-    # the search from the grid finds that place again (within its one-per-place spacing), maybe others besides
-    others = res.translation_candidates[1:]
-    assert others and min(np.hypot(*(c.pose[:2] - own.pose[:2])) for c in others) < 0.3
+    # the search finds that place again from the grid's middle start; that fit is dropped, not listed twice
+    assert all(np.hypot(*(c.pose[:2] - own.pose[:2])) > 0.5 / 3 for c in res.translation_candidates[1:])
     assert res.timing_ms["translation_search"] > 0
 
 

@@ -40,9 +40,10 @@ class CandidateConfig:
     min_score: float = 0.6
     # a registered pair is ambiguous when the search around it (``PSMNetEstimator(translation_search_registered=
     # True)``) found another fit farther than ``ambiguous_distance_m`` from its own that scores at least its own
-    # score minus ``ambiguous_margin``: in a room of similar walls the registration then picked one of two
-    # near-equal places. Such a pair gives its yaw alone in the first pass and takes the gated candidate like a
-    # failed one (None: off, registered pairs are trusted as they are)
+    # score minus ``ambiguous_margin`` (and ``min_score``): in a room of similar walls the registration then
+    # picked one of two near-equal places. Such a pair gives its yaw alone in the first pass and takes the gated
+    # candidate like a failed one, its own fit among them (None: off, registered pairs are trusted as they are;
+    # measured and left off, docs/floorplan.md)
     ambiguous_margin: Optional[float] = None
     ambiguous_distance_m: float = 0.5
 
@@ -54,10 +55,13 @@ class CandidateConfig:
         if self.ambiguous_margin is not None and not (math.isfinite(self.ambiguous_margin)
                                                       and 0.0 <= self.ambiguous_margin <= 2.0):
             raise ValueError(f"candidates: ambiguous_margin must be in [0, 2] or None, got {self.ambiguous_margin}")
-        for name in ("sigma_floor_m", "covariance_floor_m", "ambiguous_distance_m"):
+        for name in ("sigma_floor_m", "covariance_floor_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"candidates: {name} must be >= 0, got {v}")
+                raise ValueError(f"candidates: {name} must be finite and >= 0, got {v}")
+        if not (math.isfinite(self.ambiguous_distance_m) and self.ambiguous_distance_m > 0):
+            raise ValueError(f"candidates: ambiguous_distance_m must be finite and > 0 (a fit at the pair's own place is "
+                             f"the same fit), got {self.ambiguous_distance_m}")
 
 
 def relative_translation_covariances(guesses: np.ndarray, measurements: Sequence[PairMeasurement],
@@ -110,14 +114,21 @@ def choose_candidate(m: PairMeasurement, relative: np.ndarray, relative_cov: np.
     return dataclasses.replace(m, pose=pose, covariance=cov, translation_registered=True, from_search=True)
 
 
+OWN_FIT_TOLERANCE_M = 1e-3  # a registered pair's first candidate is its own fit when it lies this near its pose
+
+
 def is_ambiguous(m: PairMeasurement, cfg: CandidateConfig = CandidateConfig()) -> bool:
     """Whether a registered pair's search found a near-equal fit elsewhere (``CandidateConfig.ambiguous_margin``).
-    Its candidates start with its own fit (the estimator's ``translation_search_registered``)."""
+    Its candidates start with its own fit (the estimator's ``translation_search_registered``); a pair whose first
+    candidate is not at its pose, or whose own fit scores below ``min_score`` (the gate could not take it back),
+    is not ambiguous: it stays as registered."""
     if cfg.ambiguous_margin is None or not m.translation_registered or len(m.candidates) < 2:
         return False
     own = m.candidates[0]
     t_own = np.asarray(own.pose, np.float64)[:2]
-    return any(c.score >= own.score - cfg.ambiguous_margin
+    if np.hypot(*(t_own - np.asarray(m.pose, np.float64)[:2])) > OWN_FIT_TOLERANCE_M or own.score < cfg.min_score:
+        return False
+    return any(c.score >= max(own.score - cfg.ambiguous_margin, cfg.min_score)
                and np.hypot(*(np.asarray(c.pose, np.float64)[:2] - t_own)) > cfg.ambiguous_distance_m
                for c in m.candidates[1:])
 

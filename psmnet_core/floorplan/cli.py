@@ -331,7 +331,7 @@ def run(args: argparse.Namespace, measure: Optional[Measure] = None) -> int:
                 _err(f"single view {failed[-1]}")
     t_graph = time.time()
     room_cfg = RoomConfig(iou_threshold=args.room_iou, layouts=args.room_layouts)
-    searched = sum(bool(m.candidates) for m in measurements)
+    searched = sum(bool(m.candidates) and not m.translation_registered for m in measurements)
     failed_registrations = sum(not m.translation_registered for m in measurements)
     result, rooms, rooms_guess, measurements = solve(tour, measurements, singles, drift, graph_cfg, room_cfg,
                                                      CandidateConfig(gate=args.search_gate))
