@@ -386,6 +386,11 @@ class PSMNetEstimator:
                   the left-right mirrored panoramas and average the floor maps of both passes
                   (psmnet_core.layout.mirror); the pose is the first pass's. On by default; about twice
                   the network time.
+    translation_search_m: with "sp2+align" and the line yaw, where the registration fails, also register from a
+                  grid of starts ``translation_search_step_m`` apart within this radius (metres; 0, the default:
+                  off) and return every reliable fit as ``translation_candidates``, for pose graphs
+                  (psmnet_core.floorplan.candidates; docs/floorplan.md). ``translation_search_registered``: the
+                  same around the registered pairs, their own fit first (measured, off by default).
     """
 
     def __init__(
