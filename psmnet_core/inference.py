@@ -117,6 +117,15 @@ def _in_metres(pose_units: np.ndarray, cov_units: Optional[np.ndarray], h: float
     return np.asarray(pose_units, np.float64) * s, None if cov_units is None else np.asarray(cov_units) * np.outer(s, s)
 
 
+def _with_line_yaw(cov: np.ndarray) -> np.ndarray:
+    """A copy of a (3, 3) pose covariance whose yaw is the wall lines' (held by the registration): the yaw row and
+    column cleared and its variance LINE_YAW_SIGMA_RAD squared."""
+    cov = np.array(cov, np.float64)
+    cov[2, :] = cov[:, 2] = 0.0
+    cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
+    return cov
+
+
 def registration_logits(stage: Any, single_view_equi: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
                         single_view_share: float = 0.0) -> Tuple[torch.Tensor, torch.Tensor]:
     """The equirect floor logits (anchors', secondaries') whose boundaries the registration aligns: PSMNet's
@@ -658,9 +667,7 @@ class PSMNetEstimator:
                 if out["line_yaw"][k]:
                     # the yaw came from the lines, not from the network's yaw head, and the registration
                     # held it (LINE_YAW_ALIGN)
-                    cov = cov.copy()
-                    cov[2, :] = cov[:, 2] = 0.0
-                    cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
+                    cov = _with_line_yaw(cov)
             if self.translation_search_m > 0:
                 timing["translation_search"] = search_ms[k]
             timing["total_ms"] = (p.preprocess_ms + model_ms + post_ms + timing.get("align", 0.0)
@@ -705,20 +712,15 @@ class PSMNetEstimator:
         for k in todo:
             t0 = time.perf_counter()
             h = pairs[k].camera_height
-            if align[k][0].reliable:  # a registered pair: its own fit first, then the search's others
-                pose, cov = _in_metres(align[k][0].pose, align[k][0].covariance, h)
-                cov[2, :] = cov[:, 2] = 0.0
-                cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
-                found[k].append(TranslationCandidate(pose, cov, float(align[k][0].score)))
-            own = found[k][0].pose[:2] if found[k] else None
+            own = align[k][0]
+            if own.reliable:  # a registered pair: its own fit first, then the search's others (not it again)
+                pose, cov = _in_metres(own.pose, own.covariance, h)
+                found[k].append(TranslationCandidate(pose, _with_line_yaw(cov), float(own.score)))
             for res in search_translation(prob_a[k], prob_b[k], start[k], self.translation_search_m / h,
                                           self.translation_search_step_m / h, cfg, *out["boundary_spreads"][k],
-                                          edges=pairs[k].edges):
-                pose, cov = _in_metres(res.pose, res.covariance, h)  # the yaw row is zero: the yaw was held
-                if own is not None and np.hypot(*(pose[:2] - own)) <= self.translation_search_step_m / 3:
-                    continue  # the registered fit found again (the search's own one-per-place rule)
-                cov[2, 2] = LINE_YAW_SIGMA_RAD ** 2
-                found[k].append(TranslationCandidate(pose, cov, float(res.score)))
+                                          edges=pairs[k].edges, exclude=[own.pose] if own.reliable else ()):
+                pose, cov = _in_metres(res.pose, res.covariance, h)  # the yaw was held
+                found[k].append(TranslationCandidate(pose, _with_line_yaw(cov), float(res.score)))
             ms[k] = (time.perf_counter() - t0) * 1e3
         return found, ms
 

@@ -166,12 +166,17 @@ def test_estimator_sp2_align_end_to_end(tiny_ckpt):
         PSMNetEstimator(tiny_ckpt, pose_refinement="icp")
 
 
-def test_estimator_uses_alignment_when_reliable(tiny_ckpt):
+def _pair_with_true_masks(tiny_ckpt):
+    """A synthetic pair, its camera height and a network whose floor logits are the pair's true masks (the
+    registration then sees clean boundaries)."""
     pair = make_pair(SEEDS[0], width=128)
-    h = pair.camera_height
     net = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").model
-    est = PSMNetEstimator(model=_MaskModel(net, pair.floor_mask_anchor, pair.floor_mask_secondary),
-                          pose_refinement="sp2+align")
+    return pair, pair.camera_height, _MaskModel(net, pair.floor_mask_anchor, pair.floor_mask_secondary)
+
+
+def test_estimator_uses_alignment_when_reliable(tiny_ckpt):
+    pair, h, model = _pair_with_true_masks(tiny_ckpt)
+    est = PSMNetEstimator(model=model, pose_refinement="sp2+align")
     guess = pair.pose + _perturbation(pair.seed, 1.0)  # metres
     res = est.estimate(pair.anchor_rgb, pair.secondary_rgb, guess, h)
     assert res.refinement["reliable"] and res.refinement["method"] == "align"
@@ -226,6 +231,9 @@ def test_search_translation_finds_a_pose_beyond_the_registrations_reach(gt_pairs
         for i, c in enumerate(cands):
             assert all(np.hypot(*(c.pose[:2] - d.pose[:2])) > 0.5 / h / 3 for d in cands[:i])
         found += bool(cands) and pose2d.pose_error(cands[0].pose, true)[0] * h <= TOL_M
+        if cands:  # a known place left out: the best fit goes, the others stay as they were
+            rest = search_translation(prob_a, prob_b, init, 2.5 / h, 0.5 / h, cfg, exclude=[cands[0].pose])
+            assert [r.pose.tolist() for r in rest] == [c.pose.tolist() for c in cands[1:]]
     # measured: the best candidate within 0.10 m in 6 of the 8 pairs (the other two 0.17 and 0.29 m); two
     # pairs have a second, wrong candidate 2.2 and 2.9 m away
     assert found >= 6
@@ -249,10 +257,7 @@ def test_estimator_searches_wider_where_the_registration_fails(tiny_ckpt):
     estimator's wide search then returns the true translation among its candidates, the yaw held."""
     from psmnet_core.inference import LINE_YAW_SIGMA_RAD
 
-    pair = make_pair(SEEDS[0], width=128)
-    h = pair.camera_height
-    net = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").model
-    model = _MaskModel(net, pair.floor_mask_anchor, pair.floor_mask_secondary)
+    pair, h, model = _pair_with_true_masks(tiny_ckpt)
     guess = np.asarray(pair.pose, np.float64) + np.array([1.6, -1.2, 0.0])
     res = PSMNetEstimator(model=model, pose_refinement="sp2+align", translation_search_m=2.5).estimate(
         pair.anchor_rgb, pair.secondary_rgb, guess, h)
@@ -277,10 +282,7 @@ def test_estimator_searches_around_registered_pairs_when_asked(tiny_ckpt):
     estimate's pose, the registration's score and covariance); off, a registered pair has none."""
     from psmnet_core.inference import LINE_YAW_SIGMA_RAD
 
-    pair = make_pair(SEEDS[0], width=128)
-    h = pair.camera_height
-    net = PSMNetEstimator(tiny_ckpt, pose_refinement="sp2").model
-    model = _MaskModel(net, pair.floor_mask_anchor, pair.floor_mask_secondary)
+    pair, h, model = _pair_with_true_masks(tiny_ckpt)
     guess = np.asarray(pair.pose, np.float64) + np.array([0.15, -0.1, 0.0])
     plain = PSMNetEstimator(model=model, pose_refinement="sp2+align", translation_search_m=2.5).estimate(
         pair.anchor_rgb, pair.secondary_rgb, guess, h)

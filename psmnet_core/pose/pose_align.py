@@ -578,14 +578,16 @@ def grid_offsets(radius: float, step: float) -> np.ndarray:
 def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.ndarray, pose_init_units,
                        radius: float, step: float, config: Optional[AlignConfig] = None,
                        spread_a: Optional[np.ndarray] = None, spread_b: Optional[np.ndarray] = None,
-                       edges=None) -> List[AlignResult]:
+                       edges=None, exclude: Sequence[np.ndarray] = ()) -> List[AlignResult]:
     """Every reliable registration within ``radius`` of the initial translation (camera heights), the yaw
     held: started from a square grid of translations ``step`` apart, each start allowed to move ``step``
     at most, so that the grid covers the square once. For pairs whose initial translation may be off by
     more than the registration reaches from one start (a pose graph's weakly held pairs; docs/floorplan.md,
     "Translation search"). Returns the reliable registrations, best score first, one per place (fits
     within ``step`` / 3 of a better one are dropped); empty when none passes the checks of ``config``.
-    ``spread_a``, ``spread_b`` and ``edges`` as for :func:`align_pose`."""
+    ``exclude``: places already known (poses or translations, camera heights, e.g. a registered pair's own fit):
+    the fits within ``step`` / 3 of one are left out as well. ``spread_a``, ``spread_b`` and ``edges`` as for
+    :func:`align_pose`."""
     if not (math.isfinite(radius) and math.isfinite(step) and radius >= 0 and step > 0):
         raise ValueError(f"search_translation: radius must be >= 0 and step > 0, got {radius} and {step}")
     cfg = dataclasses.replace(config or AlignConfig(), fix_yaw=True, max_change_translation=step)
@@ -606,7 +608,7 @@ def search_translation(anchor_floor_prob: np.ndarray, secondary_floor_prob: np.n
         res = _checked(v, f, int(k), pose_init, n, cfg)
         if res.reliable and all(math.hypot(*(res.pose[:2] - r.pose[:2])) > step / 3 for r in found):
             found.append(res)
-    return found
+    return [r for r in found if all(math.hypot(*(r.pose[:2] - np.asarray(e)[:2])) > step / 3 for e in exclude)]
 
 
 def member_probs(members) -> Optional[Tuple[List[np.ndarray], List[np.ndarray]]]:
